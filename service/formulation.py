@@ -1,0 +1,209 @@
+"""The observation and the action step: one definition, used by the training env and the service.
+
+Everything here is batched over a leading dimension ``N`` and pure numpy. A model file carries the
+:class:`Formulation` it was trained with (ONNX metadata), and the service rebuilds it from there,
+so a policy is always served with the observation and step it learned.
+
+Two observation layouts exist:
+
+``paper`` (13 floats, section II.C.6, taken literally)
+    ====== ================================================ =====================
+    index  value                                            unit
+    ====== ================================================ =====================
+    0-4    q                                                mm, rad
+    5-7    position error ``p_target - p_tip`` (base frame) mm
+    8      its norm                                         mm
+    9-11   orientation error, rotation vector (base frame)  rad
+    12     on goal now (1.0 or 0.0)                         –
+    ====== ================================================ =====================
+
+``scaled`` (16 floats, scale-invariant; the shipped one)
+    ====== ================================================ =====================
+    index  value                                            range
+    ====== ================================================ =====================
+    0-4    q mapped linearly from [lower, upper] to [-1, 1] [-1, 1]
+    5-7    unit direction of the position error             [-1, 1]
+    8      log10(position error / 1 mm) / 3                 ≈ [-3, 0.6]
+    9-11   unit direction of the orientation error          [-1, 1]
+    12     log10(orientation error / 1°) / 3                ≈ [-3, 0.8]
+    13     on goal now (1.0 or 0.0)                         {0, 1}
+    14     log10(goal_size / 1 mm) / 3                      current tolerance
+    15     log10(goal_rot / 1°) / 3                         current tolerance
+    ====== ================================================ =====================
+
+The step: ``q ← clamp(q + clip(a, -1, 1)·ε·s)`` with ``ε`` the per-joint step size (``step_size_rad``
+for rotational joints, ``trans_step_size_mm`` for the prismatic one) and ``s = 1`` (paper) or,
+with ``adaptive_step``, ``s = min(1, max(e_p / step_scale_position_mm, e_r / step_scale_orientation_deg))``:
+the step shrinks in proportion to the remaining error and never exceeds ``ε`` (the velocity limit).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any, Literal
+
+import numpy as np
+
+from service.kinematics import Array, Instrument, pose_error
+
+FORMULATION_VERSION = "endo-ik-formulation/1"
+ObservationKind = Literal["paper", "scaled"]
+OBSERVATION_SIZE = {"paper": 13, "scaled": 16}
+_LOG_FLOOR = 1e-9  # below any error the float64 kinematics resolves, keeps log10 finite
+
+
+@dataclass(frozen=True)
+class Formulation:
+    """How the policy sees the instrument and moves it. Lengths mm, angles as labelled.
+
+    :param observation: ``paper`` (13 raw floats) or ``scaled`` (16, see the module docstring).
+    :param step_size_rad: largest step of a rotational (rolling, revolute) joint per policy step, rad.
+    :param trans_step_size_mm: largest step of the prismatic joint per policy step, mm.
+    :param adaptive_step: scale the step down in proportion to the remaining error.
+    :param step_scale_position_mm: position error at and above which the full step is taken.
+    :param step_scale_orientation_deg: orientation error at and above which the full step is taken.
+    :param goal_size_mm: position tolerance (the paper's Goal_Size).
+    :param goal_rot_deg: orientation tolerance (the paper's Goal_Rot).
+    :param on_goal_num: consecutive steps on goal that count as reached (On_Goal_Num).
+    :param max_steps: step budget of one solve (Max_Steps_Agent).
+    """
+
+    observation: ObservationKind = "scaled"
+    step_size_rad: float = 0.05
+    trans_step_size_mm: float = 1.0
+    adaptive_step: bool = True
+    step_scale_position_mm: float = 2.0
+    step_scale_orientation_deg: float = 4.0
+    goal_size_mm: float = 0.01
+    goal_rot_deg: float = 0.01
+    on_goal_num: int = 5
+    max_steps: int = 300
+
+    def __post_init__(self) -> None:
+        if self.observation not in OBSERVATION_SIZE:
+            raise ValueError(f"observation: expected one of {tuple(OBSERVATION_SIZE)}, got {self.observation!r}")
+        for name in ("step_size_rad", "trans_step_size_mm", "step_scale_position_mm", "step_scale_orientation_deg",
+                     "goal_size_mm", "goal_rot_deg"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and np.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: expected a positive finite number, got {value!r}")
+        if self.on_goal_num < 1 or self.max_steps < 1:
+            raise ValueError(f"on_goal_num and max_steps: expected >= 1, got {self.on_goal_num}, {self.max_steps}")
+
+    @property
+    def observation_size(self) -> int:
+        return OBSERVATION_SIZE[self.observation]
+
+    def with_tolerance(self, goal_size_mm: float, goal_rot_deg: float) -> Formulation:
+        return replace(self, goal_size_mm=goal_size_mm, goal_rot_deg=goal_rot_deg)
+
+    def to_json(self) -> str:
+        return json.dumps({"version": FORMULATION_VERSION, **asdict(self)}, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> Formulation:
+        raw: dict[str, Any] = json.loads(text)
+        version = raw.pop("version", None)
+        if version != FORMULATION_VERSION:
+            raise ValueError(f"formulation version: expected {FORMULATION_VERSION!r}, got {version!r}")
+        known = {f.name for f in fields(cls)}
+        unknown = set(raw) - known
+        if unknown:
+            raise ValueError(f"formulation: unknown fields {sorted(unknown)}")
+        return cls(**raw)
+
+
+def step_sizes(formulation: Formulation, instrument: Instrument) -> Array:
+    """Largest step per joint ``(5,)``: mm for the prismatic joint, rad for the others."""
+    return np.array([
+        formulation.trans_step_size_mm if kind == "prismatic" else formulation.step_size_rad
+        for kind in instrument.joint_types
+    ])
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """The pose error of a batch of configurations, what both the observation and the step need.
+
+    :param error: ``(N, 6)``: position error mm (3), then rotation vector rad (3), base frame.
+    :param position_mm: ``(N,)`` position error norm, mm.
+    :param orientation_deg: ``(N,)`` orientation error angle, degrees.
+    """
+
+    error: Array
+    position_mm: Array
+    orientation_deg: Array
+
+    def on_goal(self, goal_size_mm: Array | float, goal_rot_deg: Array | float) -> np.ndarray:
+        """Within both tolerances now, ``(N,)`` bool."""
+        return (self.position_mm <= goal_size_mm) & (self.orientation_deg <= goal_rot_deg)
+
+
+def measure(instrument: Instrument, q: Array, base2target: Array) -> Measurement:
+    """Pose errors of ``q`` ``(N, 5)`` against ``base2target`` ``(N, 4, 4)`` (or one ``(4, 4)`` for all)."""
+    error = pose_error(instrument.fk_batch(q), base2target)
+    return Measurement(error, np.linalg.norm(error[:, :3], axis=1), np.degrees(np.linalg.norm(error[:, 3:], axis=1)))
+
+
+def observe(
+    formulation: Formulation, instrument: Instrument, q: Array, m: Measurement,
+    goal_size_mm: Array | float | None = None, goal_rot_deg: Array | float | None = None,
+) -> Array:
+    """The policy's observation ``(N, observation_size)`` as float32 (see the module docstring).
+
+    ``goal_size_mm``/``goal_rot_deg`` override the formulation's tolerance (the curriculum's current
+    level during training, per environment); the service uses the formulation's own.
+    """
+    tol_p = np.broadcast_to(formulation.goal_size_mm if goal_size_mm is None else goal_size_mm, q.shape[:1])
+    tol_r = np.broadcast_to(formulation.goal_rot_deg if goal_rot_deg is None else goal_rot_deg, q.shape[:1])
+    on_goal = m.on_goal(tol_p, tol_r).astype(np.float64)
+    if formulation.observation == "paper":
+        obs = np.concatenate([q, m.error[:, :3], m.position_mm[:, None], m.error[:, 3:], on_goal[:, None]], axis=1)
+        return obs.astype(np.float32)
+    q_unit = 2.0 * (q - instrument.lower) / (instrument.upper - instrument.lower) - 1.0
+    pos_norm = np.maximum(m.position_mm, _LOG_FLOOR)
+    rot_norm_rad = np.maximum(np.linalg.norm(m.error[:, 3:], axis=1), _LOG_FLOOR)
+    obs = np.concatenate([
+        q_unit,
+        m.error[:, :3] / pos_norm[:, None],
+        (np.log10(pos_norm) / 3.0)[:, None],
+        m.error[:, 3:] / rot_norm_rad[:, None],
+        (np.log10(np.maximum(m.orientation_deg, _LOG_FLOOR)) / 3.0)[:, None],
+        on_goal[:, None],
+        (np.log10(tol_p) / 3.0)[:, None],
+        (np.log10(tol_r) / 3.0)[:, None],
+    ], axis=1)
+    return obs.astype(np.float32)
+
+
+def step_scale(formulation: Formulation, m: Measurement) -> Array:
+    """Fraction ``s`` ``(N,)`` in ``[0, 1]`` of the full step taken at this error (1 without adaptive_step)."""
+    if not formulation.adaptive_step:
+        return np.ones_like(m.position_mm)
+    ratio = np.maximum(m.position_mm / formulation.step_scale_position_mm,
+                       m.orientation_deg / formulation.step_scale_orientation_deg)
+    return np.minimum(ratio, 1.0)
+
+
+def step(formulation: Formulation, instrument: Instrument, q: Array, action: Array, m: Measurement) -> Array:
+    """The next configuration ``(N, 5)``: ``clamp(q + clip(a, -1, 1)·ε·s)``; never outside the limits.
+
+    A non-finite action component moves nothing (it is treated as 0), so no command can become NaN.
+    """
+    a = np.clip(np.nan_to_num(np.asarray(action, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0), -1.0, 1.0)
+    delta = a * step_sizes(formulation, instrument) * step_scale(formulation, m)[:, None]
+    return instrument.clamp(q + delta)
+
+
+def update_on_goal(count: np.ndarray, on_goal: np.ndarray) -> np.ndarray:
+    """Consecutive steps on goal ``(N,)``: one more where on goal now, else back to 0 (the reach check)."""
+    return np.where(on_goal, count + 1, 0)
+
+
+def relative_error(m: Measurement, goal_size_mm: Array | float, goal_rot_deg: Array | float) -> Array:
+    """``hypot(e_p / goal_size, e_r / goal_rot)`` ``(N,)``: 1 on the edge of the tolerance.
+
+    The solver's best-effort pick and the training reward both rank configurations by it.
+    """
+    return np.hypot(m.position_mm / goal_size_mm, m.orientation_deg / goal_rot_deg)

@@ -1,0 +1,234 @@
+"""IK solvers: the result they share, the interface they implement, and the paper's DLS baseline.
+
+Every solver answers ``solve(base2target, q_start) -> SolveResult`` and keeps every configuration
+it visits inside the joint limits. Status values:
+
+- ``reached``: position and orientation errors within the solver's tolerance;
+- ``unreachable``: the budget ran out or the solver stalled; ``q`` is the best effort within limits;
+- ``failed``: the solver produced no usable configuration (a non-finite value); ``q`` is the start.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Protocol
+
+import numpy as np
+
+from service.formulation import Formulation, measure, observe, relative_error, step, update_on_goal
+from service.kinematics import Array, Instrument, orientation_error_deg, pose_error, position_error_mm
+
+Status = Literal["reached", "unreachable", "failed"]
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    """A reach tolerance: both bounds must hold.
+
+    :param position_mm: largest tip position error, mm.
+    :param orientation_deg: largest tip orientation error, degrees.
+    """
+
+    position_mm: float = 0.01
+    orientation_deg: float = 0.01
+
+    def __post_init__(self) -> None:
+        for name in ("position_mm", "orientation_deg"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"Tolerance.{name}: expected a positive finite number, got {value!r}")
+
+    def holds(self, position_error_mm: float, orientation_error_deg: float) -> bool:
+        return position_error_mm <= self.position_mm and orientation_error_deg <= self.orientation_deg
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """What a solver returns.
+
+    :param status: ``reached``, ``unreachable`` or ``failed`` (see the module docstring).
+    :param q: final joint vector ``(5,)``: mm, then rad.
+    :param path: every configuration visited, start first, ``(steps + 1, 5)``.
+    :param steps: iterations (policy steps or DLS iterations) taken.
+    :param position_error_mm: final tip position error, mm.
+    :param orientation_error_deg: final tip orientation error, degrees.
+    :param solver: the solver's name (``dls``, ``policy``…).
+    """
+
+    status: Status
+    q: Array
+    path: Array
+    steps: int
+    position_error_mm: float
+    orientation_error_deg: float
+    solver: str
+    info: dict[str, float] = field(default_factory=dict)
+
+
+class Solver(Protocol):
+    """What the evaluation harness, the benchmark and the service need of an IK solver."""
+
+    name: str
+    instrument: Instrument
+
+    def solve(self, base2target: Array, q_start: Array) -> SolveResult:
+        """Solve for the tip pose ``base2target`` ``(4, 4)`` from ``q_start`` ``(5,)`` inside the limits."""
+        ...
+
+
+def finish(
+    instrument: Instrument, name: str, path: Array, base2target: Array, tolerance: Tolerance, steps: int,
+) -> SolveResult:
+    """The :class:`SolveResult` for a path whose last row is the answer: errors measured, status decided.
+
+    Shared by every solver, so that "reached" means the same thing whichever produced it.
+    """
+    q = path[-1]
+    if not np.all(np.isfinite(path)):
+        start = path[:1]
+        base2tip = instrument.fk(start[0])
+        return SolveResult(
+            "failed", start[0].copy(), start.copy(), steps,
+            float(position_error_mm(base2tip, base2target)), float(orientation_error_deg(base2tip, base2target)),
+            name,
+        )
+    base2tip = instrument.fk(q)
+    pos = float(position_error_mm(base2tip, base2target))
+    ori = float(orientation_error_deg(base2tip, base2target))
+    status: Status = "reached" if tolerance.holds(pos, ori) else "unreachable"
+    return SolveResult(status, q.copy(), path, steps, pos, ori, name)
+
+
+@dataclass(frozen=True)
+class DLSConfig:
+    """Parameters of the damped least-squares baseline (Eq. 3 of the paper).
+
+    :param damping: λ in ``q̇ = Jᵀ(JJᵀ + λ²I)⁻¹e``, in the units of the weighted error (mm).
+    :param orientation_weight: mm of position error that weigh as much as 1 rad of orientation error.
+    :param max_iterations: iteration cap.
+    :param tolerance: stop when both errors are within it.
+    :param stall_iterations: stop (best effort, ``unreachable``) after this many iterations in a row
+        without lowering the weighted error by at least ``stall_relative``.
+    :param stall_relative: relative decrease that counts as progress.
+    """
+
+    damping: float = 0.5
+    orientation_weight: float = 10.0
+    max_iterations: int = 500
+    tolerance: Tolerance = field(default_factory=Tolerance)
+    stall_iterations: int = 20
+    stall_relative: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if not (self.damping > 0 and np.isfinite(self.damping)):
+            raise ValueError(f"DLSConfig.damping: expected a positive number, got {self.damping!r}")
+        if not (self.orientation_weight > 0 and np.isfinite(self.orientation_weight)):
+            raise ValueError(
+                f"DLSConfig.orientation_weight: expected a positive number, got {self.orientation_weight!r}"
+            )
+        if self.max_iterations < 1:
+            raise ValueError(f"DLSConfig.max_iterations: expected at least 1, got {self.max_iterations!r}")
+
+
+class DLSSolver:
+    """Damped least squares, iterated, with the joints bounded to their range after each step.
+
+    This is the paper's baseline (section III.B, Eq. 3): ``Δq = Jᵀ(JJᵀ + λ²I)⁻¹e`` with ``e`` the
+    6-vector pose error (mm, then rad scaled by ``orientation_weight``) and the same weight on the
+    angular rows of ``J``; then ``q ← clamp(q + Δq)``. The result is the best configuration seen.
+    """
+
+    name = "dls"
+
+    def __init__(self, instrument: Instrument | None = None, config: DLSConfig | None = None) -> None:
+        self.instrument = instrument or Instrument.default()
+        self.config = config or DLSConfig()
+
+    def solve(self, base2target: Array, q_start: Array) -> SolveResult:
+        inst, cfg = self.instrument, self.config
+        weights = np.array([1.0, 1.0, 1.0, cfg.orientation_weight, cfg.orientation_weight, cfg.orientation_weight])
+        damping = cfg.damping**2 * np.eye(6)
+        tol_pos, tol_rot = cfg.tolerance.position_mm, np.radians(cfg.tolerance.orientation_deg)
+        q = inst.clamp(np.asarray(q_start, dtype=np.float64))
+        path = [q]
+        best_index, best_cost, since_progress = 0, np.inf, 0
+        for iteration in range(cfg.max_iterations + 1):
+            tips, jacs = inst.fk_and_jacobian(q[None])
+            e = pose_error(tips[0], base2target)
+            pos, rot = np.linalg.norm(e[:3]), np.linalg.norm(e[3:])
+            cost = float(np.linalg.norm(e * weights))
+            if cost < best_cost * (1.0 - cfg.stall_relative):
+                since_progress = 0
+            else:
+                since_progress += 1
+            if cost < best_cost:
+                best_index, best_cost = iteration, cost
+            if (pos <= tol_pos and rot <= tol_rot) or since_progress >= cfg.stall_iterations:
+                break
+            if iteration == cfg.max_iterations or not np.isfinite(cost):
+                break
+            jw = jacs[0] * weights[:, None]
+            dq = jw.T @ np.linalg.solve(jw @ jw.T + damping, e * weights)
+            q = inst.clamp(q + dq)
+            path.append(q)
+        best = np.array(path[: best_index + 1])
+        return finish(inst, self.name, best, base2target, cfg.tolerance, steps=len(path) - 1)
+
+
+class PolicySolver:
+    """The learned policy, iterated: observation → action → step → clamp → reach check.
+
+    The loop is the training environment's, from the same functions (:mod:`service.formulation`):
+    reached when on goal for ``on_goal_num`` consecutive steps, else after ``max_steps`` the best
+    configuration of the path (lowest tolerance-relative error) is the best effort.
+
+    :param policy: ``obs (1, D) float32 -> action (1, 5)``, deterministic.
+    :param formulation: the observation and step the policy was trained with.
+    :param model_id: names the model in results.
+    """
+
+    name = "policy"
+
+    def __init__(
+        self, policy: Callable[[np.ndarray], Array], formulation: Formulation,
+        instrument: Instrument | None = None, model_id: str = "policy",
+    ) -> None:
+        self.policy, self.formulation = policy, formulation
+        self.instrument = instrument or Instrument.default()
+        self.model_id = model_id
+        self.tolerance = Tolerance(formulation.goal_size_mm, formulation.goal_rot_deg)
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, instrument: Instrument | None = None) -> PolicySolver:
+        """The ONNX policy at ``path`` (default: the shipped model) for ``instrument`` (default: Table I)."""
+        from service.policy_model import OnnxPolicy
+
+        instrument = instrument or Instrument.default()
+        model = OnnxPolicy.load(path, instrument)
+        return cls(model, model.formulation, instrument, model.info.model_id)
+
+    def solve(self, base2target: Array, q_start: Array) -> SolveResult:
+        form, inst = self.formulation, self.instrument
+        tol_p, tol_r = form.goal_size_mm, form.goal_rot_deg
+        q = inst.clamp(np.asarray(q_start, dtype=np.float64))[None]
+        m = measure(inst, q, base2target)
+        path = np.empty((form.max_steps + 1, inst.dof))
+        path[0] = q[0]
+        count = np.zeros(1, dtype=np.int64)
+        best_index, best_rho = 0, float(relative_error(m, tol_p, tol_r)[0])
+        steps = 0
+        for steps in range(1, form.max_steps + 1):
+            action = self.policy(observe(form, inst, q, m))
+            q = step(form, inst, q, action, m)
+            m = measure(inst, q, base2target)
+            path[steps] = q[0]
+            count = update_on_goal(count, m.on_goal(tol_p, tol_r))
+            rho = float(relative_error(m, tol_p, tol_r)[0])
+            if rho < best_rho:
+                best_index, best_rho = steps, rho
+            if count[0] >= form.on_goal_num:
+                best_index = steps
+                break
+        return finish(inst, self.name, path[: best_index + 1], base2target, self.tolerance, steps=steps)

@@ -1,0 +1,90 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from service.formulation import measure, step_sizes
+from training.config import load_config
+from training.env import REWARD_TERMS, BatchedIKEnv, IKEnv
+
+
+@pytest.fixture(params=["shipped", "paper"])
+def config(request):
+    return load_config(request.param)
+
+
+def test_env_passes_gymnasium_checker(config):
+    check_env(IKEnv(config), skip_render_check=True)
+
+
+def test_batched_env_produces_the_single_envs_transitions(config):
+    n, seed, steps = 4, 11, 120
+    batched = BatchedIKEnv(config, n)
+    batched.seed(seed)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1.2, 1.2, size=(steps, n, 5))
+    singles = [IKEnv(config) for _ in range(n)]
+    obs_b = batched.reset()
+    obs_s = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(singles)])
+    np.testing.assert_array_equal(obs_b, obs_s)
+    dones_seen = 0
+    for t in range(steps):
+        batched.step_async(actions[t])
+        obs_b, rew_b, done_b, infos = batched.step_wait()
+        for i, env in enumerate(singles):
+            obs, rew, terminated, truncated, _ = env.step(actions[t, i])
+            assert rew == pytest.approx(rew_b[i], rel=1e-6, abs=1e-6)
+            assert (terminated or truncated) == done_b[i]
+            if done_b[i]:
+                dones_seen += 1
+                np.testing.assert_array_equal(infos[i]["terminal_observation"], obs)
+                obs, _ = env.reset()
+            np.testing.assert_array_equal(obs_b[i], obs)
+    if config.formulation.max_steps <= steps:
+        assert dones_seen > 0
+
+
+def test_reward_is_the_sum_of_its_terms_and_each_is_reported(config):
+    env = IKEnv(config)
+    env.reset(seed=3)
+    for _ in range(10):
+        _, reward, _, _, info = env.step(env.action_space.sample())
+        terms = info["reward_terms"]
+        assert set(terms) == set(REWARD_TERMS)
+        assert reward == pytest.approx(sum(terms.values()))
+
+
+def test_a_step_never_exceeds_the_step_size_nor_leaves_the_limits(config):
+    env = IKEnv(config)
+    env.reset(seed=4)
+    eps = step_sizes(config.formulation, env.batch.instrument)
+    for _ in range(200):
+        q0 = env.batch.q[0].copy()
+        env.step(np.random.default_rng().uniform(-3, 3, 5))
+        q1 = env.batch.q[0]
+        assert np.all(np.abs(q1 - q0) <= eps + 1e-12)
+        assert env.batch.instrument.within_limits(q1)
+
+
+def test_episode_ends_when_on_goal_for_on_goal_num_steps(config):
+    env = IKEnv(config)
+    env.reset(seed=5)
+    batch = env.batch
+    batch.base2target[0] = batch.instrument.fk(batch.q[0])  # put the target where the tip is
+    batch.m = measure(batch.instrument, batch.q, batch.base2target)
+    for k in range(1, config.formulation.on_goal_num + 1):
+        _, _, terminated, truncated, _ = env.step(np.zeros(5))
+        assert terminated == (k == config.formulation.on_goal_num)
+        assert not truncated
+
+
+def test_episode_is_truncated_at_max_steps():
+    config = load_config("shipped")
+    env = IKEnv(config)
+    env.reset(seed=6)
+    env.batch.base2target[0][:3, 3] += 500.0  # unreachable: never on goal
+    for k in range(1, config.formulation.max_steps + 1):
+        _, _, terminated, truncated, _ = env.step(np.zeros(5))
+        assert not terminated
+        assert truncated == (k == config.formulation.max_steps)

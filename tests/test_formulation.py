@@ -1,0 +1,91 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.formulation import (
+    FORMULATION_VERSION,
+    Formulation,
+    measure,
+    observe,
+    relative_error,
+    step,
+    step_scale,
+    step_sizes,
+    update_on_goal,
+)
+from service.kinematics import pose_error
+
+
+def test_paper_observation_is_the_13_floats_of_section_2c6(instrument, rng):
+    form = Formulation(observation="paper", goal_size_mm=10.0, goal_rot_deg=10.0)
+    q = instrument.random_q(rng, 3)
+    targets = instrument.fk(instrument.random_q(rng, 3))
+    obs = observe(form, instrument, q, measure(instrument, q, targets))
+    e = pose_error(instrument.fk(q), targets)
+    assert obs.shape == (3, 13) and obs.dtype == np.float32
+    np.testing.assert_allclose(obs[:, :5], q, rtol=1e-6)
+    np.testing.assert_allclose(obs[:, 5:8], e[:, :3], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(obs[:, 8], np.linalg.norm(e[:, :3], axis=1), rtol=1e-6)
+    np.testing.assert_allclose(obs[:, 9:12], e[:, 3:], rtol=1e-5, atol=1e-6)
+    on_goal = (np.linalg.norm(e[:, :3], axis=1) <= 10) & (np.degrees(np.linalg.norm(e[:, 3:], axis=1)) <= 10)
+    np.testing.assert_array_equal(obs[:, 12], on_goal)
+
+
+def test_scaled_observation_by_hand(instrument):
+    form = Formulation(goal_size_mm=0.01, goal_rot_deg=0.1)
+    q = np.array([[10.0, 0.0, 0.44, 0.0, 0.0]])
+    target = instrument.fk(q[0]).copy()
+    target[:3, 3] += [0.0, 3.0, 4.0]  # 5 mm away, same orientation... then turned 2° about base x
+    c, s = np.cos(np.radians(2.0)), np.sin(np.radians(2.0))
+    target[:3, :3] = np.array([[1, 0, 0], [0, c, -s], [0, s, c]]) @ target[:3, :3]
+    obs = observe(form, instrument, q, measure(instrument, q, target))[0]
+    np.testing.assert_allclose(obs[:5], [0.0, 0.0, 0.5, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(obs[5:8], [0.0, 0.6, 0.8], atol=1e-6)
+    assert obs[8] == pytest.approx(np.log10(5.0) / 3, abs=1e-6)
+    np.testing.assert_allclose(obs[9:12], [1.0, 0.0, 0.0], atol=1e-6)
+    assert obs[12] == pytest.approx(np.log10(2.0) / 3, abs=1e-6)
+    assert obs[13] == 0.0
+    assert obs[14] == pytest.approx(-2 / 3, abs=1e-6) and obs[15] == pytest.approx(-1 / 3, abs=1e-6)
+
+
+def test_adaptive_step_shrinks_with_the_error_and_never_exceeds_the_step_size(instrument, rng):
+    form = Formulation(step_scale_position_mm=2.0, step_scale_orientation_deg=4.0)
+    q = instrument.random_q(rng, 200)
+    targets = instrument.fk(instrument.random_q(rng, 200))
+    m = measure(instrument, q, targets)
+    s = step_scale(form, m)
+    expected = np.minimum(np.maximum(m.position_mm / 2.0, m.orientation_deg / 4.0), 1.0)
+    np.testing.assert_allclose(s, expected)
+    q_next = step(form, instrument, q, np.ones((200, 5)) * 5.0, m)
+    assert np.all(np.abs(q_next - q) <= step_sizes(form, instrument) + 1e-12)
+    assert np.all(instrument.within_limits(q_next))
+
+
+def test_non_finite_actions_move_nothing(instrument):
+    form = Formulation(adaptive_step=False)
+    q = np.array([[10.0, 0.1, 0.2, 0.3, 0.4]])
+    m = measure(instrument, q, instrument.fk(np.zeros(5)))
+    q_next = step(form, instrument, q, np.array([[np.nan, np.inf, -np.inf, 1.0, 0.0]]), m)
+    np.testing.assert_allclose(q_next, [[10.0, 0.1, 0.2, 0.35, 0.4]])
+
+
+def test_on_goal_counter_and_relative_error(instrument):
+    count = update_on_goal(np.array([0, 3, 7]), np.array([True, True, False]))
+    np.testing.assert_array_equal(count, [1, 4, 0])
+    q = np.zeros((1, 5))
+    target = instrument.fk(q[0]).copy()
+    target[0, 3] += 0.03
+    m = measure(instrument, q, target)
+    assert relative_error(m, 0.01, 0.01)[0] == pytest.approx(3.0)
+
+
+def test_formulation_round_trips_through_json_and_refuses_other_versions():
+    form = Formulation(step_size_rad=0.02, on_goal_num=7)
+    assert Formulation.from_json(form.to_json()) == form
+    with pytest.raises(ValueError, match="version"):
+        Formulation.from_json(form.to_json().replace(FORMULATION_VERSION, "endo-ik-formulation/0"))
+    with pytest.raises(ValueError, match="step_size_rad"):
+        Formulation(step_size_rad=-1.0)
+    with pytest.raises(ValueError, match="observation"):
+        Formulation(observation="raw")  # type: ignore[arg-type]

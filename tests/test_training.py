@@ -1,0 +1,141 @@
+"""Training smoke test: the real `endo-ik train` and `endo-ik export` on a tiny budget."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from stable_baselines3 import PPO
+
+from service.cli import main
+from service.description import load_description
+from service.kinematics import Instrument
+from service.policy_model import ModelMismatchError, OnnxPolicy
+from service.solver import PolicySolver
+from training.config import load_config
+from training.export import export, parity_check, parity_observations
+from training.train import train
+
+TINY = 16_384  # two rollouts of 64 envs × 128 steps
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("runs")
+    # The shipped preset with short episodes, so that a tiny budget sees many of them end.
+    raw = json.loads(Path("training/configs/shipped.json").read_text())
+    raw["formulation"]["max_steps"] = 40
+    config_path = out / "tiny.json"
+    config_path.write_text(json.dumps(raw))
+    assert main(["train", "--config", str(config_path), "--timesteps", str(TINY), "--name", "tiny", "--out", str(out),
+                 "--export", str(out / "tiny.onnx"), "--no-progress"]) == 0
+    return out / "tiny"
+
+
+def test_training_writes_metrics_checkpoints_and_the_learning_curve(run):
+    assert (run / "model.zip").exists()
+    assert (run / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
+    header = (run / "progress.csv").read_text().splitlines()[0]
+    for column in ("curriculum/success_rate", "rollout/ep_rew_mean", "time/fps", "curriculum/goal_size_mm"):
+        assert column in header
+    assert list((run / "tb").glob("*/events.out.tfevents.*")) or list(run.glob("events.out.tfevents.*"))
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["timesteps"] >= TINY
+    assert sorted((run / "checkpoints").glob("step_*.zip"))
+
+
+def test_export_matches_the_sb3_policy_on_10000_observations(run):
+    model = PPO.load(run / "model.zip", device="cpu")
+    onnx_path = run.parent / "tiny.onnx"
+    config = load_config(run / "config.json")
+    observations = parity_observations(config, 10_000, seed=7)
+    assert observations.shape == (10_000, 16)
+    assert parity_check(model, onnx_path.read_bytes(), observations) <= 1e-5
+
+
+def test_exported_model_has_dynamic_batch_and_metadata(run):
+    graph = onnx.load(str(run.parent / "tiny.onnx"))
+    meta = {p.key: p.value for p in graph.metadata_props}
+    assert meta["endo_ik.instrument_sha256"] == load_description().sha256
+    assert json.loads(meta["endo_ik.train_config"])["name"] == "tiny"
+    assert int(meta["endo_ik.timesteps"]) >= TINY
+    form = json.loads(meta["endo_ik.formulation"])
+    assert form["goal_size_mm"] > 0 and form["step_size_rad"] > 0
+    policy = OnnxPolicy.load(run.parent / "tiny.onnx", Instrument.default())
+    assert policy(np.zeros((7, 16), dtype=np.float32)).shape == (7, 5)
+    assert np.all(np.abs(policy(np.random.default_rng(0).normal(size=(100, 16)).astype(np.float32))) <= 1.0)
+
+
+def test_loader_refuses_a_model_made_for_another_instrument(run, tmp_path):
+    raw = json.loads(Path("service/data/instrument.json").read_text())
+    raw["joints"][2]["a"] = 13.0
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps(raw))
+    with pytest.raises(ModelMismatchError, match="trained for instrument"):
+        OnnxPolicy.load(run.parent / "tiny.onnx", Instrument.from_file(other))
+    with pytest.raises(ModelMismatchError, match="trained for instrument"):
+        PolicySolver.load(run.parent / "tiny.onnx", instrument=Instrument.from_file(other))
+
+
+def test_loader_refuses_another_formulation_version_and_foreign_models(run, tmp_path):
+    graph = onnx.load(str(run.parent / "tiny.onnx"))
+    for prop in graph.metadata_props:
+        if prop.key == "endo_ik.formulation_version":
+            prop.value = "endo-ik-formulation/0"
+    edited = tmp_path / "edited.onnx"
+    onnx.save(graph, str(edited))
+    with pytest.raises(ModelMismatchError, match="observation/step version"):
+        OnnxPolicy.load(edited, Instrument.default())
+    del graph.metadata_props[:]
+    onnx.save(graph, str(edited))
+    with pytest.raises(ModelMismatchError, match="not an endo-ik policy"):
+        OnnxPolicy.load(edited, Instrument.default())
+    with pytest.raises(FileNotFoundError):
+        OnnxPolicy.load(tmp_path / "missing.onnx", Instrument.default())
+
+
+def test_resume_continues_from_the_latest_checkpoint(run, tmp_path):
+    config = replace(load_config(run / "config.json"), total_timesteps=TINY + 8192)
+    run_dir = train(config, run.parent, resume=True, progress=False)
+    assert json.loads((run_dir / "summary.json").read_text())["timesteps"] == TINY + 8192
+
+
+def test_training_is_reproducible_on_one_thread(tmp_path):
+    config = replace(load_config("shipped"), total_timesteps=8192, name="a")
+    a = train(config, tmp_path, progress=False)
+    b = train(replace(config, name="b"), tmp_path, progress=False)
+    pa = PPO.load(a / "model.zip", device="cpu").policy.state_dict()
+    pb = PPO.load(b / "model.zip", device="cpu").policy.state_dict()
+    assert torch.get_num_threads() == 1
+    for key in pa:
+        torch.testing.assert_close(pa[key], pb[key], rtol=0, atol=0)
+
+
+def test_export_refuses_when_parity_fails(run, tmp_path, monkeypatch):
+    import training.export as ex
+
+    monkeypatch.setattr(ex, "PARITY_ATOL", -1.0)  # any difference, even 0, now fails
+    with pytest.raises(RuntimeError, match="parity"):
+        export(run / "model.zip", tmp_path / "x.onnx", run, parity_n=100)
+    assert not (tmp_path / "x.onnx").exists()
+
+
+def test_config_overrides_apply_and_unknown_keys_are_refused():
+    from training.config import with_overrides
+
+    base = load_config("shipped")
+    cfg = with_overrides(base, ["formulation.step_size_rad=0.02", "curriculum.levels=[[1, 1], [0.1, 0.1]]", "name=x"])
+    assert cfg.formulation.step_size_rad == 0.02
+    assert cfg.curriculum.levels == ((1, 1), (0.1, 0.1))
+    assert cfg.name == "x"
+    with pytest.raises(ValueError, match="unknown key 'step_size'"):
+        with_overrides(base, ["formulation.step_size=0.02"])
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        with_overrides(base, ["formulation.step_size_rad"])
+    with pytest.raises(ValueError, match="observation"):
+        with_overrides(base, ["formulation.observation=raw"])

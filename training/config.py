@@ -1,0 +1,176 @@
+"""Training configuration: every parameter in one place, loaded from a JSON file.
+
+Two presets ship in ``training/configs/``: ``paper.json`` (section II.C.8 taken literally) and
+``shipped.json`` (the configuration of the shipped model). A file names only what it changes from
+the defaults below; unknown keys are refused.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+from service.formulation import Formulation
+
+CONFIG_DIR = Path(__file__).parent / "configs"
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Reward ``r = progress_weight·Δlog + reach_bonus·reached − (costs)``; each term is in ``info``.
+
+    :param position_cost_weight: weight of the position cost, the position error norm in mm (paper: 1).
+    :param rot_cost_factor: weight of the rotational cost, the orientation error in degrees (Rot_Cost_Factor).
+    :param time_cost: constant cost per step (Time_Cost).
+    :param angle_cost: weight of the sum of squared rotational joint angles, rad² (Angle_Cost).
+    :param moving_cost_factor: weight of the norm of the joint step, mm and rad (Moving_Cost_Factor).
+    :param progress_weight: weight of the decrease of ``log(relative error)`` over the step.
+    :param progress_floor: relative error below which no further progress is rewarded.
+    :param reach_bonus: reward on the step that completes the reach.
+    """
+
+    position_cost_weight: float = 0.0
+    rot_cost_factor: float = 0.0
+    time_cost: float = 0.01
+    angle_cost: float = 0.0
+    moving_cost_factor: float = 0.0
+    progress_weight: float = 1.0
+    progress_floor: float = 0.1
+    reach_bonus: float = 1.0
+
+
+@dataclass(frozen=True)
+class TargetConfig:
+    """Where training targets come from.
+
+    :param unreachable_fraction: share of episodes whose target joint vector is scaled past the limits.
+    :param unreachable_scale_max: such a vector is scaled by a factor drawn uniformly in [1, this].
+    """
+
+    unreachable_fraction: float = 0.0
+    unreachable_scale_max: float = 1.25
+
+
+@dataclass(frozen=True)
+class CurriculumConfig:
+    """Tolerance levels, tightened when the success rate at the current level passes a threshold.
+
+    :param levels: ``[goal_size_mm, goal_rot_deg]`` pairs, loosest first; the last is the goal.
+    :param threshold: success rate over the window that moves to the next level.
+    :param window: episodes with a reachable target over which the success rate is measured.
+    """
+
+    levels: tuple[tuple[float, float], ...] = ((1.0, 1.0), (0.3, 0.3), (0.1, 0.1), (0.03, 0.03), (0.01, 0.01))
+    threshold: float = 0.9
+    window: int = 2000
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """stable-baselines3 PPO hyperparameters (names as in ``sb3.PPO``)."""
+
+    learning_rate: float = 3e-4
+    n_steps: int = 128
+    batch_size: int = 2048
+    n_epochs: int = 5
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    log_std_init: float = -1.0
+    net_arch: tuple[int, ...] = (64, 64)
+    activation: str = "tanh"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run.
+
+    :param name: run name (folder under the output directory).
+    :param total_timesteps: environment steps in all.
+    :param n_envs: environments stepped together in one numpy batch.
+    :param seed: seed of the environments and of torch.
+    :param checkpoint_every: environment steps between checkpoints.
+    """
+
+    name: str = "shipped"
+    total_timesteps: int = 10_000_000
+    n_envs: int = 64
+    seed: int = 0
+    checkpoint_every: int = 500_000
+    formulation: Formulation = field(default_factory=Formulation)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    targets: TargetConfig = field(default_factory=TargetConfig)
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+
+def _build(cls: Any, raw: dict[str, Any], where: str) -> Any:
+    if not isinstance(raw, dict):
+        raise ValueError(f"{where}: expected an object, got {raw!r}")
+    known = {f.name: f for f in fields(cls)}
+    unknown = set(raw) - set(known)
+    if unknown:
+        raise ValueError(f"{where}: unknown keys {sorted(unknown)}; known: {sorted(known)}")
+    kwargs: dict[str, Any] = {}
+    defaults = cls()
+    for name, value in raw.items():
+        default = getattr(defaults, name)
+        if is_dataclass(default):
+            kwargs[name] = _build(type(default), value, f"{where}.{name}")
+        elif isinstance(default, tuple):
+            kwargs[name] = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def config_from_dict(raw: dict[str, Any]) -> TrainConfig:
+    """A :class:`TrainConfig` from its JSON form (only what differs from the defaults need be given)."""
+    cfg: TrainConfig = _build(TrainConfig, raw, "config")
+    return cfg
+
+
+def with_overrides(config: TrainConfig, assignments: list[str]) -> TrainConfig:
+    """``config`` with ``KEY=VALUE`` assignments applied; KEY is dotted (``formulation.step_size_rad``),
+    VALUE is JSON (``0.02``, ``true``, ``[[1, 1], [0.1, 0.1]]``) or else a plain string.
+
+    :raises ValueError: on a malformed assignment or an unknown key.
+    """
+    raw = config.to_dict()
+    for assignment in assignments:
+        key, sep, text = assignment.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set: expected KEY=VALUE, got {assignment!r}")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        node = raw
+        *parents, leaf = key.split(".")
+        for part in parents:
+            if not isinstance(node.get(part), dict):
+                raise ValueError(f"--set: {key!r}: {part!r} is not a section of the config")
+            node = node[part]
+        if leaf not in node:
+            raise ValueError(f"--set: {key!r}: unknown key {leaf!r}; known: {sorted(node)}")
+        node[leaf] = value
+    return config_from_dict(raw)
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    """Read a config file; a bare name (``paper``, ``shipped``) reads the preset of that name."""
+    p = Path(path)
+    if not p.exists() and (CONFIG_DIR / f"{path}.json").exists():
+        p = CONFIG_DIR / f"{path}.json"
+    return config_from_dict(json.loads(p.read_text()))

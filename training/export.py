@@ -1,0 +1,115 @@
+"""Export the deterministic PPO actor to one self-contained ONNX file, with a parity check and metadata.
+
+The graph is ``obs (N, D) float32 -> action (N, 5) float32``: the policy network's mean action,
+clipped to [-1, 1] as stable-baselines3 clips it in ``predict`` (and as the env clips it). The
+observation is scaled by construction (:mod:`service.formulation`), so no normalization layer exists
+to fold. Metadata (``metadata_props``): see :data:`service.policy_model.METADATA_KEYS`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import torch
+from stable_baselines3 import PPO
+
+from service.formulation import FORMULATION_VERSION, Formulation
+from service.kinematics import Instrument
+from service.policy_model import OnnxPolicy
+from training.config import TrainConfig, config_from_dict
+from training.env import BatchedIKEnv
+
+PARITY_ATOL = 1e-5
+
+
+class DeterministicActor(torch.nn.Module):
+    """The mean action of an SB3 ``ActorCriticPolicy``, clipped to the action box."""
+
+    def __init__(self, model: PPO) -> None:
+        super().__init__()
+        policy = model.policy
+        self.features = policy.pi_features_extractor
+        self.latent = policy.mlp_extractor.policy_net
+        self.head = policy.action_net
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.clamp(self.head(self.latent(self.features(obs))), -1.0, 1.0)
+
+
+def parity_observations(config: TrainConfig, n: int, seed: int = 123) -> np.ndarray:
+    """``n`` observations the policy meets: random states of the training env at every curriculum level."""
+    env = BatchedIKEnv(config, n_envs=min(n, 1024))
+    env.seed(seed)
+    rng = np.random.default_rng(seed)
+    chunks, got, level = [], 0, 0
+    while got < n:
+        env.set_tolerance(*config.curriculum.levels[level % len(config.curriculum.levels)])
+        obs = env.reset()
+        for _ in range(int(rng.integers(0, 40))):
+            env.step_async(rng.uniform(-1, 1, (env.num_envs, 5)))
+            obs = env.step_wait()[0]
+        chunks.append(obs)
+        got += len(obs)
+        level += 1
+    return np.concatenate(chunks)[:n].astype(np.float32)
+
+
+def parity_check(model: PPO, onnx_bytes: bytes, observations: np.ndarray) -> float:
+    """Max abs difference between SB3's deterministic ``predict`` and the ONNX graph."""
+    import onnxruntime as ort
+
+    expected, _ = model.predict(observations, deterministic=True)
+    session = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
+    got = session.run(None, {session.get_inputs()[0].name: observations})[0]
+    return float(np.max(np.abs(np.asarray(expected, dtype=np.float64) - got)))
+
+
+def export(model_zip: Path, out: Path, run_dir: Path | None = None, parity_n: int = 10_000) -> dict[str, Any]:
+    """Write ``out`` (ONNX) from an SB3 model and its run folder; returns the metadata written.
+
+    :raises RuntimeError: when the parity check exceeds :data:`PARITY_ATOL`.
+    """
+    run_dir = run_dir or model_zip.parent
+    config = config_from_dict(json.loads((run_dir / "config.json").read_text()))
+    summary = json.loads((run_dir / "summary.json").read_text()) if (run_dir / "summary.json").exists() else {}
+    model = PPO.load(model_zip, device="cpu")
+    level = summary.get("tolerance") or list(config.curriculum.levels[-1])
+    formulation: Formulation = config.formulation.with_tolerance(float(level[0]), float(level[1]))
+    instrument = Instrument.default()
+    actor = DeterministicActor(model).eval()
+    dim = config.formulation.observation_size
+    with tempfile.TemporaryDirectory() as tmp, torch.no_grad():
+        raw_path = Path(tmp) / "actor.onnx"
+        torch.onnx.export(
+            actor, (torch.zeros(1, dim),), str(raw_path), input_names=["observation"], output_names=["action"],
+            dynamic_axes={"observation": {0: "batch"}, "action": {0: "batch"}}, opset_version=17, dynamo=False,
+        )
+        graph = onnx.load(str(raw_path))
+    observations = parity_observations(config, parity_n)
+    diff = parity_check(model, graph.SerializeToString(), observations)
+    if diff > PARITY_ATOL:
+        raise RuntimeError(f"export parity: max |sb3 - onnx| = {diff:.3g} > {PARITY_ATOL} on {parity_n} observations")
+    meta = {
+        "endo_ik.instrument_sha256": instrument.description.sha256,
+        "endo_ik.instrument": instrument.description.canonical_json(),
+        "endo_ik.formulation_version": FORMULATION_VERSION,
+        "endo_ik.formulation": formulation.to_json(),
+        "endo_ik.train_config": config.to_json(),
+        "endo_ik.timesteps": str(summary.get("timesteps", model.num_timesteps)),
+        "endo_ik.curriculum_switches": json.dumps(summary.get("switches", [])),
+        "endo_ik.parity_max_abs_diff": f"{diff:.3e}",
+        "endo_ik.parity_observations": str(parity_n),
+    }
+    onnx.helper.set_model_props(graph, meta)
+    onnx.checker.check_model(graph)
+    data = graph.SerializeToString()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_bytes(data)
+    OnnxPolicy.from_bytes(data, instrument)  # the loader accepts what we wrote
+    return {**meta, "sha256": hashlib.sha256(data).hexdigest(), "parity_max_abs_diff": diff}
