@@ -20,6 +20,12 @@ lint: setup
 	$(BIN)/ruff check service training tests
 	$(BIN)/mypy
 
+serve: setup
+	$(BIN)/endo-ik serve
+
+bench: setup
+	$(BIN)/endo-ik bench service --out $(OUT)/bench
+
 train: setup
 	$(BIN)/endo-ik train --config shipped --out runs --export service/data/policy.onnx
 

@@ -81,9 +81,136 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return _export(model_zip, args.out, run_dir)
 
 
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import logging
+    import os
+
+    from service.app import DEFAULT_LISTEN, InstrumentSpec, ServiceConfig, ZenohSettings, default_recordings, serve
+
+    logging.basicConfig(level=getattr(logging, args.log_level.upper()),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    config_file = args.config or (Path(os.environ["ZENOH_CONFIG"]) if os.environ.get("ZENOH_CONFIG") else None)
+    listen = tuple(args.listen) if args.listen else ((DEFAULT_LISTEN,) if config_file is None else ())
+    try:
+        config = ServiceConfig(
+            prefix=args.prefix,
+            instruments=tuple(InstrumentSpec.parse(t) for t in (args.instrument or ["left"])),
+            recordings=args.recordings or default_recordings(),
+            zenoh=ZenohSettings(mode=args.mode, listen=listen, connect=tuple(args.connect or ()),
+                                config_file=config_file, scout=args.scout),
+            flush_seconds=args.flush_seconds, rotate_bytes=args.rotate_mb * 1024 * 1024,
+            rotate_seconds=args.rotate_minutes * 60.0, instrument_description=args.description,
+        )
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
+    return serve(config)
+
+
+def _client_settings(args: argparse.Namespace):  # -> ClientSettings
+    from service.client import ClientSettings
+
+    return ClientSettings(connect=tuple(args.connect or ["tcp/127.0.0.1:7447"]), prefix=args.prefix,
+                          instrument=args.instrument, timeout_s=args.timeout)
+
+
+def _cmd_client(args: argparse.Namespace) -> int:
+    import json
+    import time
+
+    from service.client import solve
+
+    request: dict = {"id": args.id or f"cli-{time.time_ns()}"}
+    if args.matrix is not None:
+        request["matrix"] = [args.matrix[i:i + 4] for i in range(0, 16, 4)]
+    elif args.position is not None:
+        request["position"] = args.position
+        request["orientation"] = args.orientation or [0.0, 0.0, 1.0, 0.0]
+    else:
+        raise SystemExit("client: give --position X Y Z [--orientation QX QY QZ QW] or --matrix (16 numbers, rows)")
+    if args.seed is not None:
+        request["seed"] = args.seed
+    if args.allow_approximate:
+        request["allow_approximate"] = True
+    result, commands = solve(_client_settings(args), request, query=args.query)
+    for c in commands:
+        print("joints", json.dumps(c))
+    if result is None:
+        print(f"no result within {args.timeout} s: is the service running and reachable at {args.connect}?")
+        return 2
+    print("result", json.dumps(result, indent=2))
+    return 0 if result["status"] in ("reached", "unreachable") else 1
+
+
+def _cmd_health(args: argparse.Namespace) -> int:
+    from service.client import health
+
+    ok, text = health(_client_settings(args))
+    print(("healthy: " if ok else "unhealthy: ") + text)
+    return 0 if ok else 1
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from service.bench import bench_service, service_table, write
+
+    if args.what == "service":
+        connect = args.connect[0] if args.connect else None
+        results = bench_service(n=args.n, connect=connect, seed=args.seed)
+        write(results, service_table(results), args.out)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="endo-ik", description=__doc__.splitlines()[0] if __doc__ else None)
     sub = parser.add_subparsers(dest="command", required=True)
+
+    sv = sub.add_parser("serve", help="serve IK over Zenoh (default: a peer on tcp/127.0.0.1:7447, shipped model)")
+    sv.add_argument("--instrument", action="append", metavar="NAME[=MODEL]",
+                    help="instrument id (and its ONNX model); repeat for several (default: left)")
+    sv.add_argument("--prefix", default="endo/ik", help="key prefix (default endo/ik)")
+    sv.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh listen endpoint (repeatable)")
+    sv.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to (repeatable)")
+    sv.add_argument("--mode", default="peer", choices=("peer", "client", "router"), help="Zenoh mode (default peer)")
+    sv.add_argument("--config", type=Path, default=None, help="Zenoh JSON5 config file (default: $ZENOH_CONFIG)")
+    sv.add_argument("--scout", action="store_true", help="allow multicast scouting (off by default)")
+    sv.add_argument("--recordings", type=Path, default=None,
+                    help="MCAP folder (default $ENDO_IK_RECORDINGS or recordings/)")
+    sv.add_argument("--flush-seconds", type=float, default=1.0, help="recording flush period (default 1 s)")
+    sv.add_argument("--rotate-mb", type=int, default=256, help="start a new recording past this size (default 256)")
+    sv.add_argument("--rotate-minutes", type=float, default=60.0, help="start a new recording past this age")
+    sv.add_argument("--description", type=Path, default=None, help="instrument description JSON (default: shipped)")
+    sv.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    sv.set_defaults(func=_cmd_serve)
+
+    def zenoh_client_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--connect", action="append", metavar="ENDPOINT", help="default tcp/127.0.0.1:7447")
+        p.add_argument("--prefix", default="endo/ik")
+        p.add_argument("--instrument", default="left")
+        p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait (default 5)")
+
+    cl = sub.add_parser("client", help="publish (or --query) one target, print its joint commands and result")
+    cl.add_argument("--position", type=float, nargs=3, metavar=("X", "Y", "Z"), help="target position, mm")
+    cl.add_argument("--orientation", type=float, nargs=4, metavar=("QX", "QY", "QZ", "QW"),
+                    help="unit quaternion, scalar last (default 0 0 1 0: the straight instrument's tip)")
+    cl.add_argument("--matrix", type=float, nargs=16, help="4x4 pose, rows, mm")
+    cl.add_argument("--seed", type=float, nargs=5, help="start configuration: mm, then rad")
+    cl.add_argument("--id", default=None)
+    cl.add_argument("--allow-approximate", action="store_true", help="command an unreachable target's best effort")
+    cl.add_argument("--query", action="store_true", help="use the solve queryable instead of a put on target")
+    zenoh_client_options(cl)
+    cl.set_defaults(func=_cmd_client)
+
+    he = sub.add_parser("health", help="exit 0 when the service is alive and answering")
+    zenoh_client_options(he)
+    he.set_defaults(func=_cmd_health)
+
+    be = sub.add_parser("bench", help="benchmarks that print tables (service: latency over Zenoh)")
+    be.add_argument("what", choices=("service",), help="service: target→result over Zenoh vs the bare round trip")
+    be.add_argument("--n", type=int, default=300, help="requests per case (default 300)")
+    be.add_argument("--seed", type=int, default=1)
+    be.add_argument("--connect", action="append", metavar="ENDPOINT",
+                    help="a running service (default: start one on a free loopback port)")
+    be.add_argument("--out", type=Path, default=None, help="folder for bench_service.md and .json")
+    be.set_defaults(func=_cmd_bench)
 
     ev = sub.add_parser("eval", help="the paper's evaluation protocol: solvers side by side on seeded targets")
     ev.add_argument("--solvers", default="dls", help="comma-separated solver names: dls, policy (default: dls)")

@@ -73,8 +73,11 @@ class Solver(Protocol):
     name: str
     instrument: Instrument
 
-    def solve(self, base2target: Array, q_start: Array) -> SolveResult:
-        """Solve for the tip pose ``base2target`` ``(4, 4)`` from ``q_start`` ``(5,)`` inside the limits."""
+    def solve(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+        """Solve for the tip pose ``base2target`` ``(4, 4)`` from ``q_start`` ``(5,)`` inside the limits.
+
+        ``tolerance`` (default: the solver's own) decides when to stop and whether the result is ``reached``.
+        """
         ...
 
 
@@ -146,11 +149,16 @@ class DLSSolver:
         self.instrument = instrument or Instrument.default()
         self.config = config or DLSConfig()
 
-    def solve(self, base2target: Array, q_start: Array) -> SolveResult:
+    @property
+    def tolerance(self) -> Tolerance:
+        return self.config.tolerance
+
+    def solve(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
         inst, cfg = self.instrument, self.config
+        tolerance = tolerance or cfg.tolerance
         weights = np.array([1.0, 1.0, 1.0, cfg.orientation_weight, cfg.orientation_weight, cfg.orientation_weight])
         damping = cfg.damping**2 * np.eye(6)
-        tol_pos, tol_rot = cfg.tolerance.position_mm, np.radians(cfg.tolerance.orientation_deg)
+        tol_pos, tol_rot = tolerance.position_mm, np.radians(tolerance.orientation_deg)
         q = inst.clamp(np.asarray(q_start, dtype=np.float64))
         path = [q]
         best_index, best_cost, since_progress = 0, np.inf, 0
@@ -174,7 +182,7 @@ class DLSSolver:
             q = inst.clamp(q + dq)
             path.append(q)
         best = np.array(path[: best_index + 1])
-        return finish(inst, self.name, best, base2target, cfg.tolerance, steps=len(path) - 1)
+        return finish(inst, self.name, best, base2target, tolerance, steps=len(path) - 1)
 
 
 class PolicySolver:
@@ -187,18 +195,21 @@ class PolicySolver:
     :param policy: ``obs (1, D) float32 -> action (1, 5)``, deterministic.
     :param formulation: the observation and step the policy was trained with.
     :param model_id: names the model in results.
+    :param loosest: the loosest tolerance the policy was trained to observe; a request's tolerance is
+        shown to the policy clipped to [the formulation's, this] (the reach test uses it unclipped).
     """
 
     name = "policy"
 
     def __init__(
         self, policy: Callable[[np.ndarray], Array], formulation: Formulation,
-        instrument: Instrument | None = None, model_id: str = "policy",
+        instrument: Instrument | None = None, model_id: str = "policy", loosest: Tolerance | None = None,
     ) -> None:
         self.policy, self.formulation = policy, formulation
         self.instrument = instrument or Instrument.default()
         self.model_id = model_id
         self.tolerance = Tolerance(formulation.goal_size_mm, formulation.goal_rot_deg)
+        self.loosest = loosest or self.tolerance
 
     @classmethod
     def load(cls, path: str | Path | None = None, instrument: Instrument | None = None) -> PolicySolver:
@@ -207,11 +218,15 @@ class PolicySolver:
 
         instrument = instrument or Instrument.default()
         model = OnnxPolicy.load(path, instrument)
-        return cls(model, model.formulation, instrument, model.info.model_id)
+        loosest = model.loosest_tolerance()
+        return cls(model, model.formulation, instrument, model.info.model_id, Tolerance(*loosest))
 
-    def solve(self, base2target: Array, q_start: Array) -> SolveResult:
+    def solve(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
         form, inst = self.formulation, self.instrument
-        tol_p, tol_r = form.goal_size_mm, form.goal_rot_deg
+        tolerance = tolerance or self.tolerance
+        tol_p, tol_r = tolerance.position_mm, tolerance.orientation_deg
+        seen_p = float(np.clip(tol_p, form.goal_size_mm, self.loosest.position_mm))
+        seen_r = float(np.clip(tol_r, form.goal_rot_deg, self.loosest.orientation_deg))
         q = inst.clamp(np.asarray(q_start, dtype=np.float64))[None]
         m = measure(inst, q, base2target)
         path = np.empty((form.max_steps + 1, inst.dof))
@@ -220,7 +235,7 @@ class PolicySolver:
         best_index, best_rho = 0, float(relative_error(m, tol_p, tol_r)[0])
         steps = 0
         for steps in range(1, form.max_steps + 1):
-            action = self.policy(observe(form, inst, q, m))
+            action = self.policy(observe(form, inst, q, m, seen_p, seen_r))
             q = step(form, inst, q, action, m)
             m = measure(inst, q, base2target)
             path[steps] = q[0]
@@ -231,4 +246,4 @@ class PolicySolver:
             if count[0] >= form.on_goal_num:
                 best_index = steps
                 break
-        return finish(inst, self.name, path[: best_index + 1], base2target, self.tolerance, steps=steps)
+        return finish(inst, self.name, path[: best_index + 1], base2target, tolerance, steps=steps)

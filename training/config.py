@@ -29,6 +29,9 @@ class RewardConfig:
     :param progress_weight: weight of the decrease of ``log(relative error)`` over the step.
     :param progress_floor: relative error below which no further progress is rewarded.
     :param reach_bonus: reward on the step that completes the reach.
+    :param best_effort_reference: for a target past the limits, measure progress towards the best
+        achievable error (found at reset by bounded least squares, never observed by the policy)
+        rather than towards zero.
     """
 
     position_cost_weight: float = 0.0
@@ -39,6 +42,7 @@ class RewardConfig:
     progress_weight: float = 1.0
     progress_floor: float = 0.1
     reach_bonus: float = 1.0
+    best_effort_reference: bool = False
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,9 @@ on :mod:`service.formulation` (the observation and step the service uses).
 - *Observation*: :func:`service.formulation.observe` (13 floats ``paper``, 16 ``scaled``).
 - *Reward*: ``progress_weight·(log ρ_prev − log ρ) + reach_bonus·[reached] − (position_cost_weight·e_p
   + rot_cost_factor·e_r + time_cost + angle_cost·Σq_rot² + moving_cost_factor·‖Δq‖)`` with
-  ``e_p`` in mm, ``e_r`` in degrees, ``ρ = max(hypot(e_p/goal_size, e_r/goal_rot), progress_floor)``.
+  ``e_p`` in mm, ``e_r`` in degrees, ``ρ = max(hypot(e_p/goal_size, e_r/goal_rot) − ρ*, progress_floor)``
+  where ``ρ*`` is 0, or with ``best_effort_reference`` and a target past the limits the lowest
+  achievable value (:mod:`training.best_effort`; the policy does not observe it).
   Each term is in ``info["reward_terms"]``.
 - *Episode end*: terminated when on goal (both errors within the current tolerance) for
   ``on_goal_num`` consecutive steps; truncated after ``max_steps`` steps.
@@ -31,6 +33,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from service.formulation import Measurement, measure, observe, relative_error, step, update_on_goal
 from service.kinematics import Array, Instrument
+from training.best_effort import best_relative_error
 from training.config import TrainConfig
 
 REWARD_TERMS = ("progress", "reach_bonus", "position_cost", "rotation_cost", "time_cost", "angle_cost", "moving_cost")
@@ -56,6 +59,7 @@ class EnvBatch:
         self.steps = np.zeros(n, dtype=np.int64)
         self.m: Measurement = measure(self.instrument, self.q, self.base2target)
         self.rho = np.ones(n)
+        self.rho_best = np.zeros(n)  # best achievable relative error, 0 for a reachable target
         self._rotational = np.array([t != "prismatic" for t in self.instrument.joint_types])
 
     def seed(self, seed: int) -> None:
@@ -66,7 +70,7 @@ class EnvBatch:
         self.goal_size_mm, self.goal_rot_deg = goal_size_mm, goal_rot_deg
 
     def _rho(self, m: Measurement) -> Array:
-        rho = relative_error(m, self.goal_size_mm, self.goal_rot_deg)
+        rho = relative_error(m, self.goal_size_mm, self.goal_rot_deg) - self.rho_best
         return np.maximum(rho, self.config.reward.progress_floor)
 
     def reset(self, indices: Sequence[int] | np.ndarray) -> None:
@@ -81,6 +85,12 @@ class EnvBatch:
             self.base2target[i] = inst.fk(q_target)
             self.reachable[i] = not unreachable
             self.q[i] = inst.random_q(rng)
+            self.rho_best[i] = 0.0
+            if unreachable and self.config.reward.best_effort_reference:
+                starts = np.stack([inst.clamp(q_target), self.q[i]])
+                self.rho_best[i] = best_relative_error(
+                    inst, self.base2target[i], starts, self.goal_size_mm, self.goal_rot_deg
+                )
         self.on_goal_count[idx] = 0
         self.steps[idx] = 0
         self.m = measure(inst, self.q, self.base2target)

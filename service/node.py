@@ -1,0 +1,368 @@
+"""The Zenoh node: per instrument, targets and queries in, joint commands and results out, all recorded.
+
+Threads: Zenoh's callbacks only decode nothing and enqueue (a target replaces the one waiting: conflation;
+a query joins a bounded queue); one worker per instrument solves, publishes and records, in arrival
+order, so commands of two requests never interleave. Every callback catches, records and answers its
+errors and goes on (a handler that must not die).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from service.kinematics import orientation_error_deg, position_error_mm
+from service.recorder import Recorder
+from service.solver import PolicySolver, SolveResult, Tolerance
+from service.wire import (
+    ENCODING,
+    TargetRequest,
+    WireError,
+    Workspace,
+    decode_joint_state,
+    decode_target,
+    floats,
+    pack,
+    request_id_of,
+    unpack,
+)
+
+log = logging.getLogger("endo_ik.node")
+MAX_PENDING_QUERIES = 64
+
+
+@dataclass(frozen=True)
+class InstrumentSettings:
+    """:param name: instrument id in the keys. :param near_position_mm, near_orientation_deg: a target this close
+    to the current tip is commanded as its final q only (else the path's steps, then the final one)."""
+
+    name: str
+    near_position_mm: float = 1.0
+    near_orientation_deg: float = 1.0
+    home_q: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+@dataclass
+class Counters:
+    requests: int = 0
+    reached: int = 0
+    unreachable: int = 0
+    failed: int = 0
+    rejected: int = 0
+    dropped: int = 0
+    commands: int = 0
+    solve_us: list[float] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        times = np.array(self.solve_us) if self.solve_us else np.zeros(1)
+        return {
+            "requests": self.requests, "reached": self.reached, "unreachable": self.unreachable, "failed": self.failed,
+            "rejected": self.rejected, "dropped": self.dropped, "commands": self.commands,
+            "solve_us_p50": float(np.percentile(times, 50)), "solve_us_p99": float(np.percentile(times, 99)),
+        }
+
+
+@dataclass
+class _Pending:
+    sequence: int
+    payload: bytes
+    received_ns: int
+    source: str  # "target" | "solve" | "status"
+    query: zenoh.Query | None = None
+
+
+class InstrumentNode:
+    """One instrument's keys, state and worker. Start with :meth:`start`, stop with :meth:`close`."""
+
+    def __init__(
+        self, settings: InstrumentSettings, solver: PolicySolver, session: zenoh.Session, prefix: str,
+        recorder: Recorder, sequence: _Sequence,
+    ) -> None:
+        self.settings, self.solver, self.session, self.recorder = settings, solver, session, recorder
+        self.name = settings.name
+        self.instrument = solver.instrument
+        self.workspace = Workspace.of(self.instrument)
+        self.keys = {k: f"{prefix}/{self.name}/{k}" for k in
+                     ("target", "solve", "joints", "result", "joint_state", "alive", "status", "ping")}
+        self._sequence = sequence
+        self._cv = threading.Condition()
+        self._target: _Pending | None = None
+        self._queries: deque[_Pending] = deque()
+        self._stop = False
+        self.last_commanded = np.array(settings.home_q, dtype=np.float64)
+        self.measured: np.ndarray | None = None
+        self.counters = Counters()
+        self._window = Counters()
+        self._entities: list[Any] = []
+        self._worker = threading.Thread(target=self._run, name=f"solve-{self.name}", daemon=True)
+
+    # -- Zenoh side -------------------------------------------------------------------------------
+
+    def start(self) -> InstrumentNode:
+        s = self.session
+        self._pub_joints = s.declare_publisher(self.keys["joints"], encoding=ENCODING,
+                                               congestion_control=zenoh.CongestionControl.BLOCK)
+        self._pub_result = s.declare_publisher(self.keys["result"], encoding=ENCODING,
+                                               congestion_control=zenoh.CongestionControl.BLOCK)
+        self._entities += [
+            self._pub_joints, self._pub_result,
+            s.declare_subscriber(self.keys["target"], self._on_target),
+            s.declare_subscriber(self.keys["joint_state"], self._on_joint_state),
+            s.declare_queryable(self.keys["solve"], self._on_solve),
+            s.declare_queryable(self.keys["status"], self._on_status),
+            s.declare_queryable(self.keys["ping"], self._on_ping),
+        ]
+        self._worker.start()
+        self._entities.append(s.liveliness().declare_token(self.keys["alive"]))
+        log.info("%s: serving %s (model %s)", self.name, f"{self.keys['target']}, {self.keys['solve']}",
+                 self.solver.model_id)
+        return self
+
+    def _on_target(self, sample: zenoh.Sample) -> None:
+        try:
+            item = _Pending(self._sequence.next(), sample.payload.to_bytes(), time.time_ns(), "target")
+            self.recorder.write(self.name, "request", item.payload, item.sequence, source="target",
+                                log_time_ns=item.received_ns)
+            with self._cv:
+                old, self._target = self._target, item
+                if old is not None:
+                    self.counters.dropped += 1
+                    self._window.dropped += 1
+                    self.recorder.write(self.name, "dropped", pack({
+                        "superseded_by": item.sequence, "dropped_total": self.counters.dropped}), old.sequence)
+                self._cv.notify()
+        except Exception:
+            log.exception("%s: target callback failed", self.name)
+
+    def _on_solve(self, query: zenoh.Query) -> None:
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            item = _Pending(self._sequence.next(), payload, time.time_ns(), "solve", query)
+            self.recorder.write(self.name, "request", item.payload, item.sequence, source="solve",
+                                log_time_ns=item.received_ns)
+            self._enqueue_query(item)
+        except Exception:
+            log.exception("%s: solve callback failed", self.name)
+
+    def _on_ping(self, query: zenoh.Query) -> None:
+        """Echo at once, in Zenoh's thread: the bare round trip that latency is compared against."""
+        try:
+            with query:
+                query.reply(self.keys["ping"], query.payload.to_bytes() if query.payload is not None else b"")
+        except Exception:
+            log.exception("%s: ping failed", self.name)
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        self._enqueue_query(_Pending(0, b"", time.time_ns(), "status", query))
+
+    def _enqueue_query(self, item: _Pending) -> None:
+        with self._cv:
+            if len(self._queries) >= MAX_PENDING_QUERIES:
+                busy = f"busy: {MAX_PENDING_QUERIES} queries already waiting on {self.name}"
+                assert item.query is not None
+                item.query.reply_err(pack(self._rejection(None, busy)), encoding=ENCODING)
+                item.query.drop()
+                if item.source == "solve":
+                    self._record_rejected(item, None, WireError("payload", busy))
+                return
+            self._queries.append(item)
+            self._cv.notify()
+
+    def _on_joint_state(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        try:
+            q = decode_joint_state(payload, self.instrument)
+            with self._cv:
+                self.measured = q
+        except WireError as err:
+            item = _Pending(self._sequence.next(), payload, time.time_ns(), "joint_state")
+            self._record_rejected(item, None, err, key=self.keys["joint_state"], include_payload=True)
+            log.warning("%s: joint_state refused: %s", self.name, err)
+        except Exception:
+            log.exception("%s: joint_state callback failed", self.name)
+
+    # -- worker -----------------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._stop and self._target is None and not self._queries:
+                    self._cv.wait()
+                if self._stop:
+                    return
+                item = self._queries.popleft() if self._queries else self._target
+                if item is self._target:
+                    self._target = None
+            assert item is not None
+            try:
+                self._handle(item)
+            except Exception as exc:  # never let one request end the worker
+                log.exception("%s: request %d failed", self.name, item.sequence)
+                if item.query is not None:
+                    item.query.reply_err(pack(self._rejection(None, f"internal error: {exc}")), encoding=ENCODING)
+            finally:
+                if item.query is not None:
+                    item.query.drop()
+
+    def _handle(self, item: _Pending) -> None:
+        if item.source == "status":
+            assert item.query is not None
+            status = {"instrument": self.name, "model": self.solver.model_id, **self.counters.as_dict()}
+            item.query.reply(self.keys["status"], pack(status), encoding=ENCODING)
+            return
+        self.counters.requests += 1
+        self._window.requests += 1
+        key = self.keys[item.source]
+        try:
+            request = decode_target(item.payload, self.instrument, self.workspace)
+        except WireError as err:
+            rid = _safe_id(item.payload)
+            self._record_rejected(item, rid, err, key=key)
+            result = self._rejection(rid, str(err))
+            data = pack(result)
+            self.recorder.write(self.name, "result", data, item.sequence)
+            self._pub_result.put(data)
+            if item.query is not None:
+                item.query.reply_err(data, encoding=ENCODING)
+            return
+        result = self._solve(request, item)
+        data = pack(result)
+        self.recorder.write(self.name, "result", data, item.sequence)
+        self._pub_result.put(data)
+        if item.query is not None:
+            item.query.reply(self.keys["solve"], data, encoding=ENCODING)
+
+    def _start_state(self, request: TargetRequest) -> tuple[np.ndarray, str]:
+        if request.seed is not None:
+            return request.seed, "seed"
+        with self._cv:
+            measured = self.measured
+        if measured is not None:
+            return measured, "joint_state"
+        return self.last_commanded.copy(), "last_command"
+
+    def _solve(self, request: TargetRequest, item: _Pending) -> dict[str, Any]:
+        q_start, source = self._start_state(request)
+        tol = self.solver.tolerance if request.tolerance is None else Tolerance(
+            request.tolerance.position_mm, request.tolerance.orientation_deg)
+        self.recorder.write(self.name, "start", pack({
+            "id": request.id, "q_start": floats(q_start), "start_source": source,
+            "tolerance": {"position_mm": tol.position_mm, "orientation_deg": tol.orientation_deg},
+            "allow_approximate": request.allow_approximate, "source": item.source, "received_ns": item.received_ns,
+        }), item.sequence)
+        t0 = time.perf_counter_ns()
+        r = self.solver.solve(request.base2target, q_start, tolerance=tol)
+        solve_us = (time.perf_counter_ns() - t0) / 1e3
+        self.counters.solve_us.append(solve_us)
+        self._window.solve_us.append(solve_us)
+        if len(self.counters.solve_us) > 10_000:
+            del self.counters.solve_us[:5_000]
+        commanded = self._command(request, r, q_start, item)
+        status = r.status
+        setattr(self.counters, status, getattr(self.counters, status) + 1)
+        setattr(self._window, status, getattr(self._window, status) + 1)
+        message = {
+            "reached": f"reached in {r.steps} steps",
+            "unreachable": (f"best effort after {r.steps} steps: {r.position_error_mm:.3g} mm, "
+                            f"{r.orientation_error_deg:.3g}° from the target; "
+                            + ("commanded (allow_approximate)" if commanded else "not commanded")),
+            "failed": "no usable solution; the instrument does not move",
+        }[status]
+        return {
+            "id": request.id, "status": status, "q": floats(r.q), "q_start": floats(q_start), "start_source": source,
+            "position_error_mm": r.position_error_mm, "orientation_error_deg": r.orientation_error_deg,
+            "steps": r.steps, "commanded": commanded, "solve_time_us": solve_us, "solver": r.solver,
+            "model": self.solver.model_id, "instrument": self.name, "message": message, "stamp_ns": time.time_ns(),
+        }
+
+    def _command(self, request: TargetRequest, r: SolveResult, q_start: np.ndarray, item: _Pending) -> bool:
+        """Publish the joint commands of a solve; ``False`` when nothing may move."""
+        if r.status == "failed" or (r.status == "unreachable" and not request.allow_approximate):
+            return False
+        path = r.path
+        inst = self.instrument
+        # The last line of defence: nothing non-finite or outside the limits leaves this process.
+        if not (np.all(np.isfinite(path)) and np.all(inst.within_limits(path))):
+            log.error("%s: request %d produced a path outside the limits; not commanded", self.name, item.sequence)
+            return False
+        tip = inst.fk(q_start)
+        near = (position_error_mm(tip, request.base2target) <= self.settings.near_position_mm
+                and orientation_error_deg(tip, request.base2target) <= self.settings.near_orientation_deg)
+        steps = [len(path) - 1] if near or len(path) == 1 else range(1, len(path))
+        last = len(path) - 1
+        for k in steps:
+            data = pack({"id": request.id, "step": int(k), "q": floats(path[k]), "final": k == last,
+                         "stamp_ns": time.time_ns()})
+            self._pub_joints.put(data)
+            self.recorder.write(self.name, "joints", data, item.sequence)
+            self.counters.commands += 1
+        self.last_commanded = path[-1].copy()
+        return True
+
+    # -- helpers ----------------------------------------------------------------------------------
+
+    def _rejection(self, rid: str | int | None, message: str) -> dict[str, Any]:
+        return {
+            "id": rid, "status": "rejected", "q": None, "q_start": None, "start_source": None,
+            "position_error_mm": None, "orientation_error_deg": None, "steps": 0, "commanded": False,
+            "solve_time_us": 0.0, "solver": self.solver.name, "model": self.solver.model_id, "instrument": self.name,
+            "message": message, "stamp_ns": time.time_ns(),
+        }
+
+    def _record_rejected(self, item: _Pending, rid: str | int | None, err: WireError, key: str | None = None,
+                         include_payload: bool = False) -> None:
+        self.counters.rejected += 1
+        self._window.rejected += 1
+        record = {"id": rid, "key": key or self.keys["target"], "field": err.field, "problem": err.problem,
+                  "message": str(err), "payload": item.payload.hex() if include_payload else None}
+        self.recorder.write(self.name, "rejected", pack(record), item.sequence)
+
+    def take_window(self) -> Counters:
+        """The counters since the last call (for periodic log summaries)."""
+        window, self._window = self._window, Counters()
+        return window
+
+    def close(self) -> None:
+        with self._cv:
+            self._stop = True
+            self._cv.notify_all()
+        self._worker.join(timeout=1.5)
+        for entity in reversed(self._entities):
+            try:
+                entity.undeclare()
+            except Exception:
+                log.debug("undeclare failed", exc_info=True)
+        with self._cv:
+            pending = list(self._queries)
+            self._queries.clear()
+        for item in pending:
+            if item.query is not None:
+                item.query.reply_err(pack(self._rejection(None, "service stopping")), encoding=ENCODING)
+                item.query.drop()
+
+
+def _safe_id(payload: bytes) -> str | int | None:
+    try:
+        return request_id_of(unpack(payload))
+    except WireError:
+        return None
+
+
+class _Sequence:
+    """Service-wide request numbers (the MCAP ``sequence`` linking a request's records)."""
+
+    def __init__(self) -> None:
+        self._n = 0
+        self._lock = threading.Lock()
+
+    def next(self) -> int:
+        with self._lock:
+            self._n += 1
+            return self._n

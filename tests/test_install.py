@@ -1,0 +1,92 @@
+"""The Docker image's commands, run outside Docker: install into a clean venv, serve, health check, SIGTERM.
+
+No Docker engine runs here, so this test reads the Dockerfile and runs its own `RUN python -m pip install`,
+`ENTRYPOINT` + `CMD` and `HEALTHCHECK` commands in a fresh virtual environment (only the listen port
+differs, so that the test never collides with anything on 7447).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.zenoh_helpers import _accepts, free_port
+
+ROOT = Path(__file__).parents[1]
+
+
+def dockerfile() -> dict[str, list[str]]:
+    text = (ROOT / "Dockerfile").read_text().replace("\\\n", " ")
+    install = re.search(r"^RUN (python -m pip install .*)$", text, flags=re.M)
+    assert install, "Dockerfile has no `RUN python -m pip install` line"
+    out = {"install": install.group(1).split()}
+    for name in ("ENTRYPOINT", "CMD"):
+        m = re.search(rf"^{name} (\[.*\])$", text, flags=re.M)
+        assert m, f"Dockerfile has no exec-form {name}"
+        out[name.lower()] = json.loads(m.group(1))
+    m = re.search(r"^HEALTHCHECK .*CMD (\[.*\])$", text, flags=re.M)
+    assert m, "Dockerfile has no exec-form HEALTHCHECK"
+    out["health"] = json.loads(m.group(1))
+    user = re.search(r"^USER (\S+)$", text, flags=re.M)
+    assert user and user.group(1) != "root"
+    assert re.search(r"^FROM python:3\.11-slim", text, flags=re.M)
+    return out
+
+
+def test_dockerfile_is_exec_form_non_root_and_serves_endo_ik():
+    d = dockerfile()
+    assert d["entrypoint"] == ["endo-ik", "serve"]
+    assert "tcp/0.0.0.0:7447" in d["cmd"]
+    assert d["health"][:2] == ["endo-ik", "health"]
+
+
+@pytest.mark.timeout(900)
+def test_the_images_install_start_and_health_commands_work_in_a_clean_venv(tmp_path):
+    d = dockerfile()
+    app = tmp_path / "app"
+    app.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, app / name)
+    for folder in ("service", "training", "schemas"):
+        shutil.copytree(ROOT / folder, app / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    bin_ = venv / "bin"
+    install = [str(bin_ / "python"), *d["install"][1:]]
+    subprocess.run(install, cwd=app, check=True, capture_output=True, timeout=800)
+    no_torch = subprocess.run([str(bin_ / "python"), "-c", "import torch"], capture_output=True)
+    assert no_torch.returncode != 0, "torch must not be installed in the service image"
+    port = free_port()
+    cmd = [c.replace(":7447", f":{port}").replace("/data/recordings", str(tmp_path / "rec")) for c in d["cmd"]]
+    log = (tmp_path / "serve.log").open("w")
+    proc = subprocess.Popen([str(bin_ / d["entrypoint"][0]), *d["entrypoint"][1:], *cmd], cwd=tmp_path,
+                            stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 60
+        while not _accepts(port):
+            assert proc.poll() is None and time.monotonic() < deadline, (tmp_path / "serve.log").read_text()
+            time.sleep(0.1)
+        health = [str(bin_ / d["health"][0]), *[c.replace(":7447", f":{port}") for c in d["health"][1:]]]
+        for _ in range(20):
+            ok = subprocess.run(health, capture_output=True, text=True)
+            if ok.returncode == 0:
+                break
+            time.sleep(0.5)
+        assert ok.returncode == 0, ok.stdout + ok.stderr
+        assert "healthy" in ok.stdout and '"model": "policy-' in ok.stdout
+    finally:
+        t0 = time.monotonic()
+        proc.terminate()
+        proc.wait(timeout=10)
+        took = time.monotonic() - t0
+    assert proc.returncode == 0 and took < 2.0
+    assert list((tmp_path / "rec").glob("*.mcap"))
+    unhealthy = subprocess.run(health, capture_output=True, text=True)
+    assert unhealthy.returncode != 0

@@ -1,0 +1,236 @@
+"""The real service as a subprocess, a real Zenoh session on loopback, real MCAP files."""
+
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from service.kinematics import Instrument, orientation_error_deg, position_error_mm
+from service.recorder import is_finished
+from service.rotations import quaternion_from_matrix
+from service.wire import check_schema, pack
+from tests.test_wire import BAD
+from tests.zenoh_helpers import client, query, start_service, stop_service
+
+INST = Instrument.default()
+
+
+def target_msg(rid, q, **extra) -> dict:
+    T = INST.fk(np.asarray(q, dtype=float))
+    orientation = quaternion_from_matrix(T[:3, :3]).tolist()
+    return {"id": rid, "position": T[:3, 3].tolist(), "orientation": orientation, **extra}
+
+
+def read_recording(folder: Path) -> list[tuple[str, int, bytes]]:
+    """``(topic, sequence, data)`` of every message in every file of ``folder``, file by file."""
+    out = []
+    for path in sorted(folder.glob("*.mcap")):
+        with path.open("rb") as f:
+            for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+                out.append((channel.topic, message.sequence, message.data))
+    return out
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory):
+    svc = start_service(tmp_path_factory.mktemp("svc"))
+    yield svc
+    stop_service(svc)
+
+
+def check_sent(commands: list[dict], result: dict) -> None:
+    """Everything the service sends: schema-valid, q finite and inside the limits, errors as q gives."""
+    check_schema("ik_result", result)
+    for c in commands:
+        check_schema("joint_command", c)
+        q = np.array(c["q"])
+        assert np.all(np.isfinite(q)) and INST.within_limits(q)
+
+
+def test_a_target_put_yields_joint_commands_then_the_result(service):
+    rng = np.random.default_rng(1)
+    with client(service.port) as (session, joints, results):
+        for i in range(3):
+            q_goal = INST.random_q(rng)
+            msg = target_msg(f"put-{i}", q_goal)
+            session.put("endo/ik/left/target", pack(msg), encoding="application/msgpack")
+            res = results.wait_for(lambda ms, rid=msg["id"]: any(m["id"] == rid for m in ms))
+            result = next(m for m in res if m["id"] == msg["id"])
+            commands = [c for c in joints.messages if c["id"] == msg["id"]]
+            check_sent(commands, result)
+            assert result["status"] == "reached", result["message"]
+            assert result["commanded"] and commands and commands[-1]["final"]
+            assert [c["final"] for c in commands].count(True) == 1
+            np.testing.assert_allclose(commands[-1]["q"], result["q"])
+            T = INST.fk(np.array(result["q"]))
+            T_goal = INST.fk(q_goal)
+            assert result["position_error_mm"] == pytest.approx(float(position_error_mm(T, T_goal)), abs=1e-9)
+            assert result["orientation_error_deg"] == pytest.approx(float(orientation_error_deg(T, T_goal)), abs=1e-9)
+            assert result["position_error_mm"] <= 0.01 and result["orientation_error_deg"] <= 0.01
+            # consecutive path steps move at most one policy step
+            steps = np.array([c["q"] for c in commands])
+            if len(steps) > 1:
+                assert np.all(np.abs(np.diff(steps, axis=0)) <= np.array([1.0, 0.05, 0.05, 0.05, 0.05]) + 1e-9)
+
+
+def test_the_same_target_by_query_yields_the_result_and_the_next_solve_starts_from_it(service):
+    q_goal = np.array([12.0, 0.3, -0.2, 0.4, 0.1])
+    with client(service.port) as (session, joints, _results):
+        ok, reply = query(session, "endo/ik/left/solve", pack(target_msg("q-1", q_goal)))
+        assert ok and reply["status"] == "reached" and reply["id"] == "q-1"
+        check_sent([c for c in joints.messages if c["id"] == "q-1"], reply)
+        ok, again = query(session, "endo/ik/left/solve", pack(target_msg("q-2", q_goal)))
+        assert ok and again["start_source"] == "last_command"
+        np.testing.assert_allclose(again["q_start"], reply["q"])
+        # the target is at the tip now: only the final q is commanded
+        commands = joints.wait_for(lambda ms: any(m["id"] == "q-2" and m["final"] for m in ms))
+        assert len([c for c in commands if c["id"] == "q-2"]) == 1
+
+
+def test_a_seed_is_the_start_and_a_joint_state_beats_the_last_command(service):
+    q_goal = np.array([8.0, -0.3, 0.2, 0.1, -0.2])
+    with client(service.port) as (session, _, _):
+        ok, r = query(session, "endo/ik/left/solve", pack(target_msg("s-1", q_goal, seed=[5.0, 0.1, 0.1, 0.1, 0.1])))
+        assert ok and r["start_source"] == "seed" and r["q_start"] == [5.0, 0.1, 0.1, 0.1, 0.1]
+        session.put("endo/ik/left/joint_state", msgpack.packb({"q": [3.0, 0.0, 0.0, 0.0, 0.0]}))
+        time.sleep(0.3)
+        ok, r = query(session, "endo/ik/left/solve", pack(target_msg("s-2", q_goal)))
+        assert ok and r["start_source"] == "joint_state" and r["q_start"] == [3.0, 0.0, 0.0, 0.0, 0.0]
+
+
+def test_an_unreachable_target_is_not_commanded_unless_approximation_is_allowed(service):
+    q_far = np.array([24.0, 1.05, 1.05, -1.05, 1.0])  # 20 % past the limits
+    with client(service.port) as (session, joints, _):
+        ok, r = query(session, "endo/ik/left/solve", pack(target_msg("u-1", q_far)))
+        assert ok and r["status"] == "unreachable" and not r["commanded"]
+        assert INST.within_limits(np.array(r["q"]))
+        ok, r2 = query(session, "endo/ik/left/solve", pack(target_msg("u-2", q_far, allow_approximate=True)))
+        assert ok and r2["status"] == "unreachable" and r2["commanded"]
+        joints.wait_for(lambda ms: any(m["id"] == "u-2" and m["final"] for m in ms))
+        assert not [c for c in joints.messages if c["id"] == "u-1"]
+
+
+@pytest.mark.parametrize(("case", "payload", "field", "fragment"), BAD, ids=[b[0] for b in BAD])
+def test_each_bad_input_is_refused_by_name_and_the_next_request_is_served(service, case, payload, field, fragment):
+    with client(service.port) as (session, joints, _results):
+        ok, reply = query(session, "endo/ik/left/solve", payload)
+        assert not ok, reply
+        check_schema("ik_result", reply)
+        assert reply["status"] == "rejected" and reply["q"] is None
+        assert reply["message"].startswith(field) and fragment in reply["message"]
+        ok, good = query(session, "endo/ik/left/solve", pack(target_msg(f"after-{case}", [10.0, 0, 0, 0, 0])))
+        assert ok and good["status"] == "reached"
+        assert not [c for c in joints.messages if c["id"] is None]
+
+
+def test_a_bad_put_is_answered_on_result_and_moves_nothing(service):
+    with client(service.port) as (session, joints, results):
+        bad = target_msg("bad-put", [10.0, 0, 0, 0, 0])
+        bad["orientation"] = [0.0, 0.0, 2.0, 0.0]
+        session.put("endo/ik/left/target", pack(bad))
+        msgs = results.wait_for(lambda ms: any(m["id"] == "bad-put" for m in ms))
+        r = next(m for m in msgs if m["id"] == "bad-put")
+        assert r["status"] == "rejected" and "orientation" in r["message"] and "norm 2" in r["message"]
+        time.sleep(0.2)
+        assert not [c for c in joints.messages if c["id"] == "bad-put"]
+
+
+def test_the_recording_holds_every_request_and_everything_the_client_received(tmp_path):
+    svc = start_service(tmp_path)
+    sent: list[bytes] = []
+    rng = np.random.default_rng(3)
+    try:
+        with client(svc.port) as (session, joints, results):
+            for i in range(6):
+                data = pack(target_msg(f"rec-{i}", INST.random_q(rng)))
+                sent.append(data)
+                session.put("endo/ik/left/target", data)
+                results.wait_for(lambda ms, rid=f"rec-{i}": any(m["id"] == rid for m in ms))
+            bad = b"\x93\x01\x02"  # a msgpack array, not a map
+            sent.append(bad)
+            session.put("endo/ik/left/target", bad)
+            results.wait_for(lambda ms: any(m["status"] == "rejected" for m in ms))
+            time.sleep(0.3)
+            got_joints, got_results = list(joints.raw), list(results.raw)
+    finally:
+        took = stop_service(svc)
+    assert took < 2.0, f"SIGTERM took {took:.2f} s"
+    assert svc.proc.returncode == 0
+    files = sorted(svc.recordings.glob("*.mcap"))
+    assert files and all(is_finished(p) for p in files)
+    records = read_recording(svc.recordings)
+    by_topic: dict[str, list[bytes]] = {}
+    for topic, _, data in records:
+        by_topic.setdefault(topic, []).append(data)
+    assert by_topic["/endo_ik/left/request"] == sent
+    assert by_topic["/endo_ik/left/joints"] == got_joints
+    assert by_topic["/endo_ik/left/result"] == got_results
+    assert len(by_topic["/endo_ik/left/start"]) == 6
+    rejected = [msgpack.unpackb(d) for d in by_topic["/endo_ik/left/rejected"]]
+    assert len(rejected) == 1 and rejected[0]["field"] == "payload"
+    with files[0].open("rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    assert meta["endo_ik"]["model.left"].startswith("policy-")
+    assert "instrument_description" in meta["endo_ik"]
+
+
+def test_a_kill_9_mid_session_leaves_the_file_readable_to_its_last_flush_and_a_restart_repairs_it(tmp_path):
+    svc = start_service(tmp_path)
+    rng = np.random.default_rng(4)
+    try:
+        with client(svc.port) as (session, _, results):
+            for i in range(5):
+                session.put("endo/ik/left/target", pack(target_msg(f"k-{i}", INST.random_q(rng))))
+                results.wait_for(lambda ms, rid=f"k-{i}": any(m["id"] == rid for m in ms))
+            time.sleep(0.6)  # > flush period: everything so far is on disk
+            session.put("endo/ik/left/target", pack(target_msg("k-late", INST.random_q(rng))))
+            time.sleep(0.05)
+    finally:
+        stop_service(svc, sig=signal.SIGKILL)
+    files = sorted(svc.recordings.glob("*.mcap"))
+    assert len(files) == 1 and not is_finished(files[0])
+    restarted = start_service(tmp_path, recordings=svc.recordings)
+    stop_service(restarted)
+    assert "repaired unfinished recording" in restarted.log()
+    first = files[0]
+    assert is_finished(first)
+    with first.open("rb") as f:
+        records = [(c.topic, m.data) for _, c, m in make_reader(f).iter_messages()]
+    ids = [msgpack.unpackb(d)["id"] for t, d in records if t == "/endo_ik/left/result"]
+    assert ids[:5] == [f"k-{i}" for i in range(5)]
+
+
+def test_a_stream_of_targets_is_conflated_and_every_drop_is_recorded(tmp_path):
+    svc = start_service(tmp_path)
+    n = 200
+    try:
+        with client(svc.port) as (session, _, results):
+            for i in range(n):
+                session.put("endo/ik/left/target", pack(target_msg(f"c-{i}", [12.0, 0.4, 0.4, -0.4, 0.3])))
+            results.wait_for(lambda ms: any(m["id"] == f"c-{n - 1}" for m in ms))
+            answered = {m["id"] for m in results.messages}
+            ok, status = query(session, "endo/ik/left/status", b"")
+    finally:
+        stop_service(svc)
+    assert ok and status["dropped"] > 0
+    assert status["dropped"] + len(answered) == n
+    dropped = [(seq, msgpack.unpackb(d)) for t, seq, d in read_recording(svc.recordings) if t.endswith("/dropped")]
+    assert len(dropped) == status["dropped"]
+    assert dropped[-1][1]["dropped_total"] == status["dropped"]
+
+
+def test_two_instruments_serve_side_by_side(tmp_path):
+    svc = start_service(tmp_path, "--instrument", "left", "--instrument", "right")
+    try:
+        for name in ("left", "right"):
+            with client(svc.port, instrument=name) as (session, _, _):
+                ok, r = query(session, f"endo/ik/{name}/solve", pack(target_msg(name, [10.0, 0.1, 0.1, 0.1, 0.1])))
+                assert ok and r["instrument"] == name and r["status"] == "reached"
+    finally:
+        stop_service(svc)

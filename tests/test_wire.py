@@ -1,0 +1,142 @@
+"""The wire contract: schemas, their examples, and every kind of bad input refused by name."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from jsonschema import Draft202012Validator
+
+from service.wire import (
+    SCHEMA_NAMES,
+    WireError,
+    Workspace,
+    check_schema,
+    decode_joint_state,
+    decode_target,
+    pack,
+    schema,
+)
+
+ROOT = Path(__file__).parents[1]
+
+
+@pytest.fixture(scope="module")
+def workspace(instrument):
+    return Workspace.of(instrument)
+
+
+def valid(**over):
+    msg = {"id": "t1", "position": [0.0, 0.0, 46.5], "orientation": [0.0, 0.0, 1.0, 0.0]}
+    msg.update(over)
+    return msg
+
+
+@pytest.mark.parametrize("name", SCHEMA_NAMES)
+def test_every_schema_is_valid_and_its_examples_validate(name):
+    s = schema(name)
+    Draft202012Validator.check_schema(s)
+    assert s["examples"], f"{name} has no examples"
+    for example in s["examples"]:
+        check_schema(name, example)
+
+
+def test_the_readmes_example_messages_validate():
+    text = (ROOT / "README.md").read_text()
+    # Fenced blocks tagged with their schema: ```json target_pose
+    blocks = re.findall(r"```json (\w+)\n(.*?)```", text, flags=re.S)
+    for name, block in blocks:
+        check_schema(name, json.loads(block))
+    assert {name for name, _ in blocks} >= {"target_pose", "joint_command", "ik_result"}
+
+
+def test_a_valid_target_decodes_to_its_pose(instrument, workspace):
+    q = np.array([10.0, 0.2, -0.1, 0.3, 0.4])
+    T = instrument.fk(q)
+    from service.rotations import quaternion_from_matrix
+
+    msg = valid(position=T[:3, 3].tolist(), orientation=quaternion_from_matrix(T[:3, :3]).tolist(),
+                seed=[1.0, 0, 0, 0, 0], tolerance={"position_mm": 0.05, "orientation_deg": 0.1},
+                allow_approximate=True, stamp_ns=5)
+    r = decode_target(pack(msg), instrument, workspace)
+    np.testing.assert_allclose(r.base2target, T, atol=1e-12)
+    assert r.id == "t1" and r.allow_approximate and r.stamp_ns == 5
+    assert r.tolerance is not None and r.tolerance.position_mm == 0.05
+    by_matrix = decode_target(pack({"id": 7, "matrix": T.tolist()}), instrument, workspace)
+    np.testing.assert_array_equal(by_matrix.base2target, T)
+
+
+def _improper(instrument):
+    T = instrument.fk(np.zeros(5))
+    T[:3, 0] *= -1
+    return T.tolist()
+
+
+BAD = [
+    ("random bytes", b"\xc1\xff\x00garbage", "payload", "not a valid msgpack"),
+    ("truncated msgpack", pack(valid())[:-3], "payload", "msgpack"),
+    ("trailing bytes", pack(valid()) + b"\x00", "payload", "trailing"),
+    ("not a map", pack([1, 2, 3]), "payload", "is not of type 'object'"),
+    ("missing id", pack({"position": [0, 0, 40], "orientation": [0, 0, 1, 0]}), "payload", "'id' is a required"),
+    ("bool id", pack(valid(id=True)), "id", ""),
+    ("string position", pack(valid(position="0,0,40")), "position", "is not of type 'array'"),
+    ("short position", pack(valid(position=[0, 0])), "position", "too short"),
+    ("NaN position", pack(valid(position=[0.0, float("nan"), 40.0])), "position", "finite"),
+    ("infinite quaternion", pack(valid(orientation=[0.0, 0.0, float("inf"), 0.0])), "orientation", "finite"),
+    ("non-unit quaternion", pack(valid(orientation=[0.0, 0.0, 1.2, 0.0])), "orientation", "norm 1.2"),
+    ("zero quaternion", pack(valid(orientation=[0.0, 0.0, 0.0, 0.0])), "orientation", "norm 0"),
+    ("position and matrix", pack(valid(matrix=np.eye(4).tolist())), "payload", ""),
+    ("orientation without position", pack({"id": 1, "orientation": [0, 0, 1, 0]}), "payload", ""),
+    ("extra field", pack(valid(colour="red")), "payload", "Additional properties"),
+    ("huge array", pack(valid(seed=[0.0] * 1000)), "payload", "msgpack"),
+    ("huge string", pack(valid(id="x" * 5000)), "payload", "msgpack"),
+    ("long id", pack(valid(id="x" * 300)), "id", ""),
+    ("oversized payload", b"\x00" * 20000, "payload", "at most"),
+    ("seed outside limits", pack(valid(seed=[5.0, 0.0, 0.95, 0.0, 0.0])), "seed[2]", "outside the joint limits"),
+    ("seed wrong length", pack(valid(seed=[5.0, 0.0])), "seed", "too short"),
+    ("NaN seed", pack(valid(seed=[5.0, 0.0, float("nan"), 0.0, 0.0])), "seed", "finite"),
+    ("far outside workspace", pack(valid(position=[0.0, 0.0, 900.0])), "position", "outside the workspace"),
+    ("negative tolerance", pack(valid(tolerance={"position_mm": -1.0})), "tolerance.position_mm", ""),
+    ("matrix 3x3", pack({"id": 1, "matrix": np.eye(3).tolist()}), "matrix", "too short"),
+    ("non-finite matrix", pack({"id": 1, "matrix": [[float("nan")] * 4] * 4}), "matrix", "finite"),
+]
+
+
+@pytest.mark.parametrize(("case", "payload", "field", "fragment"), BAD, ids=[b[0] for b in BAD])
+def test_bad_targets_are_refused_naming_the_field(instrument, workspace, case, payload, field, fragment):
+    with pytest.raises(WireError) as err:
+        decode_target(payload, instrument, workspace)
+    assert err.value.field.startswith(field), str(err.value)
+    assert fragment in str(err.value)
+
+
+def test_improper_and_skewed_matrices_are_refused(instrument, workspace):
+    with pytest.raises(WireError, match="determinant"):
+        decode_target(pack({"id": 1, "matrix": _improper(instrument)}), instrument, workspace)
+    T = instrument.fk(np.zeros(5))
+    T[0, 1] += 1e-3
+    with pytest.raises(WireError, match="orthonormal"):
+        decode_target(pack({"id": 1, "matrix": T.tolist()}), instrument, workspace)
+    T = instrument.fk(np.zeros(5))
+    T[3, 3] = 2.0
+    with pytest.raises(WireError, match=r"last row"):
+        decode_target(pack({"id": 1, "matrix": T.tolist()}), instrument, workspace)
+
+
+def test_slightly_outside_the_workspace_is_served_as_best_effort(instrument, workspace):
+    top = float(workspace.upper_mm[2])
+    r = decode_target(pack(valid(position=[0.0, 0.0, top + 5.0])), instrument, workspace)
+    assert r.base2target[2, 3] == pytest.approx(top + 5.0)
+
+
+def test_joint_states_are_checked(instrument):
+    q = decode_joint_state(msgpack.packb({"q": [1.0, 0, 0, 0, 0.88 + 1e-9]}), instrument)
+    assert q[4] == 0.88
+    with pytest.raises(WireError, match="outside the joint limits"):
+        decode_joint_state(msgpack.packb({"q": [25.0, 0, 0, 0, 0]}), instrument)
+    with pytest.raises(WireError, match="finite"):
+        decode_joint_state(msgpack.packb({"q": [float("nan"), 0, 0, 0, 0]}), instrument)
