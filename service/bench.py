@@ -11,9 +11,6 @@ from __future__ import annotations
 import json
 import os
 import platform
-import socket
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -25,23 +22,10 @@ import msgpack
 import numpy as np
 import zenoh
 
+from service import harness
 from service.kinematics import Instrument
 from service.rotations import quaternion_from_matrix
 from service.wire import ENCODING, pack
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _client(endpoint: str) -> zenoh.Config:
-    config = zenoh.Config()
-    config.insert_json5("mode", '"client"')
-    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    return config
 
 
 @dataclass
@@ -71,28 +55,20 @@ def bench_service(n: int = 300, connect: str | None = None, seed: int = 1, instr
                   prefix: str = "endo/ik") -> dict[str, Any]:
     """Measure; returns the numbers (µs) that :func:`service_table` prints."""
     inst = Instrument.default()
-    proc = None
+    service = None
     tmp = tempfile.TemporaryDirectory()
     if connect is None:
-        port = _free_port()
-        connect = f"tcp/127.0.0.1:{port}"
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--listen", connect, "--recordings", tmp.name,
-             "--log-level", "warning"], env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        deadline = time.monotonic() + 30
-        while True:
-            try:
-                with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                    break
-            except OSError:
-                if time.monotonic() > deadline or proc.poll() is not None:
-                    raise RuntimeError("service did not start") from None
-                time.sleep(0.05)
+        service = harness.start(Path(tmp.name) / "recordings", "--log-level", "warning", flush_seconds=1.0)
+        connect = f"tcp/127.0.0.1:{service.port}"
     key = f"{prefix}/{instrument_name}"
     rng = np.random.default_rng(seed)
     out: dict[str, Any] = {}
     try:
-        with zenoh.open(_client(connect)) as session:
+        config = zenoh.Config()
+        config.insert_json5("mode", '"client"')
+        config.insert_json5("connect/endpoints", json.dumps([connect]))
+        config.insert_json5("scouting/multicast/enabled", "false")
+        with zenoh.open(config) as session:
             waiter = _Waiter()
             session.declare_subscriber(f"{key}/result", waiter)
             querier = session.declare_querier(f"{key}/ping", timeout=5.0)
@@ -135,9 +111,8 @@ def bench_service(n: int = 300, connect: str | None = None, seed: int = 1, instr
                 out[f"{case}_solve_us"] = _percentiles(solve)
                 out[f"{case}_reached"] = statuses.count("reached") / len(statuses)
     finally:
-        if proc is not None:
-            proc.terminate()
-            proc.wait(timeout=10)
+        if service is not None:
+            harness.stop(service)
         tmp.cleanup()
     out["machine"] = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                       "cpus": os.cpu_count()}

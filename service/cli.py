@@ -159,6 +159,30 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from service.replay import ReplayTolerance, UnreadableRecording, replay, write_json
+    from service.solver import PolicySolver
+
+    paths = []
+    for p in args.recordings:
+        paths += sorted(p.glob("*.mcap")) if p.is_dir() else [p]
+    if not paths:
+        print("replay: no recordings given or found")
+        return 2
+    solver = None if args.check else PolicySolver.load(args.model)
+    tol = ReplayTolerance(q=args.tol_q, position_mm=args.tol_position_mm, orientation_deg=args.tol_orientation_deg,
+                          steps=args.tol_steps)
+    try:
+        report = replay(paths, solver, tol, check=args.check, progress=not args.no_progress)
+    except UnreadableRecording as err:
+        print(f"replay: cannot read {err}")
+        return 2
+    print(report.text(), end="")
+    if args.json is not None:
+        write_json(report, args.json)
+    return 1 if report.regression else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="endo-ik", description=__doc__.splitlines()[0] if __doc__ else None)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -211,6 +235,18 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a running service (default: start one on a free loopback port)")
     be.add_argument("--out", type=Path, default=None, help="folder for bench_service.md and .json")
     be.set_defaults(func=_cmd_bench)
+
+    rp = sub.add_parser("replay", help="re-solve recorded requests with today's model (or --check the recording)")
+    rp.add_argument("recordings", type=Path, nargs="+", help="MCAP files or folders of them")
+    rp.add_argument("--model", type=Path, default=None, help="ONNX policy (default: shipped)")
+    rp.add_argument("--check", action="store_true", help="verify the recording's own claims, without re-solving")
+    rp.add_argument("--tol-q", type=float, default=1e-6, help="joint difference that still matches (default 1e-6)")
+    rp.add_argument("--tol-position-mm", type=float, default=1e-6)
+    rp.add_argument("--tol-orientation-deg", type=float, default=1e-6)
+    rp.add_argument("--tol-steps", type=int, default=0, help="path length difference that still matches")
+    rp.add_argument("--json", type=Path, default=None, help="write the report as JSON")
+    rp.add_argument("--no-progress", action="store_true")
+    rp.set_defaults(func=_cmd_replay)
 
     ev = sub.add_parser("eval", help="the paper's evaluation protocol: solvers side by side on seeded targets")
     ev.add_argument("--solvers", default="dls", help="comma-separated solver names: dls, policy (default: dls)")

@@ -31,10 +31,13 @@ Two observation layouts exist:
     15     log10(goal_rot / 1°) / 3                         current tolerance
     ====== ================================================ =====================
 
-The step: ``q ← clamp(q + clip(a, -1, 1)·ε·s)`` with ``ε`` the per-joint step size (``step_size_rad``
+The step: ``q ← clamp(q + clip(a, -1, 1)·ε·s·g)`` with ``ε`` the per-joint step size (``step_size_rad``
 for rotational joints, ``trans_step_size_mm`` for the prismatic one) and ``s = 1`` (paper) or,
 with ``adaptive_step``, ``s = min(1, max(e_p / step_scale_position_mm, e_r / step_scale_orientation_deg))``:
 the step shrinks in proportion to the remaining error and never exceeds ``ε`` (the velocity limit).
+With ``gain_action`` the action has one more component ``a_g`` and ``g = gain_min^((1 − a_g)/2)`` (from
+``gain_min`` at ``a_g = −1`` to 1 at ``a_g = 1``): the policy may slow down where the error cannot shrink
+(an unreachable target's best effort); otherwise ``g = 1``.
 """
 
 from __future__ import annotations
@@ -67,6 +70,8 @@ class Formulation:
     :param goal_rot_deg: orientation tolerance (the paper's Goal_Rot).
     :param on_goal_num: consecutive steps on goal that count as reached (On_Goal_Num).
     :param max_steps: step budget of one solve (Max_Steps_Agent).
+    :param gain_action: one more action component scales the whole step down to ``gain_min``.
+    :param gain_min: the smallest step multiplier the gain action can choose.
     """
 
     observation: ObservationKind = "scaled"
@@ -79,6 +84,8 @@ class Formulation:
     goal_rot_deg: float = 0.01
     on_goal_num: int = 5
     max_steps: int = 300
+    gain_action: bool = False
+    gain_min: float = 0.01
 
     def __post_init__(self) -> None:
         if self.observation not in OBSERVATION_SIZE:
@@ -94,6 +101,10 @@ class Formulation:
     @property
     def observation_size(self) -> int:
         return OBSERVATION_SIZE[self.observation]
+
+    def action_size(self, instrument: Instrument) -> int:
+        """One component per joint, and the gain when ``gain_action``."""
+        return instrument.dof + int(self.gain_action)
 
     def with_tolerance(self, goal_size_mm: float, goal_rot_deg: float) -> Formulation:
         return replace(self, goal_size_mm=goal_size_mm, goal_rot_deg=goal_rot_deg)
@@ -192,7 +203,10 @@ def step(formulation: Formulation, instrument: Instrument, q: Array, action: Arr
     A non-finite action component moves nothing (it is treated as 0), so no command can become NaN.
     """
     a = np.clip(np.nan_to_num(np.asarray(action, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0), -1.0, 1.0)
-    delta = a * step_sizes(formulation, instrument) * step_scale(formulation, m)[:, None]
+    scale = step_scale(formulation, m)
+    if formulation.gain_action:
+        scale = scale * formulation.gain_min ** (0.5 * (1.0 - a[:, -1]))
+    delta = a[:, : instrument.dof] * step_sizes(formulation, instrument) * scale[:, None]
     return instrument.clamp(q + delta)
 
 

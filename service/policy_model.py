@@ -97,6 +97,10 @@ class OnnxPolicy:
         dim = session.get_inputs()[0].shape[-1]
         if dim != formulation.observation_size:
             raise ModelMismatchError(f"{where}: input width {dim}, formulation needs {formulation.observation_size}")
+        width = session.get_outputs()[0].shape[-1]
+        if width != formulation.action_size(instrument):
+            raise ModelMismatchError(f"{where}: output width {width}, formulation needs "
+                                     f"{formulation.action_size(instrument)}")
         return cls(session, ModelInfo(hashlib.sha256(data).hexdigest(), metadata), formulation)
 
     def loosest_tolerance(self) -> tuple[float, float]:

@@ -30,12 +30,14 @@ from __future__ import annotations
 import json
 import logging
 import os
+import struct
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
+import zstandard
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -189,6 +191,9 @@ def find_unfinished(folder: Path) -> list[Path]:
     return [p for p in sorted(folder.glob("*.mcap")) if not is_finished(p)]
 
 
+_READ_ERRORS = (McapError, EOFError, ValueError, OSError, KeyError, AssertionError, struct.error, zstandard.ZstdError)
+
+
 def read_complete_records(path: Path) -> tuple[list[Schema], list[Channel], list[Message], list[Metadata], bool]:
     """Every complete record of a possibly truncated file, in order; the flag says whether it was cut short."""
     schemas, channels, messages, metas = [], [], [], []
@@ -204,7 +209,8 @@ def read_complete_records(path: Path) -> tuple[list[Schema], list[Channel], list
                     messages.append(record)
                 elif isinstance(record, Metadata):
                     metas.append(record)
-        except (McapError, EOFError, ValueError, OSError, KeyError, AssertionError) as exc:
+        except _READ_ERRORS as exc:
+            # Whatever the cut broke (a length, a chunk, its compression), nothing after it is trustworthy.
             truncated = True
             log.debug("%s: stopped reading at %s", path, exc)
     return schemas, channels, messages, metas, truncated

@@ -23,7 +23,7 @@ def test_batched_env_produces_the_single_envs_transitions(config):
     batched = BatchedIKEnv(config, n)
     batched.seed(seed)
     rng = np.random.default_rng(0)
-    actions = rng.uniform(-1.2, 1.2, size=(steps, n, 5))
+    actions = rng.uniform(-1.2, 1.2, size=(steps, n, batched.action_space.shape[0]))
     singles = [IKEnv(config) for _ in range(n)]
     obs_b = batched.reset()
     obs_s = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(singles)])
@@ -61,7 +61,7 @@ def test_a_step_never_exceeds_the_step_size_nor_leaves_the_limits(config):
     eps = step_sizes(config.formulation, env.batch.instrument)
     for _ in range(200):
         q0 = env.batch.q[0].copy()
-        env.step(np.random.default_rng().uniform(-3, 3, 5))
+        env.step(np.random.default_rng().uniform(-3, 3, env.action_space.shape[0]))
         q1 = env.batch.q[0]
         assert np.all(np.abs(q1 - q0) <= eps + 1e-12)
         assert env.batch.instrument.within_limits(q1)
@@ -74,7 +74,7 @@ def test_episode_ends_when_on_goal_for_on_goal_num_steps(config):
     batch.base2target[0] = batch.instrument.fk(batch.q[0])  # put the target where the tip is
     batch.m = measure(batch.instrument, batch.q, batch.base2target)
     for k in range(1, config.formulation.on_goal_num + 1):
-        _, _, terminated, truncated, _ = env.step(np.zeros(5))
+        _, _, terminated, truncated, _ = env.step(np.zeros(env.action_space.shape[0]))
         assert terminated == (k == config.formulation.on_goal_num)
         assert not truncated
 
@@ -85,6 +85,6 @@ def test_episode_is_truncated_at_max_steps():
     env.reset(seed=6)
     env.batch.base2target[0][:3, 3] += 500.0  # unreachable: never on goal
     for k in range(1, config.formulation.max_steps + 1):
-        _, _, terminated, truncated, _ = env.step(np.zeros(5))
+        _, _, terminated, truncated, _ = env.step(np.zeros(env.action_space.shape[0]))
         assert not terminated
         assert truncated == (k == config.formulation.max_steps)

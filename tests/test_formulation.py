@@ -62,6 +62,17 @@ def test_adaptive_step_shrinks_with_the_error_and_never_exceeds_the_step_size(in
     assert np.all(instrument.within_limits(q_next))
 
 
+def test_the_gain_action_scales_the_whole_step_between_gain_min_and_one(instrument):
+    form = Formulation(adaptive_step=False, gain_action=True, gain_min=0.01)
+    assert form.action_size(instrument) == 6
+    q = np.tile([[10.0, 0.0, 0.0, 0.0, 0.0]], (3, 1))
+    m = measure(instrument, q, instrument.fk(np.zeros(5)))
+    a = np.array([[1.0, 1, 1, 1, 1, g] for g in (1.0, 0.0, -1.0)])
+    dq = step(form, instrument, q, a, m) - q
+    np.testing.assert_allclose(dq[:, 1], [0.05, 0.005, 0.0005])
+    np.testing.assert_allclose(dq[:, 0], [1.0, 0.1, 0.01])
+
+
 def test_non_finite_actions_move_nothing(instrument):
     form = Formulation(adaptive_step=False)
     q = np.array([[10.0, 0.1, 0.2, 0.3, 0.4]])

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.zenoh_helpers import _accepts, free_port
+from service.harness import accepts, free_port
 
 ROOT = Path(__file__).parents[1]
 
@@ -70,7 +70,7 @@ def test_the_images_install_start_and_health_commands_work_in_a_clean_venv(tmp_p
                             stdout=log, stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 60
-        while not _accepts(port):
+        while not accepts(port):
             assert proc.poll() is None and time.monotonic() < deadline, (tmp_path / "serve.log").read_text()
             time.sleep(0.1)
         health = [str(bin_ / d["health"][0]), *[c.replace(":7447", f":{port}") for c in d["health"][1:]]]

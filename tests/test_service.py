@@ -15,7 +15,7 @@ from service.kinematics import Instrument, orientation_error_deg, position_error
 from service.recorder import is_finished
 from service.rotations import quaternion_from_matrix
 from service.wire import check_schema, pack
-from tests.test_wire import BAD
+from service.wire_examples import BAD
 from tests.zenoh_helpers import client, query, start_service, stop_service
 
 INST = Instrument.default()

@@ -67,7 +67,8 @@ def test_exported_model_has_dynamic_batch_and_metadata(run):
     form = json.loads(meta["endo_ik.formulation"])
     assert form["goal_size_mm"] > 0 and form["step_size_rad"] > 0
     policy = OnnxPolicy.load(run.parent / "tiny.onnx", Instrument.default())
-    assert policy(np.zeros((7, 16), dtype=np.float32)).shape == (7, 5)
+    width = policy.formulation.action_size(Instrument.default())
+    assert policy(np.zeros((7, 16), dtype=np.float32)).shape == (7, width)
     assert np.all(np.abs(policy(np.random.default_rng(0).normal(size=(100, 16)).astype(np.float32))) <= 1.0)
 
 

@@ -21,6 +21,7 @@ from service.wire import (
     pack,
     schema,
 )
+from service.wire_examples import BAD, valid
 
 ROOT = Path(__file__).parents[1]
 
@@ -28,12 +29,6 @@ ROOT = Path(__file__).parents[1]
 @pytest.fixture(scope="module")
 def workspace(instrument):
     return Workspace.of(instrument)
-
-
-def valid(**over):
-    msg = {"id": "t1", "position": [0.0, 0.0, 46.5], "orientation": [0.0, 0.0, 1.0, 0.0]}
-    msg.update(over)
-    return msg
 
 
 @pytest.mark.parametrize("name", SCHEMA_NAMES)
@@ -70,42 +65,6 @@ def test_a_valid_target_decodes_to_its_pose(instrument, workspace):
     np.testing.assert_array_equal(by_matrix.base2target, T)
 
 
-def _improper(instrument):
-    T = instrument.fk(np.zeros(5))
-    T[:3, 0] *= -1
-    return T.tolist()
-
-
-BAD = [
-    ("random bytes", b"\xc1\xff\x00garbage", "payload", "not a valid msgpack"),
-    ("truncated msgpack", pack(valid())[:-3], "payload", "msgpack"),
-    ("trailing bytes", pack(valid()) + b"\x00", "payload", "trailing"),
-    ("not a map", pack([1, 2, 3]), "payload", "is not of type 'object'"),
-    ("missing id", pack({"position": [0, 0, 40], "orientation": [0, 0, 1, 0]}), "payload", "'id' is a required"),
-    ("bool id", pack(valid(id=True)), "id", ""),
-    ("string position", pack(valid(position="0,0,40")), "position", "is not of type 'array'"),
-    ("short position", pack(valid(position=[0, 0])), "position", "too short"),
-    ("NaN position", pack(valid(position=[0.0, float("nan"), 40.0])), "position", "finite"),
-    ("infinite quaternion", pack(valid(orientation=[0.0, 0.0, float("inf"), 0.0])), "orientation", "finite"),
-    ("non-unit quaternion", pack(valid(orientation=[0.0, 0.0, 1.2, 0.0])), "orientation", "norm 1.2"),
-    ("zero quaternion", pack(valid(orientation=[0.0, 0.0, 0.0, 0.0])), "orientation", "norm 0"),
-    ("position and matrix", pack(valid(matrix=np.eye(4).tolist())), "payload", ""),
-    ("orientation without position", pack({"id": 1, "orientation": [0, 0, 1, 0]}), "payload", ""),
-    ("extra field", pack(valid(colour="red")), "payload", "Additional properties"),
-    ("huge array", pack(valid(seed=[0.0] * 1000)), "payload", "msgpack"),
-    ("huge string", pack(valid(id="x" * 5000)), "payload", "msgpack"),
-    ("long id", pack(valid(id="x" * 300)), "id", ""),
-    ("oversized payload", b"\x00" * 20000, "payload", "at most"),
-    ("seed outside limits", pack(valid(seed=[5.0, 0.0, 0.95, 0.0, 0.0])), "seed[2]", "outside the joint limits"),
-    ("seed wrong length", pack(valid(seed=[5.0, 0.0])), "seed", "too short"),
-    ("NaN seed", pack(valid(seed=[5.0, 0.0, float("nan"), 0.0, 0.0])), "seed", "finite"),
-    ("far outside workspace", pack(valid(position=[0.0, 0.0, 900.0])), "position", "outside the workspace"),
-    ("negative tolerance", pack(valid(tolerance={"position_mm": -1.0})), "tolerance.position_mm", ""),
-    ("matrix 3x3", pack({"id": 1, "matrix": np.eye(3).tolist()}), "matrix", "too short"),
-    ("non-finite matrix", pack({"id": 1, "matrix": [[float("nan")] * 4] * 4}), "matrix", "finite"),
-]
-
-
 @pytest.mark.parametrize(("case", "payload", "field", "fragment"), BAD, ids=[b[0] for b in BAD])
 def test_bad_targets_are_refused_naming_the_field(instrument, workspace, case, payload, field, fragment):
     with pytest.raises(WireError) as err:
@@ -116,7 +75,9 @@ def test_bad_targets_are_refused_naming_the_field(instrument, workspace, case, p
 
 def test_improper_and_skewed_matrices_are_refused(instrument, workspace):
     with pytest.raises(WireError, match="determinant"):
-        decode_target(pack({"id": 1, "matrix": _improper(instrument)}), instrument, workspace)
+        mirrored = instrument.fk(np.zeros(5))
+        mirrored[:3, 0] *= -1
+        decode_target(pack({"id": 1, "matrix": mirrored.tolist()}), instrument, workspace)
     T = instrument.fk(np.zeros(5))
     T[0, 1] += 1e-3
     with pytest.raises(WireError, match="orthonormal"):

@@ -2,12 +2,7 @@
 
 from __future__ import annotations
 
-import json
-import os
 import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -18,80 +13,23 @@ from pathlib import Path
 import msgpack
 import zenoh
 
+from service.harness import ServiceProcess, accepts, client_config, free_port, start, stop
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _accepts(port: int) -> bool:
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-            return True
-    except OSError:
-        return False
+__all__ = ["Listener", "Service", "accepts", "client", "client_config", "free_port", "query", "start_service",
+           "stop_service"]
 
 
-def client_config(port: int) -> zenoh.Config:
-    config = zenoh.Config()
-    config.insert_json5("mode", '"client"')
-    config.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    return config
-
-
-@dataclass
-class Service:
-    proc: subprocess.Popen
-    port: int
-    recordings: Path
-    log_path: Path
-
-    def log(self) -> str:
-        return self.log_path.read_text()
+Service = ServiceProcess
 
 
 def start_service(tmp: Path, *extra: str, port: int | None = None, recordings: Path | None = None) -> Service:
-    """``endo-ik serve`` on a free loopback port; returns once its status queryable answers."""
-    port = port or free_port()
-    recordings = recordings or tmp / "recordings"
-    log_path = tmp / f"service-{port}-{time.monotonic_ns()}.log"
-    cmd = [sys.executable, "-m", "service.cli", "serve", "--listen", f"tcp/127.0.0.1:{port}",
-           "--recordings", str(recordings), "--flush-seconds", "0.2", *extra]
-    with log_path.open("w") as log:
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    service = Service(proc, port, recordings, log_path)
-    instrument = extra[extra.index("--instrument") + 1].split("=")[0] if "--instrument" in extra else "left"
-    deadline = time.monotonic() + 30
-    while not _accepts(port):
-        if proc.poll() is not None or time.monotonic() > deadline:
-            stop_service(service)
-            raise RuntimeError(f"service did not listen on {port} (exit {proc.returncode}):\n{service.log()}")
-        time.sleep(0.05)
-    with zenoh.open(client_config(port)) as session:
-        while time.monotonic() < deadline:
-            if proc.poll() is not None:
-                raise RuntimeError(f"service exited with {proc.returncode}:\n{service.log()}")
-            replies = list(session.get(f"endo/ik/{instrument}/status", timeout=1.0))
-            if any(r.ok is not None for r in replies):
-                return service
-            time.sleep(0.1)
-    stop_service(service)
-    raise RuntimeError(f"service did not answer within 30 s:\n{service.log()}")
+    """``endo-ik serve`` on a free loopback port, recording to ``tmp/recordings`` unless told otherwise."""
+    return start(recordings or tmp / "recordings", *extra, port=port,
+                 log_path=tmp / f"service-{time.monotonic_ns()}.log")
 
 
 def stop_service(service: Service, sig: int = signal.SIGTERM, timeout: float = 10.0) -> float:
-    """Send ``sig`` and wait; returns the seconds it took to exit."""
-    t0 = time.monotonic()
-    if service.proc.poll() is None:
-        service.proc.send_signal(sig)
-        try:
-            service.proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            service.proc.kill()
-            service.proc.wait()
-    return time.monotonic() - t0
+    return stop(service, sig, timeout)
 
 
 @dataclass

@@ -52,7 +52,7 @@ def parity_observations(config: TrainConfig, n: int, seed: int = 123) -> np.ndar
         env.set_tolerance(*config.curriculum.levels[level % len(config.curriculum.levels)])
         obs = env.reset()
         for _ in range(int(rng.integers(0, 40))):
-            env.step_async(rng.uniform(-1, 1, (env.num_envs, 5)))
+            env.step_async(rng.uniform(-1, 1, (env.num_envs, config.formulation.action_size(env.batch.instrument))))
             obs = env.step_wait()[0]
         chunks.append(obs)
         got += len(obs)

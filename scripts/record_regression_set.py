@@ -1,0 +1,105 @@
+"""Drive the real service through a scripted session and keep its recording as the regression set.
+
+    python scripts/record_regression_set.py [--out recordings/regression]
+
+The session (fixed seed): reachable targets by put and by query, from the last command, a seed and a
+measured joint state; unreachable targets with and without allow_approximate; every kind of bad input
+of service/wire_examples.py; a teleoperation stream of 300 small moves put as fast as possible (the
+service conflates it: drops are recorded). When a model is retrained, run this again and read
+`endo-ik replay` of the old set against the new model: that diff is what a reviewer reads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import zenoh
+
+from service import harness
+from service.kinematics import Instrument
+from service.rotations import quaternion_from_matrix
+from service.wire import ENCODING, pack
+from service.wire_examples import BAD
+
+INST = Instrument.default()
+
+
+def target(rid: str, q: np.ndarray, **extra: object) -> bytes:
+    T = INST.fk(q)
+    return pack({"id": rid, "position": T[:3, 3].tolist(),
+                 "orientation": quaternion_from_matrix(T[:3, :3]).tolist(), **extra})
+
+
+def session_script(session: zenoh.Session, key: str) -> dict[str, int]:
+    rng = np.random.default_rng(2026)
+    results: list[dict] = []
+    session.declare_subscriber(f"{key}/result", lambda s: results.append(msgpack.unpackb(s.payload.to_bytes())))
+    time.sleep(0.3)
+
+    def solve(payload: bytes) -> None:
+        list(session.get(f"{key}/solve", payload=payload, encoding=ENCODING, timeout=30.0))
+
+    def put_and_wait(payload: bytes, rid: str) -> None:
+        session.put(f"{key}/target", payload, encoding=ENCODING)
+        deadline = time.monotonic() + 30
+        while not any(r.get("id") == rid for r in results) and time.monotonic() < deadline:
+            time.sleep(0.005)
+
+    for i in range(10):
+        put_and_wait(target(f"reach-put-{i}", INST.random_q(rng)), f"reach-put-{i}")
+    for i in range(10):
+        solve(target(f"reach-query-{i}", INST.random_q(rng)))
+    for i in range(5):
+        solve(target(f"reach-seed-{i}", INST.random_q(rng), seed=INST.random_q(rng).tolist()))
+    session.put(f"{key}/joint_state", msgpack.packb({"q": INST.random_q(rng).tolist()}))
+    time.sleep(0.2)
+    for i in range(3):
+        solve(target(f"reach-measured-{i}", INST.random_q(rng)))
+    session.put(f"{key}/joint_state", msgpack.packb({"q": [99.0, 0, 0, 0, 0]}))  # refused: outside the limits
+    for i in range(5):
+        solve(target(f"far-{i}", INST.random_q(rng) * 1.2))
+    for i in range(5):
+        solve(target(f"far-approx-{i}", INST.random_q(rng) * 1.2, allow_approximate=True))
+    for _name, payload, _field, _fragment in BAD:
+        solve(payload)
+    session.put(f"{key}/target", BAD[0][1], encoding=ENCODING)
+    q = INST.random_q(rng)
+    put_and_wait(target("teleop-start", q), "teleop-start")
+    for i in range(300):  # a teleoperation stream, faster than the service solves: conflated
+        q = INST.clamp(q + rng.normal(0, [0.05, 0.003, 0.003, 0.003, 0.003]))
+        session.put(f"{key}/target", target(f"teleop-{i}", q), encoding=ENCODING)
+        time.sleep(0.0005)
+    put_and_wait(target("teleop-end", q), "teleop-end")
+    time.sleep(0.5)
+    return {"results": len(results)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("recordings/regression"))
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        service = harness.start(Path(tmp) / "rec", "--log-level", "warning")
+        try:
+            with zenoh.open(harness.client_config(service.port)) as session:
+                stats = session_script(session, "endo/ik/left")
+        finally:
+            harness.stop(service)
+        files = sorted((Path(tmp) / "rec").glob("*.mcap"))
+        assert len(files) == 1, files
+        args.out.mkdir(parents=True, exist_ok=True)
+        for old in args.out.glob("*.mcap"):
+            old.unlink()
+        dest = args.out / "session.mcap"
+        shutil.copy(files[0], dest)
+    print(f"wrote {dest} ({dest.stat().st_size} bytes, {stats['results']} results)")
+
+
+if __name__ == "__main__":
+    main()

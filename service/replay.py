@@ -1,0 +1,322 @@
+"""Replay recordings: re-solve every recorded request with today's model, or check the recording's own claims.
+
+A recording (see :mod:`service.recorder`) groups records by their MCAP ``sequence``: a request's bytes,
+its start state, its joint commands, its result, a rejection or a drop. Replay reads every complete
+record (a file cut short by a crash replays up to its last complete chunk), then for each request:
+
+- **re-solve** (default): decode the recorded bytes with today's validator and solve from the recorded
+  start state with the recorded tolerance; compare status, final q, errors and path length (steps)
+  with the recorded result. A rejected request must be rejected again, for the same reason.
+- **check** (``--check``): recompute the forward kinematics of every recorded joint command and result
+  and verify what the recording claims: q finite and inside the limits, the reported errors those q
+  gives against the recorded target, ``reached`` within the recorded tolerance, consecutive path steps
+  within the step size, the last command equal to the result, nothing commanded for a refused,
+  failed or (without ``allow_approximate``) unreachable request.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from service.formulation import Formulation, step_sizes
+from service.kinematics import Instrument, orientation_error_deg, position_error_mm
+from service.recorder import read_complete_records
+from service.solver import PolicySolver, Tolerance
+from service.wire import WireError, Workspace, decode_target
+
+
+class UnreadableRecording(Exception):
+    """A file that holds no MCAP data at all (not MCAP, or cut before its first record)."""
+
+
+@dataclass
+class Request:
+    """Everything recorded under one sequence number."""
+
+    file: str
+    sequence: int
+    instrument: str
+    source: str | None = None
+    payload: bytes | None = None
+    start: dict[str, Any] | None = None
+    commands: list[dict[str, Any]] = field(default_factory=list)
+    result: dict[str, Any] | None = None
+    rejected: dict[str, Any] | None = None
+    dropped: dict[str, Any] | None = None
+
+
+@dataclass
+class Recording:
+    path: Path
+    truncated: bool
+    metadata: dict[str, dict[str, str]]
+    requests: list[Request]
+
+
+def read_recording(path: Path) -> Recording:
+    """Group a recording's records by request.
+
+    :raises UnreadableRecording: when the file holds no MCAP record at all.
+    """
+    try:
+        _, channels, messages, metas, truncated = read_complete_records(path)
+    except OSError as exc:
+        raise UnreadableRecording(f"{path}: {exc}") from None
+    if not channels and not metas:
+        raise UnreadableRecording(f"{path}: no MCAP records (not an MCAP file, or cut before its first record)")
+    by_channel = {c.id: c for c in channels}
+    requests: dict[tuple[str, int], Request] = {}
+    for m in messages:
+        channel = by_channel.get(m.channel_id)
+        if channel is None:
+            continue
+        parts = channel.topic.strip("/").split("/")
+        if len(parts) != 3 or parts[0] != "endo_ik":
+            continue
+        instrument, kind = parts[1], parts[2]
+        req = requests.setdefault((instrument, m.sequence), Request(path.name, m.sequence, instrument))
+        if kind == "request":
+            req.payload, req.source = m.data, channel.metadata.get("source")
+            continue
+        body = msgpack.unpackb(m.data)
+        if kind == "start":
+            req.start = body
+        elif kind == "joints":
+            req.commands.append(body)
+        elif kind == "result":
+            req.result = body
+        elif kind == "rejected":
+            req.rejected = body
+        elif kind == "dropped":
+            req.dropped = body
+    metadata = {meta.name: dict(meta.metadata) for meta in metas}
+    return Recording(path, truncated, metadata, sorted(requests.values(), key=lambda r: r.sequence))
+
+
+@dataclass(frozen=True)
+class ReplayTolerance:
+    """How far a re-solve may differ and still count as matching.
+
+    :param q: largest joint difference (mm or rad).
+    :param position_mm: largest difference of the position error.
+    :param orientation_deg: largest difference of the orientation error.
+    :param steps: largest difference in path length.
+    """
+
+    q: float = 1e-6
+    position_mm: float = 1e-6
+    orientation_deg: float = 1e-6
+    steps: int = 0
+
+
+@dataclass
+class Outcome:
+    """One request's verdict: ``identical``, ``within``, ``changed``, ``dropped``, ``incomplete``."""
+
+    file: str
+    sequence: int
+    instrument: str
+    id: Any
+    verdict: str
+    detail: str = ""
+
+
+def _num(x: Any) -> float:
+    return float("nan") if x is None else float(x)
+
+
+def replay_request(req: Request, solver: PolicySolver, workspace: Workspace, tol: ReplayTolerance) -> Outcome:
+    rid = req.result.get("id") if req.result else None
+    base = Outcome(req.file, req.sequence, req.instrument, rid, "")
+    if req.dropped is not None and req.result is None:
+        base.verdict, base.detail = "dropped", "dropped by conflation when recorded"
+        return base
+    if req.payload is None or req.result is None:
+        base.verdict, base.detail = "incomplete", "request or result missing (recording cut short?)"
+        return base
+    old = req.result
+    try:
+        request = decode_target(req.payload, solver.instrument, workspace)
+    except WireError as err:
+        if old["status"] != "rejected":
+            base.verdict, base.detail = "changed", f"now rejected ({err}); recorded {old['status']}"
+        elif old["message"] != str(err):
+            base.verdict = "changed"
+            base.detail = f"rejected for another reason: now {err!s}; recorded {old['message']}"
+        else:
+            base.verdict = "identical"
+        return base
+    if old["status"] == "rejected":
+        base.verdict, base.detail = "changed", f"now accepted; recorded rejected ({old['message']})"
+        return base
+    if req.start is None:
+        base.verdict, base.detail = "incomplete", "no start record"
+        return base
+    q_start = np.array(req.start["q_start"], dtype=np.float64)
+    t = req.start["tolerance"]
+    r = solver.solve(request.base2target, q_start, tolerance=Tolerance(t["position_mm"], t["orientation_deg"]))
+    old_q = np.array(old["q"], dtype=np.float64)
+    dq = float(np.max(np.abs(r.q - old_q)))
+    dpos = abs(r.position_error_mm - _num(old["position_error_mm"]))
+    drot = abs(r.orientation_error_deg - _num(old["orientation_error_deg"]))
+    dsteps = r.steps - int(old["steps"])
+    if r.status == old["status"] and dq == 0.0 and dpos == 0.0 and drot == 0.0 and dsteps == 0:
+        base.verdict = "identical"
+        return base
+    differences = []
+    if r.status != old["status"]:
+        differences.append(f"status {old['status']} → {r.status}")
+    if dq > 0:
+        differences.append(f"max Δq {dq:.3g}")
+    if dpos > 0 or drot > 0:
+        differences.append(f"Δerror {dpos:.3g} mm, {drot:.3g}°")
+    if dsteps:
+        differences.append(f"steps {old['steps']} → {r.steps}")
+    within = (r.status == old["status"] and dq <= tol.q and dpos <= tol.position_mm
+              and drot <= tol.orientation_deg and abs(dsteps) <= tol.steps)
+    base.verdict, base.detail = ("within" if within else "changed"), "; ".join(differences)
+    return base
+
+
+def check_request(req: Request, instrument: Instrument, workspace: Workspace,
+                  formulation: Formulation | None) -> list[str]:
+    """Problems with what the recording claims for one request (empty: consistent)."""
+    problems: list[str] = []
+    res = req.result
+    if res is None:
+        return problems
+    qs = [np.array(c["q"], dtype=np.float64) for c in req.commands]
+    for c, q in zip(req.commands, qs, strict=True):
+        if not (np.all(np.isfinite(q)) and instrument.within_limits(q)):
+            problems.append(f"command step {c['step']}: q {q.tolist()} non-finite or outside the limits")
+    if res["status"] in ("rejected", "failed") or (res["status"] == "unreachable" and not res.get("commanded")):
+        if req.commands:
+            problems.append(f"{len(req.commands)} joint commands for a {res['status']} request that must not move")
+        return problems
+    if req.payload is None:
+        return problems
+    try:
+        request = decode_target(req.payload, instrument, workspace)
+    except WireError as err:
+        return [f"recorded as {res['status']} but the recorded request is invalid: {err}"]
+    q = np.array(res["q"], dtype=np.float64)
+    if not (np.all(np.isfinite(q)) and instrument.within_limits(q)):
+        problems.append(f"result q {q.tolist()} non-finite or outside the limits")
+        return problems
+    T = instrument.fk(q)
+    pos = float(position_error_mm(T, request.base2target))
+    rot = float(orientation_error_deg(T, request.base2target))
+    if abs(pos - res["position_error_mm"]) > 1e-9 or abs(rot - res["orientation_error_deg"]) > 1e-9:
+        problems.append(f"reported errors {res['position_error_mm']:.6g} mm, {res['orientation_error_deg']:.6g}° "
+                        f"but q gives {pos:.6g} mm, {rot:.6g}°")
+    if res["status"] == "reached" and req.start is not None:
+        t = req.start["tolerance"]
+        if pos > t["position_mm"] or rot > t["orientation_deg"]:
+            problems.append(f"reached but {pos:.3g} mm, {rot:.3g}° exceed the tolerance {t}")
+    if res.get("commanded"):
+        if not req.commands:
+            problems.append("result says commanded, no joint command recorded")
+        elif not np.array_equal(qs[-1], q) or not req.commands[-1]["final"]:
+            problems.append("the last joint command is not the result's q marked final")
+    if formulation is not None and len(qs) > 1:
+        eps = step_sizes(formulation, instrument)
+        jumps = np.abs(np.diff(np.array(qs), axis=0)) - eps
+        if np.any(jumps > 1e-9):
+            k = int(np.argwhere(jumps > 1e-9)[0][0])
+            problems.append(f"path step {req.commands[k + 1]['step']} moves more than the step size {eps.tolist()}")
+    return problems
+
+
+@dataclass
+class Report:
+    files: list[dict[str, Any]]
+    outcomes: list[Outcome]
+    check_problems: list[dict[str, Any]]
+    mode: str
+
+    def counts(self) -> dict[str, int]:
+        out: dict[str, int] = {"requests": len(self.outcomes)}
+        for o in self.outcomes:
+            out[o.verdict] = out.get(o.verdict, 0) + 1
+        return out
+
+    @property
+    def regression(self) -> bool:
+        return any(o.verdict == "changed" for o in self.outcomes) or bool(self.check_problems)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"mode": self.mode, "files": self.files, "summary": self.counts(),
+                "outcomes": [asdict(o) for o in self.outcomes], "check_problems": self.check_problems}
+
+    def text(self) -> str:
+        lines = []
+        for f in self.files:
+            note = " (cut short: replayed up to its last complete chunk)" if f["truncated"] else ""
+            lines.append(f"{f['file']}: {f['requests']} requests, recorded with {f['model']}{note}")
+        changed = [o for o in self.outcomes if o.verdict in ("changed", "within")]
+        if changed:
+            lines += ["", "| file | seq | instrument | id | verdict | how |", "|---|---|---|---|---|---|"]
+            lines += [f"| {o.file} | {o.sequence} | {o.instrument} | {o.id} | {o.verdict} | {o.detail} |"
+                      for o in changed]
+        if self.check_problems:
+            lines += ["", "| file | seq | id | problem |", "|---|---|---|---|"]
+            lines += [f"| {p['file']} | {p['sequence']} | {p['id']} | {p['problem']} |" for p in self.check_problems]
+        c = self.counts()
+        keys = ("identical", "within", "changed", "dropped", "incomplete")
+        summary = ", ".join(f"{c.get(k, 0)} {k}" for k in keys)
+        if self.mode == "check":
+            summary = f"{len(self.check_problems)} problems in {c['requests']} requests"
+        lines += ["", f"{self.mode}: {c['requests']} requests: {summary}",
+                  "REGRESSION" if self.regression else "OK: everything matches"]
+        return "\n".join(lines) + "\n"
+
+
+def _formulation(meta: dict[str, dict[str, str]], instrument: str) -> Formulation | None:
+    text = meta.get("endo_ik", {}).get(f"formulation.{instrument}")
+    return Formulation.from_json(text) if text else None
+
+
+def replay(paths: Iterable[Path], solver: PolicySolver | None, tolerance: ReplayTolerance, check: bool,
+           progress: bool = False) -> Report:
+    """Replay (``solver`` given) or check (``check``) every request of every recording.
+
+    :raises UnreadableRecording: when a file cannot be read at all.
+    """
+    from tqdm import tqdm
+
+    recordings = [read_recording(Path(p)) for p in paths]
+    instrument = solver.instrument if solver is not None else Instrument.default()
+    workspace = Workspace.of(instrument)
+    outcomes: list[Outcome] = []
+    problems: list[dict[str, Any]] = []
+    files = []
+    total = sum(len(r.requests) for r in recordings)
+    with tqdm(total=total, desc="replay", unit="req", disable=not progress) as bar:
+        for rec in recordings:
+            models = sorted({v for k, v in rec.metadata.get("endo_ik", {}).items() if k.startswith("model.")})
+            files.append({"file": rec.path.name, "requests": len(rec.requests), "truncated": rec.truncated,
+                          "model": ", ".join(models) or "unknown model"})
+            for req in rec.requests:
+                bar.update(1)
+                if req.payload is None and req.result is None and req.rejected is not None:
+                    continue  # a refused joint state: not a request
+                if check:
+                    rid = req.result.get("id") if req.result else None
+                    for p in check_request(req, instrument, workspace, _formulation(rec.metadata, req.instrument)):
+                        problems.append({"file": req.file, "sequence": req.sequence, "id": rid, "problem": p})
+                    outcomes.append(Outcome(req.file, req.sequence, req.instrument, rid, "checked"))
+                else:
+                    assert solver is not None
+                    outcomes.append(replay_request(req, solver, workspace, tolerance))
+    return Report(files, outcomes, problems, "check" if check else "replay")
+
+
+def write_json(report: Report, path: Path) -> None:
+    path.write_text(json.dumps(report.to_json(), indent=2, default=str) + "\n")
