@@ -23,6 +23,7 @@ from service.kinematics import Instrument
 from service.node import InstrumentNode, InstrumentSettings, _Sequence
 from service.recorder import Recorder, RecorderConfig
 from service.solver import PolicySolver
+from service.viz import LiveViz
 
 log = logging.getLogger("endo_ik.serve")
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -83,6 +84,7 @@ class ServiceConfig:
     flush_seconds: float = 1.0
     summary_seconds: float = 10.0
     instrument_description: Path | None = None
+    viz: bool = True
 
     def __post_init__(self) -> None:
         if not self.prefix or self.prefix.startswith("/") or self.prefix.endswith("/") or any(
@@ -130,12 +132,13 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
     recorder = Recorder(RecorderConfig(config.recordings, config.rotate_bytes, config.rotate_seconds,
                                        config.flush_seconds), _metadata(config, solvers)).start()
     nodes: list[InstrumentNode] = []
+    viz = LiveViz(recorder, {name: s.instrument for name, s in solvers.items()}).start() if config.viz else None
     session = zenoh.open(config.zenoh.build())
     try:
         sequence = _Sequence()
         for spec in config.instruments:
             nodes.append(InstrumentNode(InstrumentSettings(spec.name), solvers[spec.name], session, config.prefix,
-                                        recorder, sequence).start())
+                                        recorder, sequence, viz).start())
         log.info("endo-ik %s ready: zenoh %s, listen %s, connect %s, prefix %s, recordings %s",
                  service_version(), config.zenoh.mode, list(config.zenoh.listen), list(config.zenoh.connect),
                  config.prefix, config.recordings)
@@ -155,6 +158,8 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
     finally:
         for node in nodes:
             node.close()
+        if viz is not None:
+            viz.close()
         recorder.close()
         session.close()
         log.info("stopped; recordings: %s", ", ".join(str(p) for p in recorder.files))

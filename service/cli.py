@@ -100,6 +100,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
                                 config_file=config_file, scout=args.scout),
             flush_seconds=args.flush_seconds, rotate_bytes=args.rotate_mb * 1024 * 1024,
             rotate_seconds=args.rotate_minutes * 60.0, instrument_description=args.description,
+            viz=not args.no_viz,
         )
     except ValueError as err:
         raise SystemExit(str(err)) from None
@@ -169,6 +170,14 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if not paths:
         print("replay: no recordings given or found")
         return 2
+    if args.export_foxglove is not None:
+        from service.viz import export_foxglove
+
+        if len(paths) != 1:
+            raise SystemExit("--export-foxglove: give exactly one recording")
+        added = export_foxglove(paths[0], args.export_foxglove)
+        print(f"wrote {args.export_foxglove}: the recording and {added} viewer messages (open it in Foxglove)")
+        return 0
     solver = None if args.check else PolicySolver.load(args.model)
     tol = ReplayTolerance(q=args.tol_q, position_mm=args.tol_position_mm, orientation_deg=args.tol_orientation_deg,
                           steps=args.tol_steps)
@@ -202,6 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--rotate-mb", type=int, default=256, help="start a new recording past this size (default 256)")
     sv.add_argument("--rotate-minutes", type=float, default=60.0, help="start a new recording past this age")
     sv.add_argument("--description", type=Path, default=None, help="instrument description JSON (default: shipped)")
+    sv.add_argument("--no-viz", action="store_true", help="record the raw channels only (no Foxglove channels)")
     sv.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     sv.set_defaults(func=_cmd_serve)
 
@@ -245,6 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--tol-orientation-deg", type=float, default=1e-6)
     rp.add_argument("--tol-steps", type=int, default=0, help="path length difference that still matches")
     rp.add_argument("--json", type=Path, default=None, help="write the report as JSON")
+    rp.add_argument("--export-foxglove", type=Path, default=None, metavar="OUT.mcap",
+                    help="write a copy of the recording with Foxglove channels (3D frames, poses, plots) derived")
     rp.add_argument("--no-progress", action="store_true")
     rp.set_defaults(func=_cmd_replay)
 

@@ -148,6 +148,23 @@ class Instrument:
         tips = self.fk_batch(np.atleast_2d(q))
         return tips[0] if q.ndim == 1 else tips
 
+    def link_frames(self, q: Array) -> Array:
+        """Frame of every link after its joint, then the tip: ``(5,) -> (6, 4, 4)``, ``base2link_j``.
+
+        For viewers (Foxglove's 3D panel draws the chain from these).
+        """
+        q = check_finite_array(q, "q", (self.dof,), batch=False)
+        before, tip = self._frames(q[None])
+        phi, t = self._joint_parts(q[None])
+        after = []
+        for j in range(self.dof):
+            part = np.eye(4)
+            c, s = np.cos(phi[0, j]), np.sin(phi[0, j])
+            part[:2, :2] = [[c, -s], [s, c]]
+            part[:3, 3] = t[0, j]
+            after.append(before[0, j] @ part)
+        return np.stack([*after, tip[0]])
+
     def fk_batch(self, q: Array) -> Array:
         """Tip poses ``(N, 4, 4)`` of ``q`` ``(N, 5)`` that the caller has checked (hot loops)."""
         return self._frames(q)[1]

@@ -21,6 +21,7 @@ import zenoh
 from service.kinematics import orientation_error_deg, position_error_mm
 from service.recorder import Recorder
 from service.solver import PolicySolver, SolveResult, Tolerance
+from service.viz import LiveViz, VizJob
 from service.wire import (
     ENCODING,
     TargetRequest,
@@ -83,9 +84,10 @@ class InstrumentNode:
 
     def __init__(
         self, settings: InstrumentSettings, solver: PolicySolver, session: zenoh.Session, prefix: str,
-        recorder: Recorder, sequence: _Sequence,
+        recorder: Recorder, sequence: _Sequence, viz: LiveViz | None = None,
     ) -> None:
         self.settings, self.solver, self.session, self.recorder = settings, solver, session, recorder
+        self.viz = viz
         self.name = settings.name
         self.instrument = solver.instrument
         self.workspace = Workspace.of(self.instrument)
@@ -297,13 +299,18 @@ class InstrumentNode:
                 and orientation_error_deg(tip, request.base2target) <= self.settings.near_orientation_deg)
         steps = [len(path) - 1] if near or len(path) == 1 else range(1, len(path))
         last = len(path) - 1
+        sent = []
         for k in steps:
+            stamp = time.time_ns()
             data = pack({"id": request.id, "step": int(k), "q": floats(path[k]), "final": k == last,
-                         "stamp_ns": time.time_ns()})
+                         "stamp_ns": stamp})
             self._pub_joints.put(data)
             self.recorder.write(self.name, "joints", data, item.sequence)
             self.counters.commands += 1
+            sent.append((int(k), path[k], stamp))
         self.last_commanded = path[-1].copy()
+        if self.viz is not None:
+            self.viz.submit(VizJob(self.name, item.sequence, request.base2target, request.id, sent))
         return True
 
     # -- helpers ----------------------------------------------------------------------------------

@@ -156,6 +156,24 @@ class Recorder:
                 self._close()
                 self._open()
 
+    def write_json(self, topic_name: str, schema_name: str, schema_body: dict, data: bytes, sequence: int,
+                   log_time_ns: int) -> None:
+        """Record a JSON message (a derived, human-facing channel) with its JSON Schema."""
+        with self._lock:
+            if self._writer is None:
+                return
+            key = (topic_name, "json")
+            if key not in self._channels:
+                if schema_name not in self._schemas:
+                    self._schemas[schema_name] = self._writer.register_schema(
+                        name=schema_name, encoding=SCHEMA_ENCODING, data=json.dumps(schema_body).encode())
+                self._channels[key] = self._writer.register_channel(
+                    topic=topic_name, message_encoding="json", schema_id=self._schemas[schema_name],
+                    metadata={"units": "m (Foxglove)" if schema_name.startswith("foxglove.") else "mm, rad, deg"})
+            self._writer.add_message(self._channels[key], log_time=log_time_ns, data=data, publish_time=log_time_ns,
+                                     sequence=sequence & 0xFFFFFFFF)
+            self.messages_written += 1
+
     def flush(self) -> None:
         """Close the open chunk and write it to disk now."""
         with self._lock:

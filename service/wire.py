@@ -238,7 +238,7 @@ class Workspace:
         return f"{lo[0]}…{hi[0]}, y {lo[1]}…{hi[1]}, z {lo[2]}…{hi[2]} mm"
 
 
-def pack(message: dict[str, Any]) -> bytes:
+def pack(message: Any) -> bytes:
     """A message to msgpack bytes (floats as float64)."""
     data: bytes = msgpack.packb(message, use_bin_type=True)
     return data

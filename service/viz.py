@@ -1,0 +1,213 @@
+"""Channels a person can look at: Foxglove's 3D and plot panels, derived from the raw recording.
+
+For every joint command (and every result) of a request: the instrument's link frames
+(``foxglove.FrameTransforms``, ``<instrument>/base`` → ``<instrument>/link_1`` … ``/tip``), the tip
+pose and the target pose (``foxglove.PoseInFrame``), and a plot-friendly row of joint values and
+errors (``endo_ik.PlotPoint``). JSON messages with JSON Schemas. **Lengths in metres** in the Foxglove
+messages, as Foxglove's 3D panel expects; the plot row keeps mm, rad and degrees, named in its fields.
+
+The service writes them beside the raw channels as it records (from a background thread, off the
+request path); ``endo-ik replay --export-foxglove`` derives them from any old recording.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.kinematics import Array, Instrument, orientation_error_deg, position_error_mm
+from service.rotations import quaternion_from_matrix
+
+log = logging.getLogger("endo_ik.viz")
+MM_TO_M = 1e-3
+
+JOINT_FIELDS = ("q1_mm", "q2_rad", "q3_rad", "q4_rad", "q5_rad")
+_TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
+_VEC = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
+_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "foxglove.FrameTransforms": {
+        "title": "foxglove.FrameTransforms", "type": "object",
+        "properties": {"transforms": {"type": "array", "items": {
+            "type": "object",
+            "properties": {"timestamp": _TIME, "parent_frame_id": {"type": "string"},
+                           "child_frame_id": {"type": "string"}, "translation": _VEC, "rotation": _QUAT}}}}},
+    "foxglove.PoseInFrame": {
+        "title": "foxglove.PoseInFrame", "type": "object",
+        "properties": {"timestamp": _TIME, "frame_id": {"type": "string"},
+                       "pose": {"type": "object", "properties": {"position": _VEC, "orientation": _QUAT}}}},
+    "endo_ik.PlotPoint": {
+        "title": "endo_ik.PlotPoint", "type": "object",
+        "properties": {"id": {"type": ["string", "integer", "null"]}, "step": {"type": "integer"},
+                       **{f: {"type": "number"} for f in JOINT_FIELDS},
+                       "position_error_mm": {"type": "number"}, "orientation_error_deg": {"type": "number"}}},
+}
+TOPICS = {"tf": "foxglove.FrameTransforms", "tip": "foxglove.PoseInFrame", "target": "foxglove.PoseInFrame",
+          "plot": "endo_ik.PlotPoint"}
+
+
+def viz_topic(instrument: str, kind: str) -> str:
+    return f"/endo_ik/{instrument}/viz/{kind}"
+
+
+def _stamp(ns: int) -> dict[str, int]:
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def _pose(T: Array) -> dict[str, Any]:
+    p = T[:3, 3] * MM_TO_M
+    q = quaternion_from_matrix(T[:3, :3])
+    return {"position": dict(zip("xyz", map(float, p), strict=True)),
+            "orientation": dict(zip("xyzw", map(float, q), strict=True))}
+
+
+def frame_transforms(instrument: Instrument, name: str, q: Array, stamp_ns: int) -> dict[str, Any]:
+    frames = instrument.link_frames(q)
+    names = [f"{name}/link_{j + 1}" for j in range(instrument.dof)] + [f"{name}/tip"]
+    transforms, parent, parent_T = [], f"{name}/base", np.eye(4)
+    for child, T in zip(names, frames, strict=True):
+        rel = np.linalg.inv(parent_T) @ T
+        pose = _pose(rel)
+        transforms.append({"timestamp": _stamp(stamp_ns), "parent_frame_id": parent, "child_frame_id": child,
+                           "translation": pose["position"], "rotation": pose["orientation"]})
+        parent, parent_T = child, T
+    return {"transforms": transforms}
+
+
+def derive(instrument: Instrument, name: str, base2target: Array | None, rid: Any,
+           steps: list[tuple[int, Array, int]]) -> list[tuple[str, int, bytes]]:
+    """Viewer messages of one request: ``(topic, log_time_ns, json bytes)``.
+
+    :param steps: ``(step index, q (5,), stamp_ns)`` of every joint command (or the result's q).
+    """
+    out: list[tuple[str, int, bytes]] = []
+    if base2target is not None and steps:
+        msg = {"timestamp": _stamp(steps[0][2]), "frame_id": f"{name}/base", "pose": _pose(base2target)}
+        out.append((viz_topic(name, "target"), steps[0][2], json.dumps(msg).encode()))
+    for k, q, stamp in steps:
+        tip = instrument.fk(q)
+        out.append((viz_topic(name, "tf"), stamp, json.dumps(frame_transforms(instrument, name, q, stamp)).encode()))
+        out.append((viz_topic(name, "tip"), stamp, json.dumps(
+            {"timestamp": _stamp(stamp), "frame_id": f"{name}/base", "pose": _pose(tip)}).encode()))
+        row: dict[str, Any] = {"id": rid, "step": int(k)}
+        row.update({f: float(v) for f, v in zip(JOINT_FIELDS, q, strict=True)})
+        if base2target is not None:
+            row["position_error_mm"] = float(position_error_mm(tip, base2target))
+            row["orientation_error_deg"] = float(orientation_error_deg(tip, base2target))
+        out.append((viz_topic(name, "plot"), stamp, json.dumps(row).encode()))
+    return out
+
+
+@dataclass
+class VizJob:
+    instrument: str
+    sequence: int
+    base2target: Array | None
+    rid: Any
+    steps: list[tuple[int, Array, int]]
+
+
+class LiveViz:
+    """Derives viewer channels in a background thread and writes them through the recorder.
+
+    A bounded queue: under a flood the viewer channels skip requests (counted), the raw channels never do.
+    """
+
+    def __init__(self, recorder: Any, instruments: dict[str, Instrument], maxsize: int = 256) -> None:
+        self.recorder, self.instruments = recorder, instruments
+        self._queue: queue.Queue[VizJob | None] = queue.Queue(maxsize=maxsize)
+        self.skipped = 0
+        self._thread = threading.Thread(target=self._run, name="viz", daemon=True)
+
+    def start(self) -> LiveViz:
+        self._thread.start()
+        return self
+
+    def submit(self, job: VizJob) -> None:
+        try:
+            self._queue.put_nowait(job)
+        except queue.Full:
+            self.skipped += 1
+
+    def _run(self) -> None:
+        while (job := self._queue.get()) is not None:
+            try:
+                for topic, stamp, data in derive(self.instruments[job.instrument], job.instrument, job.base2target,
+                                                 job.rid, job.steps):
+                    name = TOPICS[topic.rsplit("/", 1)[1]]
+                    self.recorder.write_json(topic, name, SCHEMAS[name], data, job.sequence, stamp)
+            except Exception:
+                log.exception("viewer channels for request %d failed", job.sequence)
+
+    def close(self) -> None:
+        try:
+            self._queue.put(None, timeout=1.0)
+        except queue.Full:
+            pass
+        self._thread.join(timeout=1.0)
+
+
+def export_foxglove(src: Path, dst: Path) -> int:
+    """Copy the recording ``src`` to ``dst`` with the viewer channels derived; returns messages added.
+
+    The instrument is the one the recording's metadata describes (else the shipped one).
+    """
+    from mcap.writer import CompressionType, Writer
+
+    from service.description import parse_description
+    from service.recorder import read_complete_records
+    from service.replay import read_recording
+    from service.wire import WireError, Workspace, decode_target
+
+    schemas, channels, messages, metas, _ = read_complete_records(src)
+    rec = read_recording(src)
+    described = rec.metadata.get("endo_ik", {}).get("instrument_description")
+    instrument = Instrument(parse_description(json.loads(described))) if described else Instrument.default()
+    workspace = Workspace.of(instrument)
+    derived: list[tuple[str, int, int, bytes]] = []
+    for req in rec.requests:
+        if req.result is None or req.payload is None:
+            continue
+        try:
+            target = decode_target(req.payload, instrument, workspace).base2target
+        except WireError:
+            continue
+        if req.commands:
+            steps = [(int(c["step"]), np.array(c["q"], dtype=np.float64), int(c["stamp_ns"])) for c in req.commands]
+        elif req.result.get("q") is not None:
+            steps = [(int(req.result["steps"]), np.array(req.result["q"], dtype=np.float64),
+                      int(req.result.get("stamp_ns", 0)))]
+        else:
+            continue
+        derived += [(t, req.sequence, ts, d) for t, ts, d in derive(instrument, req.instrument, target,
+                                                                    req.result.get("id"), steps)]
+    with dst.open("wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="", library="endo-ik export-foxglove")
+        for meta in metas:
+            w.add_metadata(meta.name, meta.metadata)
+        sid = {s.id: w.register_schema(s.name, s.encoding, s.data) for s in schemas if s.name not in SCHEMAS}
+        keep = {c.id: c for c in channels if "/viz/" not in c.topic}
+        cid = {c.id: w.register_channel(c.topic, c.message_encoding, sid.get(c.schema_id, 0), c.metadata)
+               for c in keep.values()}
+        for m in messages:
+            if m.channel_id in cid:
+                w.add_message(cid[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
+        viz_sid = {name: w.register_schema(name, "jsonschema", json.dumps(body).encode())
+                   for name, body in SCHEMAS.items()}
+        viz_cid: dict[str, int] = {}
+        for topic, seq, stamp, data in derived:
+            if topic not in viz_cid:
+                name = TOPICS[topic.rsplit("/", 1)[1]]
+                units = "m (Foxglove)" if name.startswith("foxglove.") else "mm, rad, deg"
+                viz_cid[topic] = w.register_channel(topic, "json", viz_sid[name], {"units": units})
+            w.add_message(viz_cid[topic], stamp, data, stamp, seq & 0xFFFFFFFF)
+        w.finish()
+    return len(derived)

@@ -1,0 +1,78 @@
+"""Viewer channels: Foxglove's frames and poses agree with the kinematics; live and exported."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import msgpack
+import numpy as np
+from mcap.reader import make_reader
+
+from service.cli import main
+from service.rotations import matrix_from_quaternion
+from service.wire import pack
+from tests.zenoh_helpers import client, query, start_service, stop_service
+
+REGRESSION = Path(__file__).parents[1] / "recordings" / "regression" / "session.mcap"
+
+
+def _T(translation: dict, rotation: dict) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = matrix_from_quaternion(np.array([rotation[k] for k in "xyzw"]))
+    T[:3, 3] = [translation[k] for k in "xyz"]
+    return T
+
+
+def _messages(path: Path) -> list[tuple[str, str, int, bytes]]:
+    with path.open("rb") as f:
+        return [(c.topic, s.name if s else "", m.sequence, m.data) for s, c, m in make_reader(f).iter_messages()]
+
+
+def check_viewer_channels(instrument, messages) -> int:
+    joints = [(seq, msgpack.unpackb(d)) for t, _, seq, d in messages if t.endswith("/joints")]
+    tfs = [(name, json.loads(d)) for t, name, _, d in messages if t.endswith("/viz/tf")]
+    tips = [json.loads(d) for t, _, _, d in messages if t.endswith("/viz/tip")]
+    plots = [json.loads(d) for t, _, _, d in messages if t.endswith("/viz/plot")]
+    assert len(tfs) == len(tips) == len(plots) >= len(joints) > 0
+    for (name, tf), tip, plot in zip(tfs, tips, plots, strict=True):
+        assert name == "foxglove.FrameTransforms"
+        chain = np.eye(4)
+        for t in tf["transforms"]:
+            chain = chain @ _T(t["translation"], t["rotation"])
+        assert tf["transforms"][-1]["child_frame_id"].endswith("/tip")
+        q = np.array([plot[k] for k in ("q1_mm", "q2_rad", "q3_rad", "q4_rad", "q5_rad")])
+        expected = instrument.fk(q)
+        expected[:3, 3] *= 1e-3  # Foxglove: metres
+        np.testing.assert_allclose(chain, expected, atol=1e-9)
+        np.testing.assert_allclose(_T(tip["pose"]["position"], tip["pose"]["orientation"]), expected, atol=1e-9)
+    return len(tfs)
+
+
+def test_export_derives_foxglove_channels_that_agree_with_the_kinematics(instrument, tmp_path, capsys):
+    out = tmp_path / "viz.mcap"
+    assert main(["replay", "--export-foxglove", str(out), str(REGRESSION)]) == 0
+    msgs = _messages(out)
+    assert check_viewer_channels(instrument, msgs) > 100
+    raw = [m for m in msgs if "/viz/" not in m[0]]
+    assert len(raw) == len(_messages(REGRESSION)) - len([m for m in _messages(REGRESSION) if "/viz/" in m[0]])
+    assert {name for t, name, _, _ in msgs if t.endswith("/viz/target")} == {"foxglove.PoseInFrame"}
+    # the export replays like the original
+    assert main(["replay", str(out), "--no-progress"]) == 0
+
+
+def test_the_service_writes_viewer_channels_as_it_records(instrument, tmp_path):
+    svc = start_service(tmp_path)
+    try:
+        with client(svc.port) as (session, _, _):
+            target = {"id": "viz", "position": [4.0, -8.0, 44.0], "orientation": [0.0, 0.0, 1.0, 0.0]}
+            T = instrument.fk(np.array([12.0, 0.2, 0.1, -0.3, 0.2]))
+            from service.rotations import quaternion_from_matrix
+
+            target.update(position=T[:3, 3].tolist(), orientation=quaternion_from_matrix(T[:3, :3]).tolist())
+            ok, r = query(session, "endo/ik/left/solve", pack(target))
+            assert ok and r["commanded"]
+    finally:
+        stop_service(svc)
+    msgs = [m for p in sorted(svc.recordings.glob("*.mcap")) for m in _messages(p)]
+    assert check_viewer_channels(instrument, msgs) == len([m for m in msgs if m[0].endswith("/joints")])
