@@ -24,7 +24,7 @@ USER endo
 VOLUME ["/data/recordings"]
 EXPOSE 7447/tcp
 STOPSIGNAL SIGTERM
-HEALTHCHECK --interval=15s --timeout=5s --start-period=10s --retries=3 \
+HEALTHCHECK --interval=15s --timeout=5s --start-period=30s --retries=3 \
     CMD ["endo-ik", "health", "--connect", "tcp/127.0.0.1:7447", "--timeout", "3"]
 ENTRYPOINT ["endo-ik", "serve"]
 CMD ["--listen", "tcp/0.0.0.0:7447", "--recordings", "/data/recordings"]

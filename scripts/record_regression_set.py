@@ -85,7 +85,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("recordings/regression"))
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        service = harness.start(Path(tmp) / "rec", "--log-level", "warning")
+        # raw channels only: the viewer channels are derived (endo-ik replay --export-foxglove makes them)
+        service = harness.start(Path(tmp) / "rec", "--log-level", "warning", "--no-viz")
         try:
             with zenoh.open(harness.client_config(service.port)) as session:
                 stats = session_script(session, "endo/ik/left")

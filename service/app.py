@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass, field
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from service.kinematics import Instrument
@@ -129,6 +130,8 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
     instrument = (Instrument.from_file(config.instrument_description) if config.instrument_description
                   else Instrument.default())
     solvers = {spec.name: PolicySolver.load(spec.model, instrument=instrument) for spec in config.instruments}
+    for solver in solvers.values():  # compile (or load the compiled) kernels before anyone waits on them
+        solver.solve(instrument.fk(np.zeros(instrument.dof)), np.zeros(instrument.dof))
     recorder = Recorder(RecorderConfig(config.recordings, config.rotate_bytes, config.rotate_seconds,
                                        config.flush_seconds), _metadata(config, solvers)).start()
     nodes: list[InstrumentNode] = []

@@ -12,7 +12,6 @@ The loader refuses a model whose instrument hash or formulation version does not
 from __future__ import annotations
 
 import hashlib
-import json
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -102,14 +101,6 @@ class OnnxPolicy:
             raise ModelMismatchError(f"{where}: output width {width}, formulation needs "
                                      f"{formulation.action_size(instrument)}")
         return cls(session, ModelInfo(hashlib.sha256(data).hexdigest(), metadata), formulation)
-
-    def loosest_tolerance(self) -> tuple[float, float]:
-        """The loosest curriculum level the policy trained at (mm, deg); the formulation's when unknown."""
-        try:
-            levels = json.loads(self.info.metadata["endo_ik.train_config"])["curriculum"]["levels"]
-            return float(max(lv[0] for lv in levels)), float(max(lv[1] for lv in levels))
-        except (KeyError, ValueError, TypeError):
-            return self.formulation.goal_size_mm, self.formulation.goal_rot_deg
 
     def __call__(self, observation: np.ndarray) -> Array:
         out = self.session.run([self._output], {self._input: observation})[0]

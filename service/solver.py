@@ -18,6 +18,7 @@ from typing import Literal, Protocol
 import numpy as np
 
 from service.formulation import Formulation, measure, observe, relative_error, step, update_on_goal
+from service.fused import FusedLoop, PolishConfig, Polisher
 from service.kinematics import Array, Instrument, orientation_error_deg, pose_error, position_error_mm
 
 Status = Literal["reached", "unreachable", "failed"]
@@ -195,38 +196,73 @@ class PolicySolver:
     :param policy: ``obs (1, D) float32 -> action (1, 5)``, deterministic.
     :param formulation: the observation and step the policy was trained with.
     :param model_id: names the model in results.
-    :param loosest: the loosest tolerance the policy was trained to observe; a request's tolerance is
-        shown to the policy clipped to [the formulation's, this] (the reach test uses it unclipped).
+
+    The policy is always shown the tolerance it finished training at (it converges fastest there; a
+    looser one in its observation was measured to slow it down); a request's own tolerance decides
+    when the loop stops and whether the result is ``reached``.
     """
 
     name = "policy"
 
     def __init__(
         self, policy: Callable[[np.ndarray], Array], formulation: Formulation,
-        instrument: Instrument | None = None, model_id: str = "policy", loosest: Tolerance | None = None,
+        instrument: Instrument | None = None, model_id: str = "policy",
+        fused: FusedLoop | None = None, polish: Polisher | None = None,
     ) -> None:
         self.policy, self.formulation = policy, formulation
         self.instrument = instrument or Instrument.default()
         self.model_id = model_id
         self.tolerance = Tolerance(formulation.goal_size_mm, formulation.goal_rot_deg)
-        self.loosest = loosest or self.tolerance
+        self.fused, self.polisher = fused, polish
+        self.name = "policy+polish" if polish is not None else "policy"
 
     @classmethod
-    def load(cls, path: str | Path | None = None, instrument: Instrument | None = None) -> PolicySolver:
-        """The ONNX policy at ``path`` (default: the shipped model) for ``instrument`` (default: Table I)."""
+    def load(cls, path: str | Path | None = None, instrument: Instrument | None = None, fused: bool = True,
+             polish: PolishConfig | None = None) -> PolicySolver:
+        """The ONNX policy at ``path`` (default: the shipped model) for ``instrument`` (default: Table I).
+
+        :param fused: run the compiled loop (:mod:`service.fused`, the service's path); else the plain one.
+        :param polish: polish reached configurations (opt-in; results then say ``policy+polish``).
+        """
         from service.policy_model import OnnxPolicy
 
         instrument = instrument or Instrument.default()
         model = OnnxPolicy.load(path, instrument)
-        loosest = model.loosest_tolerance()
-        return cls(model, model.formulation, instrument, model.info.model_id, Tolerance(*loosest))
+        loop = FusedLoop(instrument, model.formulation, model.session) if fused else None
+        polisher = Polisher(instrument, polish) if polish is not None else None
+        return cls(model, model.formulation, instrument, model.info.model_id, loop, polisher)
+
+    def _tolerances(self, tolerance: Tolerance) -> tuple[float, float, float, float]:
+        """The reach tolerance (mm, deg), then the one the policy is shown: its own."""
+        form = self.formulation
+        return tolerance.position_mm, tolerance.orientation_deg, form.goal_size_mm, form.goal_rot_deg
 
     def solve(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+        tolerance = tolerance or self.tolerance
+        if self.fused is None:
+            result = self.solve_reference(base2target, q_start, tolerance)
+        else:
+            q0 = self.instrument.clamp(np.asarray(q_start, dtype=np.float64))
+            path, steps, _ = self.fused.run(base2target, q0, np.array(self._tolerances(tolerance)))
+            result = finish(self.instrument, "policy", path, base2target, tolerance, steps=steps)
+        if self.polisher is None or result.status != "reached":
+            return result
+        return self._polished(result, base2target, tolerance)
+
+    def _polished(self, r: SolveResult, base2target: Array, tolerance: Tolerance) -> SolveResult:
+        assert self.polisher is not None
+        q, iterations = self.polisher(base2target, r.q)
+        polished = finish(self.instrument, self.name, np.vstack([r.path, q]), base2target, tolerance, r.steps)
+        info = {"policy_position_error_mm": r.position_error_mm,
+                "policy_orientation_error_deg": r.orientation_error_deg, "polish_iterations": float(iterations)}
+        return SolveResult(polished.status, polished.q, polished.path, r.steps, polished.position_error_mm,
+                           polished.orientation_error_deg, self.name, info)
+
+    def solve_reference(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+        """The plain loop, one numpy and one onnxruntime call per stage: the definition the fused loop keeps."""
         form, inst = self.formulation, self.instrument
         tolerance = tolerance or self.tolerance
-        tol_p, tol_r = tolerance.position_mm, tolerance.orientation_deg
-        seen_p = float(np.clip(tol_p, form.goal_size_mm, self.loosest.position_mm))
-        seen_r = float(np.clip(tol_r, form.goal_rot_deg, self.loosest.orientation_deg))
+        tol_p, tol_r, seen_p, seen_r = self._tolerances(tolerance)
         q = inst.clamp(np.asarray(q_start, dtype=np.float64))[None]
         m = measure(inst, q, base2target)
         path = np.empty((form.max_steps + 1, inst.dof))
@@ -246,4 +282,4 @@ class PolicySolver:
             if count[0] >= form.on_goal_num:
                 best_index = steps
                 break
-        return finish(inst, self.name, path[: best_index + 1], base2target, tolerance, steps=steps)
+        return finish(inst, "policy", path[: best_index + 1], base2target, tolerance, steps=steps)

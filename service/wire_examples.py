@@ -14,7 +14,7 @@ from service.wire import pack
 
 def valid(**over: object) -> dict:
     """A valid TargetPose map (the straight instrument's tip) with ``over`` replacing fields."""
-    msg = {"id": "t1", "position": [0.0, 0.0, 46.5], "orientation": [0.0, 0.0, 1.0, 0.0]}
+    msg: dict[str, object] = {"id": "t1", "position": [0.0, 0.0, 46.5], "orientation": [0.0, 0.0, 1.0, 0.0]}
     msg.update(over)
     return msg
 

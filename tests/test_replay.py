@@ -96,7 +96,7 @@ def _rewrite(src: Path, dst: Path, edit) -> None:
         for m in messages:
             data = m.data
             topic = topics[m.channel_id]
-            if not topic.endswith("/request"):
+            if not topic.endswith("/request") and "/viz/" not in topic:
                 changed = edit(topic, msgpack.unpackb(data))
                 if changed is not None:
                     data = msgpack.packb(changed)

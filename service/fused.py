@@ -1,0 +1,388 @@
+"""The policy solve loop, fused: one compiled kernel and one onnxruntime call per step.
+
+The plain loop (:meth:`service.solver.PolicySolver.solve_reference`) spends most of its time in numpy's
+per-call overhead on 4×4 matrices: a forward kinematics, a pose error, an observation and a step are
+some sixty small numpy calls per policy step. Here the same arithmetic, in the same order, is compiled
+with numba into :func:`_advance` (step → clamp → measure → reach check → best-effort bookkeeping →
+next observation, written straight into the buffer onnxruntime reads), and the actor runs through a
+pre-bound ``IOBinding`` (no allocation per call). ``tests/test_fused.py`` checks that it gives the plain
+loop's results on 1,000 targets.
+
+The polish (:func:`_polish`), opt-in, is a few bounded damped Gauss-Newton iterations on the same
+kinematics, from the policy's answer, each step clamped to the joint limits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from service.formulation import Formulation, step_sizes
+from service.kinematics import Array, Instrument
+
+F32 = np.ndarray  # float32 buffers shared with onnxruntime
+
+# layout of the per-solve float64 state vector
+S_COUNT, S_BEST_RHO, S_BEST_INDEX, S_POS, S_ROT, S_REACHED = range(6)
+
+
+def chain_constants(instrument: Instrument) -> dict[str, Array]:
+    """The description as flat arrays for the kernels (the same numbers :class:`Instrument` uses)."""
+    c = instrument._chain
+    return {
+        "constant": np.ascontiguousarray(c.constant), "theta": c.theta.copy(), "d": c.d.copy(),
+        "two_r": c.two_r.copy(), "theta_off": c.theta_off.copy(),
+        "prismatic": c.prismatic.astype(np.float64), "tool_length": np.array([instrument.description.tool_length]),
+        "lower": instrument.lower.copy(), "upper": instrument.upper.copy(),
+    }
+
+
+@njit(cache=True, fastmath=False)
+def _tip(q: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_off: Array, prismatic: Array,
+         tool_length: float, out: Array, frames: Array) -> None:
+    """Tip pose into ``out`` (4, 4); the frame before each joint part into ``frames`` (J, 4, 4)."""
+    cur = np.eye(4)
+    tmp = np.empty((4, 4))
+    part = np.zeros((4, 4))
+    for j in range(q.shape[0]):
+        # before = cur @ constant[j]
+        for r in range(4):
+            for col in range(4):
+                s = 0.0
+                for k in range(4):
+                    s += cur[r, k] * constant[j, k, col]
+                tmp[r, col] = s
+        frames[j] = tmp
+        is_p = prismatic[j] > 0.5
+        q_rot = 0.0 if is_p else q[j]
+        phi = theta[j] + q_rot + theta_off[j]
+        half = theta[j] + 0.5 * q[j]
+        cp, sp = math.cos(phi), math.sin(phi)
+        part[0, 0] = cp
+        part[0, 1] = -sp
+        part[1, 0] = sp
+        part[1, 1] = cp
+        part[2, 2] = 1.0
+        part[0, 3] = two_r[j] * math.cos(half)
+        part[1, 3] = two_r[j] * math.sin(half)
+        part[2, 3] = d[j] + (q[j] if is_p else 0.0)
+        part[3, 3] = 1.0
+        for r in range(4):
+            for col in range(4):
+                s = 0.0
+                for k in range(4):
+                    s += tmp[r, k] * part[k, col]
+                cur[r, col] = s
+    # tip = cur @ Tz(tool)
+    for r in range(4):
+        for col in range(4):
+            out[r, col] = cur[r, col]
+        out[r, 3] = cur[r, 2] * tool_length + cur[r, 3]
+
+
+@njit(cache=True, fastmath=False)
+def _pose_error(tip: Array, target: Array, e: Array) -> None:
+    """``e`` (6,) = position error mm, rotation vector rad of ``R_t·R_tipᵀ`` (as service.kinematics)."""
+    for i in range(3):
+        e[i] = target[i, 3] - tip[i, 3]
+    R = np.empty((3, 3))
+    for r in range(3):
+        for col in range(3):
+            s = 0.0
+            for k in range(3):
+                s += target[r, k] * tip[col, k]
+            R[r, col] = s
+    m00, m01, m02 = R[0, 0], R[0, 1], R[0, 2]
+    m10, m11, m12 = R[1, 0], R[1, 1], R[1, 2]
+    m20, m21, m22 = R[2, 0], R[2, 1], R[2, 2]
+    K = np.empty((4, 4))
+    K[0, 0], K[0, 1], K[0, 2], K[0, 3] = 1 + m00 - m11 - m22, m01 + m10, m02 + m20, m21 - m12
+    K[1, 0], K[1, 1], K[1, 2], K[1, 3] = m01 + m10, 1 - m00 + m11 - m22, m12 + m21, m02 - m20
+    K[2, 0], K[2, 1], K[2, 2], K[2, 3] = m02 + m20, m12 + m21, 1 - m00 - m11 + m22, m10 - m01
+    K[3, 0], K[3, 1], K[3, 2], K[3, 3] = m21 - m12, m02 - m20, m10 - m01, 1 + m00 + m11 + m22
+    pick = 0
+    for i in range(1, 4):
+        if K[i, i] > K[pick, pick]:
+            pick = i
+    qv = K[pick].copy()
+    norm = math.sqrt(qv[0] * qv[0] + qv[1] * qv[1] + qv[2] * qv[2] + qv[3] * qv[3])
+    for i in range(4):
+        qv[i] = qv[i] / norm
+    if qv[3] < 0.0:
+        for i in range(4):
+            qv[i] = -qv[i]
+    sin_half = math.sqrt(qv[0] * qv[0] + qv[1] * qv[1] + qv[2] * qv[2])
+    angle = 2.0 * math.atan2(sin_half, qv[3])
+    scale = angle / max(sin_half, 1e-300) if sin_half > 1e-12 else 2.0
+    for i in range(3):
+        e[3 + i] = qv[i] * scale
+
+
+@njit(cache=True, fastmath=False)
+def _observe(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: bool, tol_p: float, tol_r: float,
+             lower: Array, upper: Array, obs: F32) -> None:
+    """The observation (service.formulation) into ``obs``: ``scaled`` (1, 16) or ``paper`` (1, 13), float32."""
+    if obs.shape[1] == 13:  # paper: q, position error, its norm, rotation vector, on goal
+        for j in range(5):
+            obs[0, j] = q[j]
+        for i in range(3):
+            obs[0, 5 + i] = e[i]
+            obs[0, 9 + i] = e[3 + i]
+        obs[0, 8] = pos_mm
+        obs[0, 12] = 1.0 if on_goal else 0.0
+        return
+    floor = 1e-9
+    for j in range(5):
+        obs[0, j] = 2.0 * (q[j] - lower[j]) / (upper[j] - lower[j]) - 1.0
+    pn = max(pos_mm, floor)
+    rn = max(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]), floor)
+    for i in range(3):
+        obs[0, 5 + i] = e[i] / pn
+        obs[0, 9 + i] = e[3 + i] / rn
+    obs[0, 8] = math.log10(pn) / 3.0
+    obs[0, 12] = math.log10(max(rot_deg, floor)) / 3.0
+    obs[0, 13] = 1.0 if on_goal else 0.0
+    obs[0, 14] = math.log10(tol_p) / 3.0
+    obs[0, 15] = math.log10(tol_r) / 3.0
+
+
+@njit(cache=True, fastmath=False)
+def _measure(q: Array, target: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_off: Array,
+             prismatic: Array, tool_length: float, e: Array, tip: Array, frames: Array) -> tuple[float, float]:
+    _tip(q, constant, theta, d, two_r, theta_off, prismatic, tool_length, tip, frames)
+    _pose_error(tip, target, e)
+    pos = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+    rot = math.degrees(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]))
+    return pos, rot
+
+
+@njit(cache=True, fastmath=False)
+def _start(q: Array, target: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_off: Array,
+           prismatic: Array, tool_length: float, lower: Array, upper: Array, tols: Array, e: Array,
+           obs: F32, state: Array) -> None:
+    """Measure the start, write the first observation, reset the state."""
+    tip = np.empty((4, 4))
+    frames = np.empty((q.shape[0], 4, 4))
+    pos, rot = _measure(q, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, tip, frames)
+    # the observation's on-goal flag is against the tolerance the policy is shown (service.solver)
+    _observe(q, e, pos, rot, pos <= tols[2] and rot <= tols[3], tols[2], tols[3], lower, upper, obs)
+    state[S_COUNT] = 0.0
+    state[S_BEST_RHO] = math.hypot(pos / tols[0], rot / tols[1])
+    state[S_BEST_INDEX] = 0.0
+    state[S_POS], state[S_ROT] = pos, rot
+    state[S_REACHED] = 0.0
+
+
+@njit(cache=True, fastmath=False)
+def _advance(k: int, q: Array, action: F32, target: Array, constant: Array, theta: Array, d: Array,
+             two_r: Array, theta_off: Array, prismatic: Array, tool_length: float, lower: Array, upper: Array,
+             eps: Array, params: Array, tols: Array, e: Array, obs: F32, path: Array, state: Array) -> bool:
+    """One policy step ``k`` from the action; returns True when reached (on goal ``on_goal_num`` times).
+
+    params: step_scale_position_mm, step_scale_orientation_deg, adaptive (0/1), gain (0/1), gain_min,
+    on_goal_num. tols: reach tolerance mm, deg; observed tolerance mm, deg.
+    """
+    dof = q.shape[0]
+    scale = 1.0
+    if params[2] > 0.5:
+        ratio = max(state[S_POS] / params[0], state[S_ROT] / params[1])
+        scale = min(ratio, 1.0)
+    a = np.empty(action.shape[1])
+    for i in range(action.shape[1]):
+        v = float(action[0, i])
+        if not math.isfinite(v):
+            v = 0.0
+        a[i] = min(max(v, -1.0), 1.0)
+    if params[3] > 0.5:
+        scale = scale * params[4] ** (0.5 * (1.0 - a[dof]))
+    for j in range(dof):
+        qj = q[j] + a[j] * eps[j] * scale
+        q[j] = min(max(qj, lower[j]), upper[j])
+    tip = np.empty((4, 4))
+    frames = np.empty((dof, 4, 4))
+    pos, rot = _measure(q, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, tip, frames)
+    state[S_POS], state[S_ROT] = pos, rot
+    for j in range(dof):
+        path[k, j] = q[j]
+    on_goal = pos <= tols[0] and rot <= tols[1]
+    state[S_COUNT] = state[S_COUNT] + 1.0 if on_goal else 0.0
+    rho = math.hypot(pos / tols[0], rot / tols[1])
+    if rho < state[S_BEST_RHO]:
+        state[S_BEST_RHO] = rho
+        state[S_BEST_INDEX] = k
+    if state[S_COUNT] >= params[5]:
+        state[S_BEST_INDEX] = k
+        state[S_REACHED] = 1.0
+        return True
+    _observe(q, e, pos, rot, pos <= tols[2] and rot <= tols[3], tols[2], tols[3], lower, upper, obs)
+    return False
+
+
+@njit(cache=True, fastmath=False)
+def _polish(q: Array, target: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_off: Array,
+            prismatic: Array, tool_length: float, lower: Array, upper: Array, weight: float, damping: float,
+            max_iterations: int, stop_mm: float, stop_rad: float) -> int:
+    """Damped Gauss-Newton on the weighted pose error from ``q`` (in place), clamped; returns iterations.
+
+    ``Δq = (JᵀJ + λ²I)⁻¹Jᵀe`` with the angular rows weighted by ``weight`` (mm per rad); an iterate that
+    does not lower the weighted error ends it, and the best iterate is kept (never worse than the start).
+    """
+    dof = q.shape[0]
+    e = np.empty(6)
+    tip = np.empty((4, 4))
+    frames = np.empty((dof, 4, 4))
+    best = q.copy()
+    _measure(q, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, tip, frames)
+    best_cost = _weighted_norm(e, weight)
+    done = 0
+    for _ in range(max_iterations):
+        pos = math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2)
+        rot = math.sqrt(e[3] ** 2 + e[4] ** 2 + e[5] ** 2)
+        if pos <= stop_mm and rot <= stop_rad:
+            break
+        J = _jacobian(q, tip, frames, two_r, prismatic, theta)
+        A = np.zeros((dof, dof))
+        b = np.zeros(dof)
+        for r in range(6):
+            w = 1.0 if r < 3 else weight
+            for i in range(dof):
+                b[i] += J[r, i] * w * e[r] * w
+                for k in range(dof):
+                    A[i, k] += J[r, i] * w * J[r, k] * w
+        for i in range(dof):
+            A[i, i] += damping * damping
+        dq = np.linalg.solve(A, b)
+        for j in range(dof):
+            q[j] = min(max(q[j] + dq[j], lower[j]), upper[j])
+        done += 1
+        _measure(q, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, tip, frames)
+        cost = _weighted_norm(e, weight)
+        if cost >= best_cost:
+            break
+        best_cost = cost
+        best[:] = q
+    q[:] = best
+    return done
+
+
+@njit(cache=True, fastmath=False)
+def _weighted_norm(e: Array, weight: float) -> float:
+    return math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2 + weight * weight * (e[3] ** 2 + e[4] ** 2 + e[5] ** 2))
+
+
+@njit(cache=True, fastmath=False)
+def _jacobian(q: Array, tip: Array, frames: Array, two_r: Array, prismatic: Array, theta: Array) -> Array:
+    """Geometric Jacobian (6, J) from the frames of :func:`_tip` (as Instrument.fk_and_jacobian)."""
+    dof = q.shape[0]
+    J = np.zeros((6, dof))
+    for j in range(dof):
+        z = frames[j, :3, 2]
+        o = frames[j, :3, 3]
+        if prismatic[j] > 0.5:
+            for i in range(3):
+                J[i, j] = z[i]
+            continue
+        lever = np.empty(3)
+        if two_r[j] > 0.0:
+            half = theta[j] + 0.5 * q[j]
+            tx, ty = two_r[j] * math.cos(half), two_r[j] * math.sin(half)
+            for i in range(3):
+                centre = o[i] + frames[j, i, 0] * tx + frames[j, i, 1] * ty
+                lever[i] = 0.5 * ((tip[i, 3] - o[i]) + (tip[i, 3] - centre))
+        else:
+            for i in range(3):
+                lever[i] = tip[i, 3] - o[i]
+        J[0, j] = z[1] * lever[2] - z[2] * lever[1]
+        J[1, j] = z[2] * lever[0] - z[0] * lever[2]
+        J[2, j] = z[0] * lever[1] - z[1] * lever[0]
+        for i in range(3):
+            J[3 + i, j] = z[i]
+    return J
+
+
+@dataclass(frozen=True)
+class PolishConfig:
+    """The opt-in polish after a reach.
+
+    :param weight_mm_per_rad: mm of position error that weigh as much as 1 rad of orientation error.
+    :param damping: λ of the damped Gauss-Newton step (mm).
+    :param max_iterations: cap (bounds the added time).
+    :param stop_mm: stop when the position error is below this…
+    :param stop_deg: …and the orientation error below this.
+    """
+
+    weight_mm_per_rad: float = 10.0
+    damping: float = 1e-3
+    max_iterations: int = 8
+    stop_mm: float = 1e-7
+    stop_deg: float = 1e-7
+
+
+class Polisher:
+    """Bounded damped Gauss-Newton from a configuration, each step clamped to the limits."""
+
+    def __init__(self, instrument: Instrument, config: PolishConfig | None = None) -> None:
+        self.config = config or PolishConfig()
+        k = chain_constants(instrument)
+        self._args = (k["constant"], k["theta"], k["d"], k["two_r"], k["theta_off"], k["prismatic"],
+                      float(k["tool_length"][0]), k["lower"], k["upper"])
+
+    def __call__(self, base2target: Array, q: Array) -> tuple[Array, int]:
+        """The polished configuration ``(5,)`` and the iterations it took."""
+        c = self.config
+        out = np.array(q, dtype=np.float64)
+        n = _polish(out, np.ascontiguousarray(base2target, dtype=np.float64), *self._args, c.weight_mm_per_rad,
+                    c.damping, c.max_iterations, c.stop_mm, math.radians(c.stop_deg))
+        return out, int(n)
+
+
+class FusedLoop:
+    """The policy loop for one instrument and one formulation, with buffers bound to an onnxruntime session."""
+
+    def __init__(self, instrument: Instrument, formulation: Formulation, session: object) -> None:
+        self.instrument, self.formulation = instrument, formulation
+        k = chain_constants(instrument)
+        self._chain = (k["constant"], k["theta"], k["d"], k["two_r"], k["theta_off"], k["prismatic"],
+                       float(k["tool_length"][0]))
+        self._lower, self._upper = k["lower"], k["upper"]
+        self._eps = step_sizes(formulation, instrument)
+        f = formulation
+        self._params = np.array([f.step_scale_position_mm, f.step_scale_orientation_deg, float(f.adaptive_step),
+                                 float(f.gain_action), f.gain_min, float(f.on_goal_num)])
+        self.obs = np.zeros((1, f.observation_size), dtype=np.float32)
+        self.action = np.zeros((1, f.action_size(instrument)), dtype=np.float32)
+        import onnxruntime as ort
+
+        assert isinstance(session, ort.InferenceSession)
+        self._session = session
+        self._binding = session.io_binding()
+        inp, out = session.get_inputs()[0].name, session.get_outputs()[0].name
+        self._binding.bind_cpu_input(inp, self.obs)
+        self._binding.bind_output(out, "cpu", 0, np.float32, list(self.action.shape), self.action.ctypes.data)
+        self._e = np.zeros(6)
+        self._state = np.zeros(6)
+        self.path = np.empty((f.max_steps + 1, instrument.dof))
+
+    def run(self, base2target: Array, q_start: Array, tols: Array) -> tuple[Array, int, bool]:
+        """The path (best-effort or reached configuration last), steps taken, reached.
+
+        :param tols: reach tolerance (mm, deg), observed tolerance (mm, deg).
+        """
+        target = np.ascontiguousarray(base2target, dtype=np.float64)
+        q = np.array(q_start, dtype=np.float64)
+        self.path[0] = q
+        _start(q, target, *self._chain, self._lower, self._upper, tols, self._e, self.obs, self._state)
+        steps = 0
+        reached = False
+        run = self._session.run_with_iobinding
+        for steps in range(1, self.formulation.max_steps + 1):
+            run(self._binding)
+            if _advance(steps, q, self.action, target, *self._chain, self._lower, self._upper, self._eps,
+                        self._params, tols, self._e, self.obs, self.path, self._state):
+                reached = True
+                break
+        best = int(self._state[S_BEST_INDEX])
+        return self.path[: best + 1].copy(), steps, reached
