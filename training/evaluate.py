@@ -81,6 +81,7 @@ def run_solver(solver: Solver, targets: TargetSet, progress: tqdm | None = None)
     steps, violations = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
     status = np.empty(n, dtype=object)
     inst = solver.instrument
+    solver.solve(targets.base2targets[0], targets.q_starts[0])  # untimed: loads compiled kernels, warms caches
     for i in range(n):
         t0 = time.perf_counter_ns()
         result = solver.solve(targets.base2targets[i], targets.q_starts[i])
