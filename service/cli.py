@@ -14,21 +14,31 @@ from pathlib import Path
 from service.kinematics import Instrument
 from service.solver import Solver
 
+SOLVER_NAMES = ("policy", "policy+polish", "dls", "lsq")
+
 
 def build_solvers(names: str, instrument: Instrument, model: Path | None = None) -> list[Solver]:
-    """Solvers by comma-separated name: ``dls``, ``policy`` (the shipped model, or ``model``)."""
+    """Solvers by comma-separated name: ``policy`` (the shipped model, or ``model``), ``policy+polish``,
+    ``dls`` (the paper's baseline), ``lsq`` (scipy bounded least squares)."""
+    from service.fused import PolishConfig
     from service.solver import DLSSolver
 
     solvers: list[Solver] = []
     for name in (n.strip() for n in names.split(",") if n.strip()):
         if name == "dls":
             solvers.append(DLSSolver(instrument))
-        elif name == "policy":
+        elif name in ("policy", "policy+polish"):
             from service.solver import PolicySolver
 
-            solvers.append(PolicySolver.load(model, instrument=instrument))
+            polish = PolishConfig() if name == "policy+polish" else None
+            solvers.append(PolicySolver.load(model, instrument=instrument, polish=polish))
+        elif name == "lsq":
+            from training.baselines import LeastSquaresSolver
+
+            solvers.append(LeastSquaresSolver(instrument))
         else:
-            raise SystemExit(f"--solvers: unknown solver {name!r}; expected a comma-separated list of dls, policy")
+            raise SystemExit(f"--solvers: unknown solver {name!r}; expected a comma-separated list of "
+                             f"{', '.join(SOLVER_NAMES)}")
     if not solvers:
         raise SystemExit("--solvers: expected at least one solver name")
     return solvers

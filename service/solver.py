@@ -19,7 +19,7 @@ import numpy as np
 
 from service.formulation import Formulation, measure, observe, relative_error, step, update_on_goal
 from service.fused import FusedLoop, PolishConfig, Polisher
-from service.kinematics import Array, Instrument, orientation_error_deg, pose_error, position_error_mm
+from service.kinematics import Array, Instrument, pose_error
 
 Status = Literal["reached", "unreachable", "failed"]
 
@@ -89,20 +89,21 @@ def finish(
 
     Shared by every solver, so that "reached" means the same thing whichever produced it.
     """
-    q = path[-1]
     if not np.all(np.isfinite(path)):
-        start = path[:1]
-        base2tip = instrument.fk(start[0])
-        return SolveResult(
-            "failed", start[0].copy(), start.copy(), steps,
-            float(position_error_mm(base2tip, base2target)), float(orientation_error_deg(base2tip, base2target)),
-            name,
-        )
-    base2tip = instrument.fk(q)
-    pos = float(position_error_mm(base2tip, base2target))
-    ori = float(orientation_error_deg(base2tip, base2target))
+        start = path[:1].copy()
+        pos, ori = _errors(instrument, start[0], base2target)
+        return SolveResult("failed", start[0].copy(), start, steps, pos, ori, name)
+    q = path[-1]
+    pos, ori = _errors(instrument, q, base2target)
     status: Status = "reached" if tolerance.holds(pos, ori) else "unreachable"
     return SolveResult(status, q.copy(), path, steps, pos, ori, name)
+
+
+def _errors(instrument: Instrument, q: Array, base2target: Array) -> tuple[float, float]:
+    """Position error (mm) and orientation error (deg) of ``q`` (5,), one forward kinematics."""
+    e = pose_error(instrument.fk_batch(q[None])[0], base2target)
+    position = float(np.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2))
+    return position, float(np.degrees(np.sqrt(e[3] ** 2 + e[4] ** 2 + e[5] ** 2)))
 
 
 @dataclass(frozen=True)
@@ -259,27 +260,43 @@ class PolicySolver:
                            polished.orientation_error_deg, self.name, info)
 
     def solve_reference(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
-        """The plain loop, one numpy and one onnxruntime call per stage: the definition the fused loop keeps."""
+        """The plain loop (numpy and onnxruntime per stage): the definition the fused loop keeps."""
+        return self.solve_batch(np.asarray(base2target)[None], np.asarray(q_start)[None], tolerance)[0]
+
+    def solve_batch(
+        self, base2targets: Array, q_starts: Array, tolerance: Tolerance | None = None
+    ) -> list[SolveResult]:
+        """Solve ``N`` targets ``(N, 4, 4)`` from ``q_starts`` ``(N, 5)`` in lockstep: one policy call per step.
+
+        Each row follows the single loop exactly; a row that has reached stops moving and is not counted on.
+        """
         form, inst = self.formulation, self.instrument
         tolerance = tolerance or self.tolerance
         tol_p, tol_r, seen_p, seen_r = self._tolerances(tolerance)
-        q = inst.clamp(np.asarray(q_start, dtype=np.float64))[None]
-        m = measure(inst, q, base2target)
-        path = np.empty((form.max_steps + 1, inst.dof))
-        path[0] = q[0]
-        count = np.zeros(1, dtype=np.int64)
-        best_index, best_rho = 0, float(relative_error(m, tol_p, tol_r)[0])
-        steps = 0
-        for steps in range(1, form.max_steps + 1):
+        n = len(base2targets)
+        q = inst.clamp(np.asarray(q_starts, dtype=np.float64))
+        m = measure(inst, q, base2targets)
+        paths = np.empty((form.max_steps + 1, n, inst.dof))
+        paths[0] = q
+        count = np.zeros(n, dtype=np.int64)
+        best_rho = relative_error(m, tol_p, tol_r)
+        best_index = np.zeros(n, dtype=np.int64)
+        steps = np.zeros(n, dtype=np.int64)
+        active = np.ones(n, dtype=bool)
+        for k in range(1, form.max_steps + 1):
             action = self.policy(observe(form, inst, q, m, seen_p, seen_r))
-            q = step(form, inst, q, action, m)
-            m = measure(inst, q, base2target)
-            path[steps] = q[0]
-            count = update_on_goal(count, m.on_goal(tol_p, tol_r))
-            rho = float(relative_error(m, tol_p, tol_r)[0])
-            if rho < best_rho:
-                best_index, best_rho = steps, rho
-            if count[0] >= form.on_goal_num:
-                best_index = steps
+            q = np.where(active[:, None], step(form, inst, q, action, m), q)
+            m = measure(inst, q, base2targets)
+            paths[k] = q
+            count = np.where(active, update_on_goal(count, m.on_goal(tol_p, tol_r)), count)
+            rho = relative_error(m, tol_p, tol_r)
+            better = active & (rho < best_rho)
+            best_rho, best_index = np.where(better, rho, best_rho), np.where(better, k, best_index)
+            reached = active & (count >= form.on_goal_num)
+            best_index = np.where(reached, k, best_index)
+            steps = np.where(active, k, steps)
+            active &= ~reached
+            if not active.any():
                 break
-        return finish(inst, "policy", path[: best_index + 1], base2target, tolerance, steps=steps)
+        return [finish(inst, "policy", paths[: best_index[i] + 1, i], base2targets[i], tolerance, steps=int(steps[i]))
+                for i in range(n)]
