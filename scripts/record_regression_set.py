@@ -86,7 +86,7 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         # raw channels only: the viewer channels are derived (endo-ik replay --export-foxglove makes them)
-        service = harness.start(Path(tmp) / "rec", "--log-level", "warning", "--no-viz")
+        service = harness.start(Path(tmp) / "rec", "--log-level", "warning", "--viz", "off")
         try:
             with zenoh.open(harness.client_config(service.port)) as session:
                 stats = session_script(session, "endo/ik/left")

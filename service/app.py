@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from service.fused import PolishConfig
 from service.kinematics import Instrument
 from service.node import InstrumentNode, InstrumentSettings, _Sequence
 from service.recorder import Recorder, RecorderConfig
@@ -60,6 +61,7 @@ class InstrumentSpec:
 
     name: str
     model: Path | None = None
+    polish: bool = False
 
     @classmethod
     def parse(cls, text: str) -> InstrumentSpec:
@@ -85,7 +87,7 @@ class ServiceConfig:
     flush_seconds: float = 1.0
     summary_seconds: float = 10.0
     instrument_description: Path | None = None
-    viz: bool = True
+    viz: str = "off"  # Foxglove channels: "final" (per request), "steps" (every command), "off"
 
     def __post_init__(self) -> None:
         if not self.prefix or self.prefix.startswith("/") or self.prefix.endswith("/") or any(
@@ -129,13 +131,16 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
             signal.signal(sig, lambda *_: stop.set())
     instrument = (Instrument.from_file(config.instrument_description) if config.instrument_description
                   else Instrument.default())
-    solvers = {spec.name: PolicySolver.load(spec.model, instrument=instrument) for spec in config.instruments}
+    solvers = {spec.name: PolicySolver.load(spec.model, instrument=instrument,
+                                            polish=PolishConfig() if spec.polish else None)
+               for spec in config.instruments}
     for solver in solvers.values():  # compile (or load the compiled) kernels before anyone waits on them
         solver.solve(instrument.fk(np.zeros(instrument.dof)), np.zeros(instrument.dof))
     recorder = Recorder(RecorderConfig(config.recordings, config.rotate_bytes, config.rotate_seconds,
                                        config.flush_seconds), _metadata(config, solvers)).start()
     nodes: list[InstrumentNode] = []
-    viz = LiveViz(recorder, {name: s.instrument for name, s in solvers.items()}).start() if config.viz else None
+    instruments = {name: s.instrument for name, s in solvers.items()}
+    viz = LiveViz(recorder, instruments, every_step=config.viz == "steps").start() if config.viz != "off" else None
     session = zenoh.open(config.zenoh.build())
     try:
         sequence = _Sequence()

@@ -52,13 +52,14 @@ def _target(inst: Instrument, q: np.ndarray, rid: str) -> bytes:
 
 
 def bench_service(n: int = 300, connect: str | None = None, seed: int = 1, instrument_name: str = "left",
-                  prefix: str = "endo/ik") -> dict[str, Any]:
+                  prefix: str = "endo/ik", serve_args: tuple[str, ...] = ()) -> dict[str, Any]:
     """Measure; returns the numbers (µs) that :func:`service_table` prints."""
     inst = Instrument.default()
     service = None
     tmp = tempfile.TemporaryDirectory()
     if connect is None:
-        service = harness.start(Path(tmp.name) / "recordings", "--log-level", "warning", flush_seconds=1.0)
+        service = harness.start(Path(tmp.name) / "recordings", "--log-level", "warning", *serve_args,
+                                flush_seconds=1.0)
         connect = f"tcp/127.0.0.1:{service.port}"
     key = f"{prefix}/{instrument_name}"
     rng = np.random.default_rng(seed)
@@ -142,3 +143,134 @@ def write(results: dict[str, Any], table: str, out: Path | None) -> None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "bench_service.json").write_text(json.dumps(results, indent=2) + "\n")
         (out / "bench_service.md").write_text(table)
+
+
+def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: int = 1000) -> dict[str, Any]:
+    """Every solver on the same seeded targets of the paper's protocol, one process, one request at a time.
+
+    Also: the teleoperation case (a small move from the current configuration, which is the start),
+    batch throughput (many targets solved at once), and the polish's precision and added time.
+    """
+    from service.cli import build_solvers
+    from training.evaluate import make_targets, run_solver
+
+    inst = Instrument.default()
+    targets = make_targets(inst, n, seed)
+    solvers = build_solvers("policy,policy+polish,dls,lsq", inst)
+    out: dict[str, Any] = {"targets": n, "seed": seed, "solvers": {}}
+    reach = targets.half == "reachable"
+    for solver in solvers:
+        run = run_solver(solver, targets)
+        per: dict[str, Any] = {}
+        for half, mask in (("reachable", reach), ("scaled", ~reach)):
+            pos, ori, t = run.position_error_mm[mask], run.orientation_error_deg[mask], run.time_us[mask]
+            per[half] = {
+                "time_us": _percentiles(list(t)),
+                "success_0.1mm_0.1deg": float(np.mean((pos <= 0.1) & (ori <= 0.1))),
+                "position_error_mm_median": float(np.median(pos)),
+                "orientation_error_deg_median": float(np.median(ori)),
+                "below_1e-4": float(np.mean((pos < 1e-4) & (ori < 1e-4))),
+                "limit_violations": int(run.limit_violations[mask].sum()),
+            }
+        out["solvers"][solver.name] = per
+    # teleoperation: the instrument is at q, the target a few mm and degrees away
+    rng = np.random.default_rng(seed + 1)
+    q_now = inst.random_q(rng, teleop_n)
+    q_next = inst.clamp(q_now + rng.normal(0.0, [0.5, 0.02, 0.02, 0.02, 0.02], size=q_now.shape))
+    goals = inst.fk(q_next)
+    moves = np.array([position_error(inst.fk(a), g) for a, g in zip(q_now, goals, strict=True)])
+    out["teleoperation"] = {"move_mm_median": float(np.median(moves[:, 0])),
+                            "move_deg_median": float(np.median(moves[:, 1])), "solvers": {}}
+    for solver in solvers:
+        solver.solve(goals[0], q_now[0])
+        times, ok = [], 0
+        for g, q0 in zip(goals, q_now, strict=True):
+            t0 = time.perf_counter_ns()
+            r = solver.solve(g, q0)
+            times.append((time.perf_counter_ns() - t0) / 1e3)
+            ok += r.status == "reached"
+        out["teleoperation"]["solvers"][solver.name] = {"time_us": _percentiles(times), "reached": ok / teleop_n}
+    # batch throughput
+    policy = solvers[0]
+    assert hasattr(policy, "solve_batch")
+    b = min(batch_n, int(reach.sum()))
+    batch: dict[str, float] = {"n": float(b)}
+    for label, mask in (("reachable", reach), ("mixed", np.ones(n, dtype=bool))):
+        candidates = np.flatnonzero(mask)
+        idx = candidates[np.linspace(0, len(candidates) - 1, b).astype(int)]  # spread over both halves
+        began = time.perf_counter()
+        policy.solve_batch(targets.base2targets[idx], targets.q_starts[idx])
+        batch[f"policy_batched_{label}_per_s"] = b / (time.perf_counter() - began)
+        for solver in solvers:
+            began = time.perf_counter()
+            sample = idx[np.linspace(0, len(idx) - 1, min(200, len(idx))).astype(int)]
+            for i in sample:
+                solver.solve(targets.base2targets[i], targets.q_starts[i])
+            batch[f"{solver.name}_one_at_a_time_{label}_per_s"] = len(sample) / (time.perf_counter() - began)
+    out["batch"] = batch
+    out["machine"] = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+                      "cpus": os.cpu_count()}
+    return out
+
+
+def position_error(base2tip: np.ndarray, base2target: np.ndarray) -> tuple[float, float]:
+    from service.kinematics import orientation_error_deg, position_error_mm
+
+    return float(position_error_mm(base2tip, base2target)), float(orientation_error_deg(base2tip, base2target))
+
+
+def solvers_table(r: dict[str, Any]) -> str:
+    dls = r["solvers"]["dls"]
+    lines = [f"Solvers on {r['targets']} targets of the paper's protocol (seed {r['seed']}), one request at a time, "
+             f"one process ({r['machine']['processor']}, {r['machine']['cpus']} cores).", "",
+             "| solver | half | time µs p50 / p99 / max | p50 / DLS p50 | p99 / p50 | success 0.1 mm & 0.1° | "
+             "pos. error median mm | orient. error median ° | < 1e-4 mm & 1e-4° |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, per in r["solvers"].items():
+        for half in ("reachable", "scaled"):
+            s, t = per[half], per[half]["time_us"]
+            lines.append(
+                f"| {name} | {half} | {t['p50']:.0f} / {t['p99']:.0f} / {t['max']:.0f} | "
+                f"{t['p50'] / dls[half]['time_us']['p50']:.2f} | {t['p99'] / t['p50']:.2f} | "
+                f"{100 * s['success_0.1mm_0.1deg']:.2f} % | {s['position_error_mm_median']:.2g} | "
+                f"{s['orientation_error_deg_median']:.2g} | {100 * s['below_1e-4']:.2f} % |")
+    tele = r["teleoperation"]
+    lines += ["", f"Teleoperation (a move of median {tele['move_mm_median']:.2f} mm and {tele['move_deg_median']:.2f}° "
+              "from the current configuration, which is the start):", "",
+              "| solver | time µs p50 / p99 / max | reached |", "|---|---|---|"]
+    for name, s in tele["solvers"].items():
+        t = s["time_us"]
+        lines.append(f"| {name} | {t['p50']:.0f} / {t['p99']:.0f} / {t['max']:.0f} | {100 * s['reached']:.1f} % |")
+    b = r["batch"]
+    lines += ["", f"Throughput (solves per second, {b['n']:.0f} targets):", "", "| how | reachable | mixed halves |",
+              "|---|---|---|",
+              f"| policy, all at once (lockstep batch) | {b['policy_batched_reachable_per_s']:.0f} | "
+              f"{b['policy_batched_mixed_per_s']:.0f} |"]
+    for name in r["solvers"]:
+        lines.append(f"| {name}, one at a time | {b[f'{name}_one_at_a_time_reachable_per_s']:.0f} | "
+                     f"{b[f'{name}_one_at_a_time_mixed_per_s']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def solvers_plot(r: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(r["solvers"])
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for k, half in enumerate(("reachable", "scaled")):
+        p50 = [r["solvers"][n][half]["time_us"]["p50"] for n in names]
+        p99 = [r["solvers"][n][half]["time_us"]["p99"] for n in names]
+        x = np.arange(len(names)) + 0.4 * k
+        ax.bar(x, p50, width=0.38, label=f"{half} p50")
+        ax.scatter(x, p99, marker="_", s=300, color="black", label="p99" if k == 0 else None)
+    ax.set_xticks(np.arange(len(names)) + 0.2, names)
+    ax.set_yscale("log")
+    ax.set_ylabel("solve time (µs)")
+    ax.legend()
+    ax.grid(True, axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

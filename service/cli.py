@@ -94,6 +94,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import logging
     import os
+    from dataclasses import replace
 
     from service.app import DEFAULT_LISTEN, InstrumentSpec, ServiceConfig, ZenohSettings, default_recordings, serve
 
@@ -104,13 +105,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     try:
         config = ServiceConfig(
             prefix=args.prefix,
-            instruments=tuple(InstrumentSpec.parse(t) for t in (args.instrument or ["left"])),
+            instruments=tuple(replace(spec, polish=spec.name in args.polish or "all" in args.polish)
+                              for spec in (InstrumentSpec.parse(t) for t in (args.instrument or ["left"]))),
             recordings=args.recordings or default_recordings(),
             zenoh=ZenohSettings(mode=args.mode, listen=listen, connect=tuple(args.connect or ()),
                                 config_file=config_file, scout=args.scout),
             flush_seconds=args.flush_seconds, rotate_bytes=args.rotate_mb * 1024 * 1024,
             rotate_seconds=args.rotate_minutes * 60.0, instrument_description=args.description,
-            viz=not args.no_viz,
+            viz=args.viz,
         )
     except ValueError as err:
         raise SystemExit(str(err)) from None
@@ -161,9 +163,22 @@ def _cmd_health(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    import json
+
     from service.bench import bench_service, service_table, write
 
-    if args.what == "service":
+    if args.what in ("solvers", "all"):
+        from service.bench import bench_solvers, solvers_plot, solvers_table
+
+        solver_results = bench_solvers(n=args.targets, seed=args.seed)
+        table = solvers_table(solver_results)
+        print(table)
+        if args.out is not None:
+            args.out.mkdir(parents=True, exist_ok=True)
+            (args.out / "bench_solvers.json").write_text(json.dumps(solver_results, indent=2) + "\n")
+            (args.out / "bench_solvers.md").write_text(table)
+            solvers_plot(solver_results, args.out / "bench_solvers.png")
+    if args.what in ("service", "all"):
         connect = args.connect[0] if args.connect else None
         results = bench_service(n=args.n, connect=connect, seed=args.seed)
         write(results, service_table(results), args.out)
@@ -221,7 +236,11 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--rotate-mb", type=int, default=256, help="start a new recording past this size (default 256)")
     sv.add_argument("--rotate-minutes", type=float, default=60.0, help="start a new recording past this age")
     sv.add_argument("--description", type=Path, default=None, help="instrument description JSON (default: shipped)")
-    sv.add_argument("--no-viz", action="store_true", help="record the raw channels only (no Foxglove channels)")
+    sv.add_argument("--polish", action="append", default=[], metavar="INSTRUMENT",
+                    help="polish this instrument's reached solves to ~1e-6 mm (repeatable; 'all' for every one)")
+    sv.add_argument("--viz", default="off", choices=("final", "steps", "off"),
+                    help="Foxglove channels: the final configuration of each request, every path step, "
+                         "or none (default: they cost solve time, see README)")
     sv.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     sv.set_defaults(func=_cmd_serve)
 
@@ -248,8 +267,10 @@ def build_parser() -> argparse.ArgumentParser:
     he.set_defaults(func=_cmd_health)
 
     be = sub.add_parser("bench", help="benchmarks that print tables (service: latency over Zenoh)")
-    be.add_argument("what", choices=("service",), help="service: target→result over Zenoh vs the bare round trip")
-    be.add_argument("--n", type=int, default=300, help="requests per case (default 300)")
+    be.add_argument("what", choices=("solvers", "service", "all"),
+                    help="solvers: every solver on the protocol's targets; service: latency over Zenoh; all: both")
+    be.add_argument("--n", type=int, default=300, help="service: requests per case (default 300)")
+    be.add_argument("--targets", type=int, default=2000, help="solvers: protocol targets (default 2000)")
     be.add_argument("--seed", type=int, default=1)
     be.add_argument("--connect", action="append", metavar="ENDPOINT",
                     help="a running service (default: start one on a free loopback port)")

@@ -26,7 +26,7 @@ from service.kinematics import Array, Instrument
 F32 = np.ndarray  # float32 buffers shared with onnxruntime
 
 # layout of the per-solve float64 state vector
-S_COUNT, S_BEST_RHO, S_BEST_INDEX, S_POS, S_ROT, S_REACHED = range(6)
+S_COUNT, S_BEST_RHO, S_BEST_INDEX, S_POS, S_ROT, S_REACHED, S_BEST_POS, S_BEST_ROT = range(8)
 
 
 def chain_constants(instrument: Instrument) -> dict[str, Array]:
@@ -174,6 +174,7 @@ def _start(q: Array, target: Array, constant: Array, theta: Array, d: Array, two
     state[S_BEST_INDEX] = 0.0
     state[S_POS], state[S_ROT] = pos, rot
     state[S_REACHED] = 0.0
+    state[S_BEST_POS], state[S_BEST_ROT] = pos, rot
 
 
 @njit(cache=True, fastmath=False)
@@ -210,11 +211,11 @@ def _advance(k: int, q: Array, action: F32, target: Array, constant: Array, thet
     on_goal = pos <= tols[0] and rot <= tols[1]
     state[S_COUNT] = state[S_COUNT] + 1.0 if on_goal else 0.0
     rho = math.hypot(pos / tols[0], rot / tols[1])
-    if rho < state[S_BEST_RHO]:
+    if rho < state[S_BEST_RHO] or state[S_COUNT] >= params[5]:
         state[S_BEST_RHO] = rho
         state[S_BEST_INDEX] = k
+        state[S_BEST_POS], state[S_BEST_ROT] = pos, rot
     if state[S_COUNT] >= params[5]:
-        state[S_BEST_INDEX] = k
         state[S_REACHED] = 1.0
         return True
     _observe(q, e, pos, rot, pos <= tols[2] and rot <= tols[3], tols[2], tols[3], lower, upper, obs)
@@ -363,11 +364,11 @@ class FusedLoop:
         self._binding.bind_cpu_input(inp, self.obs)
         self._binding.bind_output(out, "cpu", 0, np.float32, list(self.action.shape), self.action.ctypes.data)
         self._e = np.zeros(6)
-        self._state = np.zeros(6)
+        self._state = np.zeros(8)
         self.path = np.empty((f.max_steps + 1, instrument.dof))
 
-    def run(self, base2target: Array, q_start: Array, tols: Array) -> tuple[Array, int, bool]:
-        """The path (best-effort or reached configuration last), steps taken, reached.
+    def run(self, base2target: Array, q_start: Array, tols: Array) -> tuple[Array, int, tuple[float, float]]:
+        """The path (best-effort or reached configuration last), steps taken, its errors (mm, deg).
 
         :param tols: reach tolerance (mm, deg), observed tolerance (mm, deg).
         """
@@ -376,13 +377,11 @@ class FusedLoop:
         self.path[0] = q
         _start(q, target, *self._chain, self._lower, self._upper, tols, self._e, self.obs, self._state)
         steps = 0
-        reached = False
         run = self._session.run_with_iobinding
         for steps in range(1, self.formulation.max_steps + 1):
             run(self._binding)
             if _advance(steps, q, self.action, target, *self._chain, self._lower, self._upper, self._eps,
                         self._params, tols, self._e, self.obs, self.path, self._state):
-                reached = True
                 break
         best = int(self._state[S_BEST_INDEX])
-        return self.path[: best + 1].copy(), steps, reached
+        return self.path[: best + 1].copy(), steps, (float(self._state[S_BEST_POS]), float(self._state[S_BEST_ROT]))

@@ -84,17 +84,19 @@ class Solver(Protocol):
 
 def finish(
     instrument: Instrument, name: str, path: Array, base2target: Array, tolerance: Tolerance, steps: int,
+    errors: tuple[float, float] | None = None,
 ) -> SolveResult:
     """The :class:`SolveResult` for a path whose last row is the answer: errors measured, status decided.
 
-    Shared by every solver, so that "reached" means the same thing whichever produced it.
+    Shared by every solver, so that "reached" means the same thing whichever produced it. ``errors``
+    (mm, deg) of the last row, when the caller measured them with the same kinematics, spare a repeat.
     """
     if not np.all(np.isfinite(path)):
         start = path[:1].copy()
         pos, ori = _errors(instrument, start[0], base2target)
         return SolveResult("failed", start[0].copy(), start, steps, pos, ori, name)
     q = path[-1]
-    pos, ori = _errors(instrument, q, base2target)
+    pos, ori = errors if errors is not None else _errors(instrument, q, base2target)
     status: Status = "reached" if tolerance.holds(pos, ori) else "unreachable"
     return SolveResult(status, q.copy(), path, steps, pos, ori, name)
 
@@ -244,8 +246,8 @@ class PolicySolver:
             result = self.solve_reference(base2target, q_start, tolerance)
         else:
             q0 = self.instrument.clamp(np.asarray(q_start, dtype=np.float64))
-            path, steps, _ = self.fused.run(base2target, q0, np.array(self._tolerances(tolerance)))
-            result = finish(self.instrument, "policy", path, base2target, tolerance, steps=steps)
+            path, steps, errors = self.fused.run(base2target, q0, np.array(self._tolerances(tolerance)))
+            result = finish(self.instrument, "policy", path, base2target, tolerance, steps=steps, errors=errors)
         if self.polisher is None or result.status != "reached":
             return result
         return self._polished(result, base2target, tolerance)

@@ -6,8 +6,10 @@ pose and the target pose (``foxglove.PoseInFrame``), and a plot-friendly row of 
 errors (``endo_ik.PlotPoint``). JSON messages with JSON Schemas. **Lengths in metres** in the Foxglove
 messages, as Foxglove's 3D panel expects; the plot row keeps mm, rad and degrees, named in its fields.
 
-The service writes them beside the raw channels as it records (from a background thread, off the
-request path); ``endo-ik replay --export-foxglove`` derives them from any old recording.
+The service writes them beside the raw channels as it records when asked (``--viz final``: the final
+configuration of each request; ``--viz steps``: every step), from a background thread that shares the
+interpreter with the solver, so they cost solve time and are off by default; ``endo-ik replay --export-foxglove``
+derives them for every step from any old recording.
 """
 
 from __future__ import annotations
@@ -120,8 +122,9 @@ class LiveViz:
     A bounded queue: under a flood the viewer channels skip requests (counted), the raw channels never do.
     """
 
-    def __init__(self, recorder: Any, instruments: dict[str, Instrument], maxsize: int = 256) -> None:
-        self.recorder, self.instruments = recorder, instruments
+    def __init__(self, recorder: Any, instruments: dict[str, Instrument], every_step: bool = False,
+                 maxsize: int = 256) -> None:
+        self.recorder, self.instruments, self.every_step = recorder, instruments, every_step
         self._queue: queue.Queue[VizJob | None] = queue.Queue(maxsize=maxsize)
         self.skipped = 0
         self._thread = threading.Thread(target=self._run, name="viz", daemon=True)
@@ -131,6 +134,8 @@ class LiveViz:
         return self
 
     def submit(self, job: VizJob) -> None:
+        if not self.every_step:
+            job.steps = job.steps[-1:]
         try:
             self._queue.put_nowait(job)
         except queue.Full:

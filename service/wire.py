@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
 from typing import Any
 
+import fastjsonschema
 import msgpack
 import numpy as np
 from jsonschema import Draft202012Validator
@@ -57,6 +59,13 @@ def validator(name: str) -> Draft202012Validator:
     return Draft202012Validator(schema(name))
 
 
+@cache
+def fast_validator(name: str) -> Callable[[Any], Any]:
+    """The schema compiled to Python by fastjsonschema: ~10 µs a message instead of ~70 (the hot path)."""
+    compiled: Callable[[Any], Any] = fastjsonschema.compile(schema(name))
+    return compiled
+
+
 def _field_path(path: Any) -> str:
     parts = [f"[{p}]" if isinstance(p, int) else f".{p}" for p in path]
     return ("".join(parts).lstrip(".")) or "payload"
@@ -65,13 +74,21 @@ def _field_path(path: Any) -> str:
 def check_schema(name: str, message: Any) -> None:
     """Validate ``message`` against schema ``name``.
 
+    A valid message passes the compiled validator alone; an invalid one is explained by jsonschema,
+    whose messages name the field and the rule.
+
     :raises WireError: for the first (deepest-path) violation, naming its field.
     """
-    errors = sorted(validator(name).iter_errors(message), key=lambda e: (-len(e.absolute_path), e.message))
-    if errors:
-        err = errors[0]
-        text = err.message if len(err.message) <= 200 else err.message[:200] + "…"
-        raise WireError(_field_path(err.absolute_path), text)
+    try:
+        fast_validator(name)(message)
+        return
+    except fastjsonschema.JsonSchemaException as fast_error:
+        errors = sorted(validator(name).iter_errors(message), key=lambda e: (-len(e.absolute_path), e.message))
+        if not errors:  # the two validators disagree: refuse all the same, with the compiled one's reason
+            raise WireError("payload", str(fast_error)) from None
+    err = errors[0]
+    text = err.message if len(err.message) <= 200 else err.message[:200] + "…"
+    raise WireError(_field_path(err.absolute_path), text)
 
 
 def unpack(payload: bytes, what: str = "payload") -> Any:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from service.cli import main
@@ -34,7 +35,8 @@ def check_viewer_channels(instrument, messages) -> int:
     tfs = [(name, json.loads(d)) for t, name, _, d in messages if t.endswith("/viz/tf")]
     tips = [json.loads(d) for t, _, _, d in messages if t.endswith("/viz/tip")]
     plots = [json.loads(d) for t, _, _, d in messages if t.endswith("/viz/plot")]
-    assert len(tfs) == len(tips) == len(plots) >= len(joints) > 0
+    assert len(tfs) == len(tips) == len(plots) > 0
+    assert joints
     for (name, tf), tip, plot in zip(tfs, tips, plots, strict=True):
         assert name == "foxglove.FrameTransforms"
         chain = np.eye(4)
@@ -61,8 +63,9 @@ def test_export_derives_foxglove_channels_that_agree_with_the_kinematics(instrum
     assert main(["replay", str(out), "--no-progress"]) == 0
 
 
-def test_the_service_writes_viewer_channels_as_it_records(instrument, tmp_path):
-    svc = start_service(tmp_path)
+@pytest.mark.parametrize("mode", ["final", "steps"])
+def test_the_service_writes_viewer_channels_as_it_records(instrument, tmp_path, mode):
+    svc = start_service(tmp_path, "--viz", mode)
     try:
         with client(svc.port) as (session, _, _):
             target = {"id": "viz", "position": [4.0, -8.0, 44.0], "orientation": [0.0, 0.0, 1.0, 0.0]}
@@ -75,4 +78,6 @@ def test_the_service_writes_viewer_channels_as_it_records(instrument, tmp_path):
     finally:
         stop_service(svc)
     msgs = [m for p in sorted(svc.recordings.glob("*.mcap")) for m in _messages(p)]
-    assert check_viewer_channels(instrument, msgs) == len([m for m in msgs if m[0].endswith("/joints")])
+    commands = [m for m in msgs if m[0].endswith("/joints")]
+    assert len(commands) > 1
+    assert check_viewer_channels(instrument, msgs) == (len(commands) if mode == "steps" else 1)
