@@ -161,6 +161,12 @@ def decode_target(payload: bytes, instrument: Instrument, workspace: Workspace) 
     """
     message = unpack(payload)
     check_schema("target_pose", message)
+    # Finite but huge numbers (1e308) overflow in the norms below: the checks then refuse them, quietly.
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _target_request(message, instrument, workspace)
+
+
+def _target_request(message: dict[str, Any], instrument: Instrument, workspace: Workspace) -> TargetRequest:
     if "matrix" in message:
         _finite(message["matrix"], "matrix")
         T = np.array(message["matrix"], dtype=np.float64)
