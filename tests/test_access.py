@@ -1,0 +1,91 @@
+"""Who may command: user/password authentication and access control, on the real service over loopback."""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from service.harness import free_port
+from service.rotations import quaternion_from_matrix
+from service.wire import pack
+from tests.zenoh_helpers import Listener, stop_service
+
+ROOT = Path(__file__).parents[1]
+
+
+def _secure_config(tmp_path: Path, port: int) -> Path:
+    text = (ROOT / "config" / "zenoh-secure.json5").read_text()
+    text = text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
+    text = text.replace("config/credentials.example.txt", str(ROOT / "config" / "credentials.example.txt"))
+    path = tmp_path / "secure.json5"
+    path.write_text(text)
+    return path
+
+
+def _client(port: int, user: str | None = None, password: str | None = None) -> zenoh.Config:
+    conf: dict = {"mode": "client", "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+                  "scouting": {"multicast": {"enabled": False}}}
+    if user:
+        conf["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
+    return zenoh.Config.from_json5(json.dumps(conf))
+
+
+def test_only_authenticated_clients_command_and_only_the_service_publishes_joints(tmp_path, instrument):
+    port = free_port()
+    config = _secure_config(tmp_path, port)
+    # the usual readiness probe has no credentials: wait for the port and the log line instead
+    svc = _start_secure(tmp_path, config, port)
+    try:
+        for user, password in ((None, None), ("surgeon-console", "wrong"), ("intruder", "change-me-console")):
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(_client(port, user, password))
+        joints, results = Listener(), Listener()
+        with zenoh.open(_client(port, "monitor", "change-me-monitor")) as monitor, \
+                zenoh.open(_client(port, "surgeon-console", "change-me-console")) as console:
+            monitor.declare_subscriber("endo/ik/left/joints", joints)
+            monitor.declare_subscriber("endo/ik/left/result", results)
+            time.sleep(0.5)
+            forged = pack({"id": "forged", "step": 0, "q": [20.0, 0.88, 0.88, 0.88, 0.88], "final": True,
+                           "stamp_ns": 0})
+            console.put("endo/ik/left/joints", forged)
+            console.put("endo/ik/left/result", pack({"id": "forged", "status": "reached"}))
+            T = instrument.fk(np.array([10.0, 0.2, 0.1, 0.1, 0.0]))
+            target = {"id": "authorized", "position": T[:3, 3].tolist(),
+                      "orientation": quaternion_from_matrix(T[:3, :3]).tolist()}
+            console.put("endo/ik/left/target", pack(target))
+            results.wait_for(lambda ms: any(m.get("id") == "authorized" for m in ms))
+            time.sleep(0.3)
+        assert all(m["id"] == "authorized" for m in joints.messages) and joints.messages
+        assert [m["id"] for m in results.messages] == ["authorized"]
+    finally:
+        assert stop_service(svc) < 2.0
+
+
+def _start_secure(tmp_path: Path, config: Path, port: int):
+    import subprocess
+    import sys
+
+    from service.harness import ServiceProcess, accepts
+
+    log_path = tmp_path / "secure.log"
+    with log_path.open("w") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--config", str(config),
+                                 "--recordings", str(tmp_path / "rec")], stdout=log, stderr=subprocess.STDOUT)
+    svc = ServiceProcess(proc, port, tmp_path / "rec", log_path)
+    deadline = time.monotonic() + 30
+    while not (accepts(port) and "ready" in log_path.read_text()):
+        assert proc.poll() is None and time.monotonic() < deadline, log_path.read_text()
+        time.sleep(0.05)
+    return svc
+
+
+def test_the_example_config_is_documented_in_the_readme():
+    readme = (ROOT / "README.md").read_text()
+    assert "config/zenoh-secure.json5" in readme
+    assert re.search(r"access control", readme, flags=re.I)
