@@ -17,7 +17,7 @@ test: setup
 	$(BIN)/python -m pytest
 
 lint: setup
-	$(BIN)/ruff check service training tests
+	$(BIN)/ruff check service training tests scripts
 	$(BIN)/mypy
 
 serve: setup

@@ -52,7 +52,7 @@ def main() -> int:
                 kill_ns = time.time_ns()
                 harness.stop(svc, sig=signal.SIGKILL)
             new = sorted(set(folder.glob("*.mcap")) - before)
-            _, channels, messages, _, truncated = read_complete_records(new[-1])
+            _, channels, messages, _, _truncated = read_complete_records(new[-1])
             requests = {c.id for c in channels if c.topic.endswith("/request")}
             times = [m.log_time for m in messages if m.channel_id in requests]
             lost_s = (kill_ns - max(times)) / 1e9 if times else kill_after
@@ -66,7 +66,8 @@ def main() -> int:
         final = harness.start(folder, "--log-level", "warning")
         harness.stop(final)
         unreadable = [p for p in folder.glob("*.mcap") if not is_finished(p)]
-    print(f"worst loss {worst:.2f} s over {args.runs} kills; unreadable files after the last restart: {len(unreadable)}")
+    print(f"worst loss {worst:.2f} s over {args.runs} kills; "
+          f"unreadable files after the last restart: {len(unreadable)}")
     return 1 if bad or unreadable else 0
 
 

@@ -42,7 +42,7 @@ def main() -> None:
     inst = Instrument.default()
     rng = np.random.default_rng(0)
     payloads = []
-    for i in range(2000):
+    for _i in range(2000):
         T = inst.fk(inst.random_q(rng))
         payloads.append((T[:3, 3].tolist(), quaternion_from_matrix(T[:3, :3]).tolist()))
     with tempfile.TemporaryDirectory() as tmp:
@@ -81,7 +81,8 @@ def main() -> None:
                 time.sleep(2.0)
                 stop.set()
                 thread.join()
-                status = msgpack.unpackb(next(iter(session.get("endo/ik/left/status", timeout=5.0))).ok.payload.to_bytes())
+                reply = next(iter(session.get("endo/ik/left/status", timeout=5.0)))
+                status = msgpack.unpackb(reply.ok.payload.to_bytes())
             rss_after = rss_mib(svc.proc.pid)
         finally:
             harness.stop(svc)

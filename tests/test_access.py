@@ -88,4 +88,4 @@ def _start_secure(tmp_path: Path, config: Path, port: int):
 def test_the_example_config_is_documented_in_the_readme():
     readme = (ROOT / "README.md").read_text()
     assert "config/zenoh-secure.json5" in readme
-    assert re.search(r"access control", readme, flags=re.I)
+    assert re.search(r"access\s+control", readme, flags=re.I)
