@@ -41,6 +41,17 @@ def chain_constants(instrument: Instrument) -> dict[str, Array]:
 
 
 @njit(cache=True, fastmath=False)
+def _matmul4(a: Array, b: Array, out: Array) -> None:
+    """``out = a @ b`` for 4×4 matrices, summed in index order."""
+    for r in range(4):
+        for col in range(4):
+            s = 0.0
+            for k in range(4):
+                s += a[r, k] * b[k, col]
+            out[r, col] = s
+
+
+@njit(cache=True, fastmath=False)
 def _tip(q: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_off: Array, prismatic: Array,
          tool_length: float, out: Array, frames: Array) -> None:
     """Tip pose into ``out`` (4, 4); the frame before each joint part into ``frames`` (J, 4, 4)."""
@@ -48,13 +59,7 @@ def _tip(q: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_
     tmp = np.empty((4, 4))
     part = np.zeros((4, 4))
     for j in range(q.shape[0]):
-        # before = cur @ constant[j]
-        for r in range(4):
-            for col in range(4):
-                s = 0.0
-                for k in range(4):
-                    s += cur[r, k] * constant[j, k, col]
-                tmp[r, col] = s
+        _matmul4(cur, constant[j], tmp)  # the frame before the joint part
         frames[j] = tmp
         is_p = prismatic[j] > 0.5
         q_rot = 0.0 if is_p else q[j]
@@ -70,12 +75,7 @@ def _tip(q: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_
         part[1, 3] = two_r[j] * math.sin(half)
         part[2, 3] = d[j] + (q[j] if is_p else 0.0)
         part[3, 3] = 1.0
-        for r in range(4):
-            for col in range(4):
-                s = 0.0
-                for k in range(4):
-                    s += tmp[r, k] * part[k, col]
-                cur[r, col] = s
+        _matmul4(tmp, part, cur)
     # tip = cur @ Tz(tool)
     for r in range(4):
         for col in range(4):
