@@ -234,3 +234,23 @@ def test_two_instruments_serve_side_by_side(tmp_path):
                 assert ok and r["instrument"] == name and r["status"] == "reached"
     finally:
         stop_service(svc)
+
+
+def test_the_readmes_plain_zenoh_client_works_against_the_service(tmp_path):
+    """The README's client imports nothing of ours: run it as written (on this test's port)."""
+    import re
+    import subprocess
+    import sys
+
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", readme, flags=re.S)
+    block = next(b for b in blocks if "import json, threading, msgpack, zenoh" in b)
+    assert "service" not in block and "endo_ik" not in block
+    svc = start_service(tmp_path)
+    try:
+        code = block.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{svc.port}")
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    finally:
+        stop_service(svc)
+    assert out.returncode == 0, out.stderr
+    assert "'status': 'reached'" in out.stdout and "'id': 'hello'" in out.stdout
