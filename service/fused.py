@@ -340,6 +340,14 @@ class Polisher:
         return out, int(n)
 
 
+@njit(cache=True, fastmath=False)
+def _errors_of(q: Array, target: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_off: Array,
+               prismatic: Array, tool_length: float) -> tuple[float, float]:
+    e = np.empty(6)
+    return _measure(q, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, np.empty((4, 4)),
+                    np.empty((q.shape[0], 4, 4)))
+
+
 class FusedLoop:
     """The policy loop for one instrument and one formulation, with buffers bound to an onnxruntime session."""
 
@@ -366,6 +374,11 @@ class FusedLoop:
         self._e = np.zeros(6)
         self._state = np.zeros(8)
         self.path = np.empty((f.max_steps + 1, instrument.dof))
+
+    def errors(self, q: Array, base2target: Array) -> tuple[float, float]:
+        """Position error (mm) and orientation error (deg) of ``q`` against the target, compiled."""
+        return _errors_of(np.asarray(q, dtype=np.float64), np.ascontiguousarray(base2target, dtype=np.float64),
+                          *self._chain)
 
     def run(self, base2target: Array, q_start: Array, tols: Array) -> tuple[Array, int, tuple[float, float]]:
         """The path (best-effort or reached configuration last), steps taken, its errors (mm, deg).

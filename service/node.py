@@ -18,7 +18,6 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from service.kinematics import orientation_error_deg, position_error_mm
 from service.recorder import Recorder
 from service.solver import PolicySolver, SolveResult, Tolerance
 from service.viz import LiveViz, VizJob
@@ -294,9 +293,8 @@ class InstrumentNode:
         if not (np.all(np.isfinite(path)) and np.all(inst.within_limits(path))):
             log.error("%s: request %d produced a path outside the limits; not commanded", self.name, item.sequence)
             return False
-        tip = inst.fk(q_start)
-        near = (position_error_mm(tip, request.base2target) <= self.settings.near_position_mm
-                and orientation_error_deg(tip, request.base2target) <= self.settings.near_orientation_deg)
+        pos, rot = self.solver.errors(q_start, request.base2target)
+        near = pos <= self.settings.near_position_mm and rot <= self.settings.near_orientation_deg
         steps = [len(path) - 1] if near or len(path) == 1 else range(1, len(path))
         last = len(path) - 1
         sent = []

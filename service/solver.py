@@ -235,6 +235,12 @@ class PolicySolver:
         polisher = Polisher(instrument, polish) if polish is not None else None
         return cls(model, model.formulation, instrument, model.info.model_id, loop, polisher)
 
+    def errors(self, q: Array, base2target: Array) -> tuple[float, float]:
+        """Position (mm) and orientation (deg) error of ``q`` (5,): the compiled kernels when fused."""
+        if self.fused is not None:
+            return self.fused.errors(q, base2target)
+        return _errors(self.instrument, np.asarray(q, dtype=np.float64), base2target)
+
     def _tolerances(self, tolerance: Tolerance) -> tuple[float, float, float, float]:
         """The reach tolerance (mm, deg), then the one the policy is shown: its own."""
         form = self.formulation

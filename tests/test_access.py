@@ -89,3 +89,69 @@ def test_the_example_config_is_documented_in_the_readme():
     readme = (ROOT / "README.md").read_text()
     assert "config/zenoh-secure.json5" in readme
     assert re.search(r"access\s+control", readme, flags=re.I)
+
+
+def _certificates(folder: Path) -> None:
+    """A CA, the service's certificate, two clients of that CA and one of another CA (openssl)."""
+    import subprocess
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=folder, check=True, capture_output=True)
+
+    def leaf(name: str, cn: str, ca: str) -> None:
+        run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}-key.pem", "-out", f"{name}.csr",
+            "-subj", f"/CN={cn}")
+        (folder / f"{name}.ext").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n"
+                                             "extendedKeyUsage=serverAuth,clientAuth\n")
+        run("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}-key.pem", "-CAcreateserial",
+            "-out", f"{name}.pem", "-days", "2", "-extfile", f"{name}.ext")
+
+    for ca in ("ca", "rogue-ca"):
+        run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{ca}-key.pem", "-out", f"{ca}.pem",
+            "-days", "2", "-subj", f"/CN={ca}")
+    leaf("service", "localhost", "ca")
+    leaf("console", "surgeon-console", "ca")
+    leaf("monitor", "monitor", "ca")
+    leaf("rogue", "surgeon-console", "rogue-ca")
+
+
+def _tls_client(port: int, folder: Path, name: str | None) -> zenoh.Config:
+    tls: dict = {"root_ca_certificate": str(folder / "ca.pem")}
+    if name:
+        tls.update(connect_certificate=str(folder / f"{name}.pem"), connect_private_key=str(folder / f"{name}-key.pem"),
+                   enable_mtls=True)
+    return zenoh.Config.from_json5(json.dumps({
+        "mode": "client", "connect": {"endpoints": [f"tls/localhost:{port}"]},
+        "scouting": {"multicast": {"enabled": False}}, "transport": {"link": {"tls": tls}}}))
+
+
+def test_over_tls_only_clients_with_a_certificate_of_our_ca_command(tmp_path, instrument):
+    certs = tmp_path / "certs"
+    certs.mkdir()
+    _certificates(certs)
+    port = free_port()
+    text = (ROOT / "config" / "zenoh-tls.json5").read_text()
+    text = text.replace("tls/localhost:7447", f"tls/localhost:{port}").replace('"certs/', f'"{certs}/')
+    config = tmp_path / "tls.json5"
+    config.write_text(text)
+    svc = _start_secure(tmp_path, config, port)
+    try:
+        for name in (None, "rogue"):
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(_tls_client(port, certs, name))
+        joints, results = Listener(), Listener()
+        with zenoh.open(_tls_client(port, certs, "monitor")) as monitor, \
+                zenoh.open(_tls_client(port, certs, "console")) as console:
+            monitor.declare_subscriber("endo/ik/left/joints", joints)
+            monitor.declare_subscriber("endo/ik/left/result", results)
+            time.sleep(0.5)
+            console.put("endo/ik/left/joints", pack({"id": "forged", "step": 0, "q": [20.0, 0.88, 0.88, 0.88, 0.88],
+                                                     "final": True, "stamp_ns": 0}))
+            T = instrument.fk(np.array([10.0, 0.2, 0.1, 0.1, 0.0]))
+            console.put("endo/ik/left/target", pack({"id": "over-tls", "position": T[:3, 3].tolist(),
+                                                     "orientation": quaternion_from_matrix(T[:3, :3]).tolist()}))
+            results.wait_for(lambda ms: any(m.get("id") == "over-tls" for m in ms))
+            time.sleep(0.3)
+        assert joints.messages and all(m["id"] == "over-tls" for m in joints.messages)
+    finally:
+        assert stop_service(svc) < 2.0
