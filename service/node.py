@@ -76,6 +76,7 @@ class _Pending:
     received_ns: int
     source: str  # "target" | "solve" | "status"
     query: zenoh.Query | None = None
+    recorded: bool = False  # the request's bytes are in the recording
 
 
 class InstrumentNode:
@@ -129,16 +130,19 @@ class InstrumentNode:
     def _on_target(self, sample: zenoh.Sample) -> None:
         try:
             item = _Pending(self._sequence.next(), sample.payload.to_bytes(), time.time_ns(), "target")
-            self.recorder.write(self.name, "request", item.payload, item.sequence, source="target",
-                                log_time_ns=item.received_ns)
             with self._cv:
                 old, self._target = self._target, item
                 if old is not None:
                     self.counters.dropped += 1
                     self._window.dropped += 1
-                    self.recorder.write(self.name, "dropped", pack({
-                        "superseded_by": item.sequence, "dropped_total": self.counters.dropped}), old.sequence)
+                    dropped_total = self.counters.dropped
                 self._cv.notify()
+            # The newest target is recorded by the worker once it has been answered (off the path to the
+            # robot); one that a newer target replaced is recorded here, with its drop.
+            if old is not None:
+                self._record_request(old)
+                self.recorder.write(self.name, "dropped", pack({
+                    "superseded_by": item.sequence, "dropped_total": dropped_total}), old.sequence)
         except Exception:
             log.exception("%s: target callback failed", self.name)
 
@@ -146,8 +150,6 @@ class InstrumentNode:
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             item = _Pending(self._sequence.next(), payload, time.time_ns(), "solve", query)
-            self.recorder.write(self.name, "request", item.payload, item.sequence, source="solve",
-                                log_time_ns=item.received_ns)
             self._enqueue_query(item)
         except Exception:
             log.exception("%s: solve callback failed", self.name)
@@ -171,6 +173,7 @@ class InstrumentNode:
                 item.query.reply_err(pack(self._rejection(None, busy)), encoding=ENCODING)
                 item.query.drop()
                 if item.source == "solve":
+                    self._record_request(item)
                     self._record_rejected(item, None, WireError("payload", busy))
                 return
             self._queries.append(item)
@@ -206,6 +209,8 @@ class InstrumentNode:
                 self._handle(item)
             except Exception as exc:  # never let one request end the worker
                 log.exception("%s: request %d failed", self.name, item.sequence)
+                if item.source != "status":
+                    self._record_request(item)
                 if item.query is not None:
                     item.query.reply_err(pack(self._rejection(None, f"internal error: {exc}")), encoding=ENCODING)
             finally:
@@ -225,20 +230,26 @@ class InstrumentNode:
             request = decode_target(item.payload, self.instrument, self.workspace)
         except WireError as err:
             rid = _safe_id(item.payload)
-            self._record_rejected(item, rid, err, key=key)
             result = self._rejection(rid, str(err))
             data = pack(result)
-            self.recorder.write(self.name, "result", data, item.sequence)
             self._pub_result.put(data)
             if item.query is not None:
                 item.query.reply_err(data, encoding=ENCODING)
+            self._record_request(item)
+            self._record_rejected(item, rid, err, key=key)
+            self.recorder.write(self.name, "result", data, item.sequence)
             return
-        result = self._solve(request, item)
+        records: list[tuple[str, bytes]] = []
+        result = self._solve(request, item, records)
         data = pack(result)
-        self.recorder.write(self.name, "result", data, item.sequence)
         self._pub_result.put(data)
         if item.query is not None:
             item.query.reply(self.keys["solve"], data, encoding=ENCODING)
+        # Recorded once everything is sent, off the path to the robot; all in this request's sequence.
+        self._record_request(item)
+        for kind, record in records:
+            self.recorder.write(self.name, kind, record, item.sequence)
+        self.recorder.write(self.name, "result", data, item.sequence)
 
     def _start_state(self, request: TargetRequest) -> tuple[np.ndarray, str]:
         if request.seed is not None:
@@ -249,15 +260,11 @@ class InstrumentNode:
             return measured, "joint_state"
         return self.last_commanded.copy(), "last_command"
 
-    def _solve(self, request: TargetRequest, item: _Pending) -> dict[str, Any]:
+    def _solve(self, request: TargetRequest, item: _Pending, records: list[tuple[str, bytes]]) -> dict[str, Any]:
+        """Solve and command; the records to write (start, joint commands) are appended to ``records``."""
         q_start, source = self._start_state(request)
         tol = self.solver.tolerance if request.tolerance is None else Tolerance(
             request.tolerance.position_mm, request.tolerance.orientation_deg)
-        self.recorder.write(self.name, "start", pack({
-            "id": request.id, "q_start": floats(q_start), "start_source": source,
-            "tolerance": {"position_mm": tol.position_mm, "orientation_deg": tol.orientation_deg},
-            "allow_approximate": request.allow_approximate, "source": item.source, "received_ns": item.received_ns,
-        }), item.sequence)
         t0 = time.perf_counter_ns()
         r = self.solver.solve(request.base2target, q_start, tolerance=tol)
         solve_us = (time.perf_counter_ns() - t0) / 1e3
@@ -265,7 +272,12 @@ class InstrumentNode:
         self._window.solve_us.append(solve_us)
         if len(self.counters.solve_us) > 10_000:
             del self.counters.solve_us[:5_000]
-        commanded = self._command(request, r, q_start, item)
+        records.append(("start", pack({
+            "id": request.id, "q_start": floats(q_start), "start_source": source,
+            "tolerance": {"position_mm": tol.position_mm, "orientation_deg": tol.orientation_deg},
+            "allow_approximate": request.allow_approximate, "source": item.source, "received_ns": item.received_ns,
+        })))
+        commanded = self._command(request, r, q_start, item, records)
         status = r.status
         setattr(self.counters, status, getattr(self.counters, status) + 1)
         setattr(self._window, status, getattr(self._window, status) + 1)
@@ -283,8 +295,9 @@ class InstrumentNode:
             "model": self.solver.model_id, "instrument": self.name, "message": message, "stamp_ns": time.time_ns(),
         }
 
-    def _command(self, request: TargetRequest, r: SolveResult, q_start: np.ndarray, item: _Pending) -> bool:
-        """Publish the joint commands of a solve; ``False`` when nothing may move."""
+    def _command(self, request: TargetRequest, r: SolveResult, q_start: np.ndarray, item: _Pending,
+                 records: list[tuple[str, bytes]]) -> bool:
+        """Publish the joint commands of a solve (their records appended); ``False`` when nothing may move."""
         if r.status == "failed" or (r.status == "unreachable" and not request.allow_approximate):
             return False
         path = r.path
@@ -303,7 +316,7 @@ class InstrumentNode:
             data = pack({"id": request.id, "step": int(k), "q": floats(path[k]), "final": k == last,
                          "stamp_ns": stamp})
             self._pub_joints.put(data)
-            self.recorder.write(self.name, "joints", data, item.sequence)
+            records.append(("joints", data))
             self.counters.commands += 1
             sent.append((int(k), path[k], stamp))
         self.last_commanded = path[-1].copy()
@@ -312,6 +325,13 @@ class InstrumentNode:
         return True
 
     # -- helpers ----------------------------------------------------------------------------------
+
+    def _record_request(self, item: _Pending) -> None:
+        """The request's exact bytes, once (``request`` channel, ``source`` target|solve)."""
+        if not item.recorded:
+            item.recorded = True
+            self.recorder.write(self.name, "request", item.payload, item.sequence, source=item.source,
+                                log_time_ns=item.received_ns)
 
     def _rejection(self, rid: str | int | None, message: str) -> dict[str, Any]:
         return {
@@ -347,7 +367,12 @@ class InstrumentNode:
         with self._cv:
             pending = list(self._queries)
             self._queries.clear()
+            waiting, self._target = self._target, None
+        if waiting is not None:  # received but never solved: its bytes are kept all the same
+            self._record_request(waiting)
         for item in pending:
+            if item.source == "solve":
+                self._record_request(item)
             if item.query is not None:
                 item.query.reply_err(pack(self._rejection(None, "service stopping")), encoding=ENCODING)
                 item.query.drop()

@@ -62,6 +62,8 @@ def test_a_target_put_yields_joint_commands_then_the_result(service):
             session.put("endo/ik/left/target", pack(msg), encoding="application/msgpack")
             res = results.wait_for(lambda ms, rid=msg["id"]: any(m["id"] == rid for m in ms))
             result = next(m for m in res if m["id"] == msg["id"])
+            # published before the result, on another key: delivered to another callback, maybe later
+            joints.wait_for(lambda ms, rid=msg["id"]: any(m["id"] == rid and m["final"] for m in ms))
             commands = [c for c in joints.messages if c["id"] == msg["id"]]
             check_sent(commands, result)
             assert result["status"] == "reached", result["message"]
@@ -84,6 +86,7 @@ def test_the_same_target_by_query_yields_the_result_and_the_next_solve_starts_fr
     with client(service.port) as (session, joints, _results):
         ok, reply = query(session, "endo/ik/left/solve", pack(target_msg("q-1", q_goal)))
         assert ok and reply["status"] == "reached" and reply["id"] == "q-1"
+        joints.wait_for(lambda ms: any(m["id"] == "q-1" and m["final"] for m in ms))
         check_sent([c for c in joints.messages if c["id"] == "q-1"], reply)
         ok, again = query(session, "endo/ik/left/solve", pack(target_msg("q-2", q_goal)))
         assert ok and again["start_source"] == "last_command"
