@@ -263,8 +263,11 @@ class InstrumentNode:
     def _solve(self, request: TargetRequest, item: _Pending, records: list[tuple[str, bytes]]) -> dict[str, Any]:
         """Solve and command; the records to write (start, joint commands) are appended to ``records``."""
         q_start, source = self._start_state(request)
-        tol = self.solver.tolerance if request.tolerance is None else Tolerance(
-            request.tolerance.position_mm, request.tolerance.orientation_deg)
+        tol = self.solver.tolerance
+        if request.tolerance is not None:  # a bound the request leaves out stays the model's
+            asked = request.tolerance
+            tol = Tolerance(tol.position_mm if asked.position_mm is None else asked.position_mm,
+                            tol.orientation_deg if asked.orientation_deg is None else asked.orientation_deg)
         t0 = time.perf_counter_ns()
         r = self.solver.solve(request.base2target, q_start, tolerance=tol)
         solve_us = (time.perf_counter_ns() - t0) / 1e3

@@ -8,7 +8,6 @@ expected. Nothing past this module re-checks what it let through.
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
@@ -117,9 +116,11 @@ def _finite(values: Any, field: str) -> None:
 
 
 @dataclass(frozen=True)
-class Tolerance:
-    position_mm: float
-    orientation_deg: float
+class RequestedTolerance:
+    """A request's tolerance; a bound it leaves out is ``None`` (the model's applies)."""
+
+    position_mm: float | None
+    orientation_deg: float | None
 
 
 @dataclass(frozen=True)
@@ -129,7 +130,7 @@ class TargetRequest:
     :param id: echoed back.
     :param base2target: ``(4, 4)`` target tip pose, mm.
     :param seed: ``(5,)`` start configuration, or ``None``.
-    :param tolerance: requested tolerance, or ``None`` (the model's).
+    :param tolerance: requested tolerance (either bound may be left out), or ``None`` (the model's).
     :param allow_approximate: command the best effort of an unreachable target.
     :param stamp_ns: sender's time, or ``None``.
     """
@@ -137,7 +138,7 @@ class TargetRequest:
     id: str | int
     base2target: Array
     seed: Array | None
-    tolerance: Tolerance | None
+    tolerance: RequestedTolerance | None
     allow_approximate: bool
     stamp_ns: int | None
 
@@ -211,7 +212,10 @@ def _target_request(message: dict[str, Any], instrument: Instrument, workspace: 
     tolerance = None
     if "tolerance" in message:
         tol = message["tolerance"]
-        tolerance = Tolerance(float(tol.get("position_mm", math.nan)), float(tol.get("orientation_deg", math.nan)))
+        tolerance = RequestedTolerance(
+            float(tol["position_mm"]) if "position_mm" in tol else None,
+            float(tol["orientation_deg"]) if "orientation_deg" in tol else None,
+        )
     stamp = message.get("stamp_ns")
     return TargetRequest(
         id=message["id"], base2target=T, seed=seed, tolerance=tolerance,

@@ -107,6 +107,18 @@ def test_a_seed_is_the_start_and_a_joint_state_beats_the_last_command(service):
         assert ok and r["start_source"] == "joint_state" and r["q_start"] == [3.0, 0.0, 0.0, 0.0, 0.0]
 
 
+def test_a_requested_tolerance_is_the_reach_test_and_a_missing_bound_stays_the_models(service):
+    q_goal = np.array([9.0, 0.1, -0.2, 0.3, 0.1])
+    with client(service.port) as (session, _, _):
+        ok, r = query(session, "endo/ik/left/solve", pack(target_msg("tol-1", q_goal, tolerance={"position_mm": 0.5})))
+        assert ok and r["status"] == "reached" and r["position_error_mm"] <= 0.5
+        assert r["orientation_error_deg"] <= 0.01  # the model's orientation bound
+        ok, tight = query(session, "endo/ik/left/solve", pack(target_msg(
+            "tol-2", q_goal + 0.05, tolerance={"position_mm": 0.0001, "orientation_deg": 0.0001})))
+        assert ok and tight["status"] == "reached"
+        assert tight["position_error_mm"] <= 0.0001 and tight["orientation_error_deg"] <= 0.0001
+
+
 def test_an_unreachable_target_is_not_commanded_unless_approximation_is_allowed(service):
     q_far = np.array([24.0, 1.05, 1.05, -1.05, 1.0])  # 20 % past the limits
     with client(service.port) as (session, joints, _):
