@@ -218,7 +218,10 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="endo-ik", description=__doc__.splitlines()[0] if __doc__ else None)
+    parser = argparse.ArgumentParser(
+        prog="endo-ik",
+        description="Inverse kinematics of the 5-DOF i²Snake instrument with a learned PPO policy, served over "
+                    "Zenoh and recorded to MCAP. Units: mm and rad.")
     sub = parser.add_subparsers(dest="command", required=True)
 
     sv = sub.add_parser("serve", help="serve IK over Zenoh (default: a peer on tcp/127.0.0.1:7447, shipped model)")
@@ -240,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="polish this instrument's reached solves to ~1e-6 mm (repeatable; 'all' for every one)")
     sv.add_argument("--viz", default="off", choices=("final", "steps", "off"),
                     help="Foxglove channels: the final configuration of each request, every path step, "
-                         "or none (default: they cost solve time, see README)")
+                         "or none (default: off, they cost solve time; see README)")
     sv.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     sv.set_defaults(func=_cmd_serve)
 
@@ -266,7 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     zenoh_client_options(he)
     he.set_defaults(func=_cmd_health)
 
-    be = sub.add_parser("bench", help="benchmarks that print tables (service: latency over Zenoh)")
+    be = sub.add_parser("bench", help="benchmarks that print tables: solvers side by side, latency over Zenoh")
     be.add_argument("what", choices=("solvers", "service", "all"),
                     help="solvers: every solver on the protocol's targets; service: latency over Zenoh; all: both")
     be.add_argument("--n", type=int, default=300, help="service: requests per case (default 300)")
