@@ -118,13 +118,11 @@ class Instrument:
         t[..., 2] = c.d + np.where(c.prismatic, q, 0.0)
         return phi, t
 
-    def _frames(self, q: Array) -> tuple[Array, Array]:
-        """Frames before each joint part ``(N, J, 4, 4)`` and the tip ``(N, 4, 4)`` for ``q`` ``(N, J)``."""
-        c = self._chain
-        n = q.shape[0]
+    def _part_matrices(self, q: Array) -> Array:
+        """The joint parts ``[Rz(φ) | t]`` as matrices ``(N, J, 4, 4)`` for ``q`` ``(N, J)``."""
         phi, t = self._joint_parts(q)
         cp, sp = np.cos(phi), np.sin(phi)
-        parts = np.zeros((n, self.dof, 4, 4))
+        parts = np.zeros((q.shape[0], self.dof, 4, 4))
         parts[..., 0, 0] = cp
         parts[..., 0, 1] = -sp
         parts[..., 1, 0] = sp
@@ -132,6 +130,13 @@ class Instrument:
         parts[..., 2, 2] = 1.0
         parts[..., :3, 3] = t
         parts[..., 3, 3] = 1.0
+        return parts
+
+    def _frames(self, q: Array) -> tuple[Array, Array]:
+        """Frames before each joint part ``(N, J, 4, 4)`` and the tip ``(N, 4, 4)`` for ``q`` ``(N, J)``."""
+        c = self._chain
+        n = q.shape[0]
+        parts = self._part_matrices(q)
         before = np.empty((n, self.dof, 4, 4))
         current = np.broadcast_to(np.eye(4), (n, 4, 4))
         for j in range(self.dof):
@@ -155,15 +160,8 @@ class Instrument:
         """
         q = check_finite_array(q, "q", (self.dof,), batch=False)
         before, tip = self._frames(q[None])
-        phi, t = self._joint_parts(q[None])
-        after = []
-        for j in range(self.dof):
-            part = np.eye(4)
-            c, s = np.cos(phi[0, j]), np.sin(phi[0, j])
-            part[:2, :2] = [[c, -s], [s, c]]
-            part[:3, 3] = t[0, j]
-            after.append(before[0, j] @ part)
-        return np.stack([*after, tip[0]])
+        after = before[0] @ self._part_matrices(q[None])[0]
+        return np.concatenate([after, tip])
 
     def fk_batch(self, q: Array) -> Array:
         """Tip poses ``(N, 4, 4)`` of ``q`` ``(N, 5)`` that the caller has checked (hot loops)."""
@@ -258,5 +256,5 @@ def check_transform(value: object, name: str = "T", batch: bool = True, atol: fl
     if np.any(np.abs(det - 1.0) > atol):
         raise ValueError(f"{name}: rotation part has determinant {np.min(det):.6g}, expected +1")
     if np.abs(T[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max() > 0.0:
-        raise ValueError(f"{name}: last row must be [0, 0, 0, 1], got {T[..., 3, :].tolist()}")
+        raise ValueError(f"{name}[3]: last row must be [0, 0, 0, 1], got {T[..., 3, :].tolist()}")
     return T

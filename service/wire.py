@@ -8,7 +8,8 @@ expected. Nothing past this module re-checks what it let through.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
@@ -19,7 +20,7 @@ import msgpack
 import numpy as np
 from jsonschema import Draft202012Validator
 
-from service.kinematics import Array, Instrument
+from service.kinematics import Array, Instrument, check_finite_array, check_transform
 from service.rotations import matrix_from_quaternion
 
 ENCODING = "application/msgpack"
@@ -108,11 +109,20 @@ def unpack(payload: bytes, what: str = "payload") -> Any:
         raise WireError(what, f"not a valid msgpack message ({type(exc).__name__}: {exc})") from None
 
 
-def _finite(values: Any, field: str) -> None:
-    flat = np.asarray(values, dtype=np.float64).ravel()
-    bad = np.flatnonzero(~np.isfinite(flat))
-    if bad.size:
-        raise WireError(field, f"expected finite numbers, got {flat[bad[0]]} at index {int(bad[0])}")
+def _finite(values: Any, field: str) -> Array:
+    """``values`` (a list the schema has shaped) as an array, all finite: the kinematics' own check."""
+    with _as_wire_error():
+        return check_finite_array(values, field, np.shape(values), batch=False)
+
+
+@contextmanager
+def _as_wire_error() -> Iterator[None]:
+    """The kinematics' ``ValueError("field: problem")`` as a :class:`WireError` naming the same field."""
+    try:
+        yield
+    except ValueError as err:
+        field, _, problem = str(err).partition(": ")
+        raise WireError(field, problem) from None
 
 
 @dataclass(frozen=True)
@@ -169,28 +179,18 @@ def decode_target(payload: bytes, instrument: Instrument, workspace: Workspace) 
 
 def _target_request(message: dict[str, Any], instrument: Instrument, workspace: Workspace) -> TargetRequest:
     if "matrix" in message:
-        _finite(message["matrix"], "matrix")
-        T = np.array(message["matrix"], dtype=np.float64)
-        R = T[:3, :3]
-        ortho = float(np.abs(R @ R.T - np.eye(3)).max())
-        if ortho > ROTATION_TOL:
-            raise WireError("matrix", f"rotation part not orthonormal: max |R·Rᵀ − I| = {ortho:.3g} > {ROTATION_TOL}")
-        det = float(np.linalg.det(R))
-        if abs(det - 1.0) > ROTATION_TOL:
-            raise WireError("matrix", f"rotation part has determinant {det:.6g}, expected +1 (a proper rotation)")
-        if not np.array_equal(T[3], [0.0, 0.0, 0.0, 1.0]):
-            raise WireError("matrix[3]", f"last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+        with _as_wire_error():  # finite, orthonormal, determinant +1, last row 0 0 0 1
+            T = check_transform(message["matrix"], "matrix", batch=False, atol=ROTATION_TOL)
     else:
-        _finite(message["position"], "position")
-        _finite(message["orientation"], "orientation")
-        quat = np.array(message["orientation"], dtype=np.float64)
+        position = _finite(message["position"], "position")
+        quat = _finite(message["orientation"], "orientation")
         norm = float(np.linalg.norm(quat))
         if abs(norm - 1.0) > QUATERNION_NORM_TOL:
             raise WireError("orientation",
                             f"quaternion [qx, qy, qz, qw] has norm {norm:.9g}, expected 1 within {QUATERNION_NORM_TOL}")
         T = np.eye(4)
         T[:3, :3] = matrix_from_quaternion(quat / norm)
-        T[:3, 3] = message["position"]
+        T[:3, 3] = position
     outside = workspace.distance_outside_mm(T[:3, 3])
     if outside > workspace.margin_mm:
         raise WireError(
@@ -200,8 +200,7 @@ def _target_request(message: dict[str, Any], instrument: Instrument, workspace: 
         )
     seed = None
     if "seed" in message:
-        _finite(message["seed"], "seed")
-        seed = np.array(message["seed"], dtype=np.float64)
+        seed = _finite(message["seed"], "seed")
         low = np.flatnonzero(seed < instrument.lower)
         high = np.flatnonzero(seed > instrument.upper)
         if low.size or high.size:
@@ -230,8 +229,7 @@ def decode_joint_state(payload: bytes, instrument: Instrument) -> Array:
     """
     message = unpack(payload)
     check_schema("joint_state", message)
-    _finite(message["q"], "q")
-    q = np.array(message["q"], dtype=np.float64)
+    q = _finite(message["q"], "q")
     if not instrument.within_limits(q, tolerance=1e-6):
         raise WireError("q", f"{q.tolist()} outside the joint limits")
     return instrument.clamp(q)
