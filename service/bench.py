@@ -14,7 +14,6 @@ import platform
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -28,17 +27,45 @@ from service.rotations import quaternion_from_matrix
 from service.wire import ENCODING, pack
 
 
-@dataclass
-class _Waiter:
-    expected: Any = None
-    event: threading.Event = field(default_factory=threading.Event)
-    result: dict | None = None
+class _Results:
+    """The ``…/result`` samples in Zenoh's FIFO channel, read by the measuring thread (as the ping's
+    replies are: both sides of the comparison receive the same way). A watchdog undeclares the
+    subscriber when no awaited result comes within ``timeout_s``, which ends the blocking read."""
 
-    def __call__(self, sample: zenoh.Sample) -> None:
-        msg = msgpack.unpackb(sample.payload.to_bytes())
-        if msg.get("id") == self.expected:
-            self.result = msg
-            self.event.set()
+    def __init__(self, session: zenoh.Session, key: str, timeout_s: float = 10.0) -> None:
+        self.sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(1024))
+        self.timeout_s = timeout_s
+        self._deadline = 0.0
+        self._lock = threading.Lock()
+        self._watchdog = threading.Thread(target=self._watch, daemon=True)
+        self._closed = False
+        self._watchdog.start()
+
+    def _watch(self) -> None:
+        while not self._closed:
+            time.sleep(0.2)
+            with self._lock:
+                late = self._deadline and time.monotonic() > self._deadline
+            if late:
+                self.sub.undeclare()
+                return
+
+    def wait_for(self, rid: str) -> dict:
+        with self._lock:
+            self._deadline = time.monotonic() + self.timeout_s
+        try:
+            while True:
+                msg = msgpack.unpackb(self.sub.handler.recv().payload.to_bytes())
+                if msg.get("id") == rid:
+                    return dict(msg)
+        except zenoh.ZError:
+            raise TimeoutError(f"no result for {rid} within {self.timeout_s} s") from None
+        finally:
+            with self._lock:
+                self._deadline = 0.0
+
+    def close(self) -> None:
+        self._closed = True
 
 
 def _percentiles(values: list[float]) -> dict[str, float]:
@@ -70,8 +97,8 @@ def bench_service(n: int = 300, connect: str | None = None, seed: int = 1, instr
         config.insert_json5("connect/endpoints", json.dumps([connect]))
         config.insert_json5("scouting/multicast/enabled", "false")
         with zenoh.open(config) as session:
-            waiter = _Waiter()
-            session.declare_subscriber(f"{key}/result", waiter)
+            results = _Results(session, f"{key}/result")
+            targets = session.declare_publisher(f"{key}/target", encoding=ENCODING)
             querier = session.declare_querier(f"{key}/ping", timeout=5.0)
             time.sleep(0.5)
             for _ in range(20):  # warm-up: connections, caches
@@ -85,15 +112,11 @@ def bench_service(n: int = 300, connect: str | None = None, seed: int = 1, instr
             out["zenoh_round_trip_us"] = _percentiles(ping)
 
             def put_and_wait(q: np.ndarray, rid: str) -> tuple[float, dict]:
-                waiter.expected, waiter.result = rid, None
-                waiter.event.clear()
                 payload = _target(inst, q, rid)
                 t0 = time.perf_counter_ns()
-                session.put(f"{key}/target", payload, encoding=ENCODING)
-                if not waiter.event.wait(10.0):
-                    raise TimeoutError(f"no result for {rid}")
-                assert waiter.result is not None
-                return (time.perf_counter_ns() - t0) / 1e3, waiter.result
+                targets.put(payload)
+                result = results.wait_for(rid)
+                return (time.perf_counter_ns() - t0) / 1e3, result
 
             for case in ("teleoperation", "random"):
                 latency, solve, statuses = [], [], []
@@ -111,6 +134,7 @@ def bench_service(n: int = 300, connect: str | None = None, seed: int = 1, instr
                 out[f"{case}_target_to_result_us"] = _percentiles(latency)
                 out[f"{case}_solve_us"] = _percentiles(solve)
                 out[f"{case}_reached"] = statuses.count("reached") / len(statuses)
+            results.close()
     finally:
         if service is not None:
             harness.stop(service)

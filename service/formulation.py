@@ -48,6 +48,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from service import libm
 from service.kinematics import Array, Instrument, pose_error
 
 FORMULATION_VERSION = "endo-ik-formulation/1"
@@ -178,12 +179,12 @@ def observe(
     obs = np.concatenate([
         q_unit,
         m.error[:, :3] / pos_norm[:, None],
-        (np.log10(pos_norm) / 3.0)[:, None],
+        (libm.log10(pos_norm) / 3.0)[:, None],
         m.error[:, 3:] / rot_norm_rad[:, None],
-        (np.log10(np.maximum(m.orientation_deg, _LOG_FLOOR)) / 3.0)[:, None],
+        (libm.log10(np.maximum(m.orientation_deg, _LOG_FLOOR)) / 3.0)[:, None],
         on_goal[:, None],
-        (np.log10(tol_p) / 3.0)[:, None],
-        (np.log10(tol_r) / 3.0)[:, None],
+        (libm.log10(tol_p) / 3.0)[:, None],
+        (libm.log10(tol_r) / 3.0)[:, None],
     ], axis=1)
     return obs.astype(np.float32)
 
@@ -205,7 +206,7 @@ def step(formulation: Formulation, instrument: Instrument, q: Array, action: Arr
     a = np.clip(np.nan_to_num(np.asarray(action, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0), -1.0, 1.0)
     scale = step_scale(formulation, m)
     if formulation.gain_action:
-        scale = scale * formulation.gain_min ** (0.5 * (1.0 - a[:, -1]))
+        scale = scale * libm.power(formulation.gain_min, 0.5 * (1.0 - a[:, -1]))
     delta = a[:, : instrument.dof] * step_sizes(formulation, instrument) * scale[:, None]
     return instrument.clamp(q + delta)
 
@@ -220,4 +221,4 @@ def relative_error(m: Measurement, goal_size_mm: Array | float, goal_rot_deg: Ar
 
     The solver's best-effort pick and the training reward both rank configurations by it.
     """
-    return np.hypot(m.position_mm / goal_size_mm, m.orientation_deg / goal_rot_deg)
+    return libm.hypot(m.position_mm / goal_size_mm, m.orientation_deg / goal_rot_deg)

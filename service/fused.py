@@ -5,8 +5,10 @@ per-call overhead on 4×4 matrices: a forward kinematics, a pose error, an obser
 some sixty small numpy calls per policy step. Here the same arithmetic, in the same order, is compiled
 with numba into :func:`_advance` (step → clamp → measure → reach check → best-effort bookkeeping →
 next observation, written straight into the buffer onnxruntime reads), and the actor runs through a
-pre-bound ``IOBinding`` (no allocation per call). ``tests/test_fused.py`` checks that it gives the plain
-loop's results on 1,000 targets.
+pre-bound ``IOBinding`` (no allocation per call). The results are the plain loop's bit for bit
+(``tests/test_policy_solver.py``, 1,000 targets): matrix products accumulate with fused multiply-adds in
+index order, as numpy's ``@`` does, and both paths take ``atan2``, ``log10``, ``hypot`` and ``pow`` from
+the C library (:mod:`service.libm`).
 
 The polish (:func:`_polish`), opt-in, is a few bounded damped Gauss-Newton iterations on the same
 kinematics, from the policy's answer, each step clamped to the joint limits.
@@ -16,9 +18,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 from service.formulation import Formulation, step_sizes
 from service.kinematics import Array, Instrument
@@ -40,14 +45,29 @@ def chain_constants(instrument: Instrument) -> dict[str, Array]:
     }
 
 
+@intrinsic
+def _fma_intrinsic(typingctx: Any, a: Any, b: Any, c: Any) -> Any:
+    """``a·b + c`` rounded once (LLVM's fma): how numpy's BLAS accumulates a small matrix product."""
+    signature = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+        d = ir.DoubleType()
+        return builder.call(builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d])), args)
+
+    return signature, codegen
+
+
+_fma: Any = _fma_intrinsic
+
+
 @njit(cache=True, fastmath=False)
 def _matmul4(a: Array, b: Array, out: Array) -> None:
-    """``out = a @ b`` for 4×4 matrices, summed in index order."""
+    """``out = a @ b`` for 4×4 matrices, as numpy's ``@`` computes it: fused multiply-adds in index order."""
     for r in range(4):
         for col in range(4):
             s = 0.0
             for k in range(4):
-                s += a[r, k] * b[k, col]
+                s = _fma(a[r, k], b[k, col], s)
             out[r, col] = s
 
 
@@ -93,7 +113,7 @@ def _pose_error(tip: Array, target: Array, e: Array) -> None:
         for col in range(3):
             s = 0.0
             for k in range(3):
-                s += target[r, k] * tip[col, k]
+                s = _fma(target[r, k], tip[col, k], s)
             R[r, col] = s
     m00, m01, m02 = R[0, 0], R[0, 1], R[0, 2]
     m10, m11, m12 = R[1, 0], R[1, 1], R[1, 2]

@@ -1,9 +1,13 @@
 """The Zenoh node: per instrument, targets and queries in, joint commands and results out, all recorded.
 
-Threads: Zenoh's callbacks only decode nothing and enqueue (a target replaces the one waiting: conflation;
-a query joins a bounded queue); one worker per instrument solves, publishes and records, in arrival
-order, so commands of two requests never interleave. Every callback catches, records and answers its
-errors and goes on (a handler that must not die).
+Threads, per instrument: the **target worker** blocks in Zenoh's own FIFO channel of the target
+subscriber (no Python runs on Zenoh's threads for a target, and no hand-off in between: measured
+−30 µs a request against a callback that wakes a worker); when it wakes it takes every target
+waiting and solves only the newest (conflation: each older one is recorded with its drop, once the
+newest is answered). The **query worker** answers ``solve`` and ``status`` queries from a bounded
+queue filled by their callbacks. A lock lets one solve run at a time, so commands of two requests
+never interleave, and a waiting query goes before the next target. Every handler catches, records
+and answers its errors and goes on (a worker that must not die).
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from service.wire import (
 
 log = logging.getLogger("endo_ik.node")
 MAX_PENDING_QUERIES = 64
+TARGET_CHANNEL = 4096  # targets Zenoh holds for the worker; when full, Zenoh waits (nothing is lost)
 
 
 @dataclass(frozen=True)
@@ -95,7 +100,7 @@ class InstrumentNode:
                      ("target", "solve", "joints", "result", "joint_state", "alive", "status", "ping")}
         self._sequence = sequence
         self._cv = threading.Condition()
-        self._target: _Pending | None = None
+        self._busy = threading.Lock()  # one solve at a time, across both workers
         self._queries: deque[_Pending] = deque()
         self._stop = False
         self.last_commanded = np.array(settings.home_q, dtype=np.float64)
@@ -103,7 +108,8 @@ class InstrumentNode:
         self.counters = Counters()
         self._window = Counters()
         self._entities: list[Any] = []
-        self._worker = threading.Thread(target=self._run, name=f"solve-{self.name}", daemon=True)
+        self._workers = [threading.Thread(target=self._run_targets, name=f"targets-{self.name}", daemon=True),
+                         threading.Thread(target=self._run_queries, name=f"queries-{self.name}", daemon=True)]
 
     # -- Zenoh side -------------------------------------------------------------------------------
 
@@ -113,38 +119,20 @@ class InstrumentNode:
                                                congestion_control=zenoh.CongestionControl.BLOCK)
         self._pub_result = s.declare_publisher(self.keys["result"], encoding=ENCODING,
                                                congestion_control=zenoh.CongestionControl.BLOCK)
+        self._targets = s.declare_subscriber(self.keys["target"], zenoh.handlers.FifoChannel(TARGET_CHANNEL))
         self._entities += [
-            self._pub_joints, self._pub_result,
-            s.declare_subscriber(self.keys["target"], self._on_target),
+            self._pub_joints, self._pub_result, self._targets,
             s.declare_subscriber(self.keys["joint_state"], self._on_joint_state),
             s.declare_queryable(self.keys["solve"], self._on_solve),
             s.declare_queryable(self.keys["status"], self._on_status),
             s.declare_queryable(self.keys["ping"], self._on_ping),
         ]
-        self._worker.start()
+        for worker in self._workers:
+            worker.start()
         self._entities.append(s.liveliness().declare_token(self.keys["alive"]))
         log.info("%s: serving %s (model %s)", self.name, f"{self.keys['target']}, {self.keys['solve']}",
                  self.solver.model_id)
         return self
-
-    def _on_target(self, sample: zenoh.Sample) -> None:
-        try:
-            item = _Pending(self._sequence.next(), sample.payload.to_bytes(), time.time_ns(), "target")
-            with self._cv:
-                old, self._target = self._target, item
-                if old is not None:
-                    self.counters.dropped += 1
-                    self._window.dropped += 1
-                    dropped_total = self.counters.dropped
-                self._cv.notify()
-            # The newest target is recorded by the worker once it has been answered (off the path to the
-            # robot); one that a newer target replaced is recorded here, with its drop.
-            if old is not None:
-                self._record_request(old)
-                self.recorder.write(self.name, "dropped", pack({
-                    "superseded_by": item.sequence, "dropped_total": dropped_total}), old.sequence)
-        except Exception:
-            log.exception("%s: target callback failed", self.name)
 
     def _on_solve(self, query: zenoh.Query) -> None:
         try:
@@ -194,28 +182,73 @@ class InstrumentNode:
 
     # -- worker -----------------------------------------------------------------------------------
 
-    def _run(self) -> None:
+    def _run_targets(self) -> None:
+        """Take the newest target Zenoh holds, solve it, record the ones it superseded; until closed."""
+        channel = self._targets.handler
+        while True:
+            try:
+                sample = channel.recv()
+            except zenoh.ZError:  # the subscriber is undeclared: closing
+                return
+            try:
+                self._take_targets(channel, sample)
+            except Exception:  # never let a recording or counting error end the worker
+                log.exception("%s: target handling failed", self.name)
+
+    def _take_targets(self, channel: Any, first: zenoh.Sample) -> None:
+        waiting = [first]
+        while (more := channel.try_recv()) is not None:
+            waiting.append(more)
+        now = time.time_ns()  # when the worker took them from Zenoh's channel
+        items = [_Pending(self._sequence.next(), s.payload.to_bytes(), now, "target") for s in waiting]
+        with self._cv:  # a waiting query goes first
+            while self._queries and not self._stop:
+                self._cv.wait(0.05)
+            stopping = self._stop
+        if stopping:  # received but never solved: their bytes are kept all the same
+            for item in items:
+                self._record_request(item)
+            return
+        newest, superseded = items[-1], items[:-1]
+        self.counters.dropped += len(superseded)  # counted now (status sees them), recorded once answered
+        self._window.dropped += len(superseded)
+        total = self.counters.dropped
+        with self._busy:
+            self._serve(newest)
+        for k, old in enumerate(superseded):
+            self._record_request(old)
+            self.recorder.write(self.name, "dropped", pack({
+                "superseded_by": newest.sequence, "dropped_total": total - len(superseded) + k + 1}), old.sequence)
+
+    def _run_queries(self) -> None:
         while True:
             with self._cv:
-                while not self._stop and self._target is None and not self._queries:
+                while not self._stop and not self._queries:
                     self._cv.wait()
                 if self._stop:
                     return
-                item = self._queries.popleft() if self._queries else self._target
-                if item is self._target:
-                    self._target = None
-            assert item is not None
-            try:
-                self._handle(item)
-            except Exception as exc:  # never let one request end the worker
-                log.exception("%s: request %d failed", self.name, item.sequence)
-                if item.source != "status":
-                    self._record_request(item)
-                if item.query is not None:
-                    item.query.reply_err(pack(self._rejection(None, f"internal error: {exc}")), encoding=ENCODING)
-            finally:
-                if item.query is not None:
-                    item.query.drop()
+                item = self._queries[0]
+            if item.source == "status":
+                self._serve(item)
+            else:
+                with self._busy:
+                    self._serve(item)
+            with self._cv:
+                self._queries.popleft()
+                self._cv.notify_all()
+
+    def _serve(self, item: _Pending) -> None:
+        try:
+            self._handle(item)
+        except Exception as exc:  # never let one request end a worker
+            log.exception("%s: request %d failed", self.name, item.sequence)
+            if item.source != "status":
+                self._record_request(item)
+            if item.query is not None:
+                item.query.reply_err(pack(self._rejection(None, f"internal error: {exc}")), encoding=ENCODING)
+        finally:
+            if item.query is not None:
+                item.query.drop()
 
     def _handle(self, item: _Pending) -> None:
         if item.source == "status":
@@ -361,8 +394,15 @@ class InstrumentNode:
         with self._cv:
             self._stop = True
             self._cv.notify_all()
-        self._worker.join(timeout=1.5)
+        try:
+            self._targets.undeclare()  # ends the target worker's wait; what it still holds is recorded
+        except Exception:
+            log.debug("undeclare failed", exc_info=True)
+        for worker in self._workers:
+            worker.join(timeout=1.5)
         for entity in reversed(self._entities):
+            if entity is self._targets:
+                continue
             try:
                 entity.undeclare()
             except Exception:
@@ -370,9 +410,6 @@ class InstrumentNode:
         with self._cv:
             pending = list(self._queries)
             self._queries.clear()
-            waiting, self._target = self._target, None
-        if waiting is not None:  # received but never solved: its bytes are kept all the same
-            self._record_request(waiting)
         for item in pending:
             if item.source == "solve":
                 self._record_request(item)

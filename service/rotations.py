@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from service import libm
+
 Array = NDArray[np.float64]
 
 
@@ -65,7 +67,7 @@ def rotvec_from_matrix(R: Array) -> Array:
     q = quaternion_from_matrix(R)
     vec = q[..., :3]
     sin_half = np.linalg.norm(vec, axis=-1)
-    angle = 2.0 * np.arctan2(sin_half, q[..., 3])
+    angle = 2.0 * libm.atan2(sin_half, q[..., 3])
     # angle / sin(angle/2) → 2 as the angle → 0: the limit keeps tiny errors exact.
     scale = np.where(sin_half > 1e-12, angle / np.maximum(sin_half, 1e-300), 2.0)
     return vec * scale[..., None]

@@ -22,28 +22,46 @@ def plain():
 
 
 def test_the_fused_loop_equals_the_plain_loop_on_1000_targets(instrument, fused, plain):
-    """Same status, steps and path on every reached target; on a best effort the same status and errors.
+    """Bit for bit: the same status, steps, path and errors on every one of 1,000 targets, best efforts included.
 
-    The kernels compute sin, cos and 4×4 products in another order than numpy, so configurations differ
-    in the last bits (1e-15). A reach converges and forgets that; the best effort of an unreachable target
-    keeps moving around its optimum for all 300 steps, and in a few of them the last bits grow into a
-    different path after ~100 steps (seen: 3 of 1,000, errors apart by at most 0.03 mm and 0.04°).
+    An unreachable target's best effort moves around its optimum for all 300 steps, where a difference in
+    the last bit of one product grows into another path: the equality holds only because the kernels
+    compute every product and transcendental function as the numpy definitions do (service/libm.py).
     """
     targets = make_targets(instrument, 1000, seed=11)  # 500 reachable, 500 mostly unreachable
-    statuses, diverged = set(), 0
+    statuses = []
     for T, q0 in zip(targets.base2targets, targets.q_starts, strict=True):
         a, b = fused.solve(T, q0), plain.solve(T, q0)
-        assert a.status == b.status
-        statuses.add(a.status)
-        same = a.steps == b.steps and a.path.shape == b.path.shape and np.allclose(a.path, b.path, rtol=0, atol=1e-9)
-        if a.status == "reached":
-            assert same
-            continue
-        diverged += not same
-        assert a.position_error_mm == pytest.approx(b.position_error_mm, abs=0.05)
-        assert a.orientation_error_deg == pytest.approx(b.orientation_error_deg, abs=0.05)
-    assert statuses == {"reached", "unreachable"}
-    assert diverged <= 10
+        assert (a.status, a.steps) == (b.status, b.steps)
+        assert np.array_equal(a.path, b.path)
+        assert (a.position_error_mm, a.orientation_error_deg) == (b.position_error_mm, b.orientation_error_deg)
+        statuses.append(a.status)
+    assert statuses.count("reached") > 500 and statuses.count("unreachable") > 100
+
+
+def test_the_kernels_measure_and_observe_as_the_numpy_definitions_do_bit_for_bit(instrument, fused, rng):
+    """Stage by stage, on 5,000 random configurations and targets: tip pose, pose error, observation."""
+    from service.formulation import measure, observe
+    from service.fused import _measure, _observe
+
+    loop = fused.fused
+    form = fused.formulation
+    q = instrument.random_q(rng, 5000)
+    targets = instrument.fk_batch(instrument.random_q(rng, 5000) * 1.1)
+    m = measure(instrument, q, targets)
+    obs_np = observe(form, instrument, q, m, form.goal_size_mm, form.goal_rot_deg)
+    tip, frames, e = np.empty((4, 4)), np.empty((instrument.dof, 4, 4)), np.empty(6)
+    obs = np.zeros((1, form.observation_size), dtype=np.float32)
+    tips = instrument.fk_batch(q)
+    for i in range(len(q)):
+        pos, rot = _measure(q[i], np.ascontiguousarray(targets[i]), *loop._chain, e, tip, frames)
+        assert np.array_equal(tip, tips[i])
+        assert np.array_equal(e, m.error[i])
+        assert (pos, rot) == (m.position_mm[i], m.orientation_deg[i])
+        on_goal = pos <= form.goal_size_mm and rot <= form.goal_rot_deg
+        _observe(q[i], e, pos, rot, on_goal, form.goal_size_mm, form.goal_rot_deg, instrument.lower,
+                 instrument.upper, obs)
+        assert np.array_equal(obs[0], obs_np[i])
 
 
 def test_reachable_targets_are_reached_within_limits_and_step_sizes(instrument, fused, rng):
