@@ -169,11 +169,27 @@ def write(results: dict[str, Any], table: str, out: Path | None) -> None:
         (out / "bench_service.md").write_text(table)
 
 
-def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: int = 1000) -> dict[str, Any]:
+def machine_jitter(solver: Any, base2target: np.ndarray, q_start: np.ndarray, n: int = 1000) -> dict[str, float]:
+    """One target solved ``n`` times: the same work each time, so its p99 / p50 is the machine's, not the solver's."""
+    solver.solve(base2target, q_start)
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter_ns()
+        solver.solve(base2target, q_start)
+        times.append((time.perf_counter_ns() - t0) / 1e3)
+    return _percentiles(times)
+
+
+def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: int = 1000,
+                  passes: int = 3) -> dict[str, Any]:
     """Every solver on the same seeded targets of the paper's protocol, one process, one request at a time.
 
-    Also: the teleoperation case (a small move from the current configuration, which is the start),
-    batch throughput (many targets solved at once), and the polish's precision and added time.
+    Each solver goes through the whole target list ``passes`` times; a target's time is the fastest of
+    its passes (as ``timeit`` takes the minimum: the solver's own cost, which interruptions only add
+    to). Single-pass figures are kept beside: on a shared VM they mix the solver's spread with the
+    machine's, which :func:`machine_jitter` measures alone (one target solved 1,000 times). Also: the
+    teleoperation case (a small move from the current configuration, which is the start), batch
+    throughput (many targets solved at once), and the polish's precision and added time.
     """
     from service.cli import build_solvers
     from training.evaluate import make_targets, run_solver
@@ -183,13 +199,17 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
     solvers = build_solvers("policy,policy+polish,dls,lsq", inst)
     out: dict[str, Any] = {"targets": n, "seed": seed, "solvers": {}}
     reach = targets.half == "reachable"
+    out["passes"] = passes
     for solver in solvers:
-        run = run_solver(solver, targets)
+        runs = [run_solver(solver, targets) for _ in range(passes)]
+        run = runs[0]
+        time_us = np.min([r.time_us for r in runs], axis=0)
         per: dict[str, Any] = {}
         for half, mask in (("reachable", reach), ("scaled", ~reach)):
-            pos, ori, t = run.position_error_mm[mask], run.orientation_error_deg[mask], run.time_us[mask]
+            pos, ori, t = run.position_error_mm[mask], run.orientation_error_deg[mask], time_us[mask]
             per[half] = {
                 "time_us": _percentiles(list(t)),
+                "time_us_single_pass": _percentiles(list(run.time_us[mask])),
                 "success_0.1mm_0.1deg": float(np.mean((pos <= 0.1) & (ori <= 0.1))),
                 "position_error_mm_median": float(np.median(pos)),
                 "orientation_error_deg_median": float(np.median(ori)),
@@ -197,6 +217,8 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
                 "limit_violations": int(run.limit_violations[mask].sum()),
             }
         out["solvers"][solver.name] = per
+    first = np.flatnonzero(reach)[0]
+    out["machine_jitter"] = machine_jitter(solvers[0], targets.base2targets[first], targets.q_starts[first])
     # teleoperation: the instrument is at q, the target a few mm and degrees away
     rng = np.random.default_rng(seed + 1)
     q_now = inst.random_q(rng, teleop_n)
@@ -245,19 +267,29 @@ def position_error(base2tip: np.ndarray, base2target: np.ndarray) -> tuple[float
 
 def solvers_table(r: dict[str, Any]) -> str:
     dls = r["solvers"]["dls"]
+    passes = r.get("passes", 1)
     lines = [f"Solvers on {r['targets']} targets of the paper's protocol (seed {r['seed']}), one request at a time, "
-             f"one process ({r['machine']['processor']}, {r['machine']['cpus']} cores).", "",
-             "| solver | half | time µs p50 / p99 / max | p50 / DLS p50 | p99 / p50 | success 0.1 mm & 0.1° | "
-             "pos. error median mm | orient. error median ° | < 1e-4 mm & 1e-4° |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             f"one process ({r['machine']['processor']}, {r['machine']['cpus']} cores); a target's time is the "
+             f"fastest of {passes} passes over the list (the solver's own cost; the last column is one pass, "
+             "the machine's interruptions included).", "",
+             "| solver | half | time µs p50 / p99 / max | p50 / DLS p50 | p99 / p50 | p99 / p50, one pass | "
+             "success 0.1 mm & 0.1° | pos. error median mm | orient. error median ° | < 1e-4 mm & 1e-4° |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, per in r["solvers"].items():
         for half in ("reachable", "scaled"):
             s, t = per[half], per[half]["time_us"]
+            one = s.get("time_us_single_pass", t)
             lines.append(
                 f"| {name} | {half} | {t['p50']:.0f} / {t['p99']:.0f} / {t['max']:.0f} | "
                 f"{t['p50'] / dls[half]['time_us']['p50']:.2f} | {t['p99'] / t['p50']:.2f} | "
+                f"{one['p99'] / one['p50']:.2f} | "
                 f"{100 * s['success_0.1mm_0.1deg']:.2f} % | {s['position_error_mm_median']:.2g} | "
                 f"{s['orientation_error_deg_median']:.2g} | {100 * s['below_1e-4']:.2f} % |")
+    if "machine_jitter" in r:
+        j = r["machine_jitter"]
+        lines += ["", f"The machine's own jitter: one reachable target solved by the policy {j['n']} times (the same "
+                  f"work each time): p50 {j['p50']:.0f} µs, p99 {j['p99']:.0f} µs, "
+                  f"p99 / p50 = {j['p99'] / j['p50']:.2f}."]
     tele = r["teleoperation"]
     lines += ["", f"Teleoperation (a move of median {tele['move_mm_median']:.2f} mm and {tele['move_deg_median']:.2f}° "
               "from the current configuration, which is the start):", "",

@@ -170,7 +170,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what in ("solvers", "all"):
         from service.bench import bench_solvers, solvers_plot, solvers_table
 
-        solver_results = bench_solvers(n=args.targets, seed=args.seed)
+        solver_results = bench_solvers(n=args.targets, seed=args.seed, passes=args.passes)
         table = solvers_table(solver_results)
         print(table)
         if args.out is not None:
@@ -274,6 +274,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="solvers: every solver on the protocol's targets; service: latency over Zenoh; all: both")
     be.add_argument("--n", type=int, default=300, help="service: requests per case (default 300)")
     be.add_argument("--targets", type=int, default=2000, help="solvers: protocol targets (default 2000)")
+    be.add_argument("--passes", type=int, default=3,
+                    help="solvers: passes over the targets; a target's time is the fastest of its passes (default 3)")
     be.add_argument("--seed", type=int, default=1)
     be.add_argument("--connect", action="append", metavar="ENDPOINT",
                     help="a running service (default: start one on a free loopback port)")

@@ -1,0 +1,28 @@
+"""``endo-ik bench`` runs end to end on a small scale and its tables say what they measured (no timing asserted)."""
+
+from __future__ import annotations
+
+from service.bench import bench_service, bench_solvers, service_table, solvers_table
+
+
+def test_the_solver_bench_measures_every_solver_and_the_machines_jitter():
+    r = bench_solvers(n=12, teleop_n=6, batch_n=6, passes=2)
+    assert set(r["solvers"]) == {"policy", "policy+polish", "dls", "lsq"}
+    for per in r["solvers"].values():
+        for half in ("reachable", "scaled"):
+            assert per[half]["time_us"]["n"] == 6 and per[half]["time_us_single_pass"]["n"] == 6
+            assert per[half]["limit_violations"] == 0
+    assert r["solvers"]["policy"]["reachable"]["success_0.1mm_0.1deg"] == 1.0
+    assert r["machine_jitter"]["n"] == 1000
+    table = solvers_table(r)
+    assert "fastest of 2 passes" in table and "| policy | reachable |" in table and "The machine's own jitter" in table
+
+
+def test_the_service_bench_compares_target_to_result_with_the_bare_round_trip():
+    r = bench_service(n=10)
+    for case in ("teleoperation", "random"):
+        assert r[f"{case}_target_to_result_us"]["n"] == 10
+        assert r[f"{case}_reached"] == 1.0
+        # a result cannot arrive before the solve that produced it is done
+        assert r[f"{case}_target_to_result_us"]["p50"] > r[f"{case}_solve_us"]["p50"]
+    assert "bare round trips" in service_table(r)
