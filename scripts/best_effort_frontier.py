@@ -4,12 +4,13 @@
         [--out docs/results/best_effort_frontier.md]
 
 On the scaled half of the paper's protocol (seed 1, the first ``--targets`` of them), each target is
-solved by the shipped policy and by DLS from the protocol's start; then bounded least squares
-(scipy ``least_squares``, the joint limits as bounds) minimizes ``hypot(e_p / w, e_r)`` (mm, degrees:
-``w`` mm weigh as much as 1°) from three places: the policy's answer, DLS's answer and the start. If
-the three agree, the best effort has one optimum per weighting (no basin to escape); and if no
-weighting's optimum is at or below DLS in all four figures (position and orientation, median and p95),
-then converging to an optimum, however well, cannot meet that goal: the figures trade against each other.
+solved by the shipped policy, the policy with its opt-in polish and DLS from the protocol's start;
+then bounded least squares (scipy ``least_squares``, the joint limits as bounds) minimizes
+``hypot(e_p / w, e_r)`` (mm, degrees: ``w`` mm weigh as much as 1°) from three places: the policy's
+answer, DLS's answer and the start. If the three agree, the best effort has one optimum per
+weighting (no basin to escape); and if no weighting's optimum is at or below DLS in all four figures
+(position and orientation, median and p95), then converging to an optimum, however well, cannot meet
+that goal: the figures trade against each other.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from tqdm import tqdm
 
+from service.fused import PolishConfig
 from service.kinematics import Array, Instrument, pose_error
 from service.solver import DLSSolver, PolicySolver
 from training.evaluate import make_targets
@@ -53,15 +55,18 @@ def main() -> None:
     args = parser.parse_args()
     inst = Instrument.default()
     policy, dls = PolicySolver.load(), DLSSolver(inst)
+    polished = PolicySolver.load(polish=PolishConfig())
     protocol = make_targets(inst, 10_000, seed=1)
     rows = np.flatnonzero(protocol.half == "scaled")[: args.targets]
     weights = [float(w) for w in args.weights.split(",")]
-    runs: dict[str, list[tuple[float, float]]] = {"policy": [], "dls": []}
+    runs: dict[str, list[tuple[float, float]]] = {"policy": [], "policy+polish": [], "dls": []}
     for i in tqdm(rows, desc="targets"):
         T, q0 = protocol.base2targets[i], protocol.q_starts[i]
         p, d = policy.solve(T, q0), dls.solve(T, q0)
         runs["policy"].append((p.position_error_mm, p.orientation_error_deg))
         runs["dls"].append((d.position_error_mm, d.orientation_error_deg))
+        b = polished.solve(T, q0)
+        runs["policy+polish"].append((b.position_error_mm, b.orientation_error_deg))
         for w in weights:
             for where, q in (("policy's answer", p.q), ("DLS's answer", d.q), ("the start", q0)):
                 runs.setdefault(f"optimum at {w:g} mm/° from {where}", []).append(optimum(inst, T, q, w))

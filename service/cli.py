@@ -240,7 +240,8 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--rotate-minutes", type=float, default=60.0, help="start a new recording past this age")
     sv.add_argument("--description", type=Path, default=None, help="instrument description JSON (default: shipped)")
     sv.add_argument("--polish", action="append", default=[], metavar="INSTRUMENT",
-                    help="polish this instrument's reached solves to ~1e-6 mm (repeatable; 'all' for every one)")
+                    help="polish this instrument's reached solves to ~1e-6 mm and its best efforts to the bounded "
+                         "optimum (repeatable; 'all' for every one)")
     sv.add_argument("--viz", default="off", choices=("final", "steps", "off"),
                     help="Foxglove channels: the final configuration of each request, every path step, "
                          "or none (default: off, they cost solve time; see README)")

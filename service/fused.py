@@ -11,7 +11,8 @@ index order, as numpy's ``@`` does, and both paths take ``atan2``, ``log10``, ``
 the C library (:mod:`service.libm`).
 
 The polish (:func:`_polish`), opt-in, is a few bounded damped Gauss-Newton iterations on the same
-kinematics, from the policy's answer, each step clamped to the joint limits.
+kinematics from the policy's answer: after a reach, to ~1e-9 mm; of a best effort, to the bounded
+optimum (joints held at an active limit, steps halved until the error falls).
 """
 
 from __future__ import annotations
@@ -246,18 +247,21 @@ def _advance(k: int, q: Array, action: F32, target: Array, constant: Array, thet
 def _polish(q: Array, target: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_off: Array,
             prismatic: Array, tool_length: float, lower: Array, upper: Array, weight: float, damping: float,
             max_iterations: int, stop_mm: float, stop_rad: float) -> int:
-    """Damped Gauss-Newton on the weighted pose error from ``q`` (in place), clamped; returns iterations.
+    """Bounded damped Gauss-Newton on the weighted pose error from ``q`` (in place); returns iterations.
 
-    ``Δq = (JᵀJ + λ²I)⁻¹Jᵀe`` with the angular rows weighted by ``weight`` (mm per rad); an iterate that
-    does not lower the weighted error ends it, and the best iterate is kept (never worse than the start).
+    ``Δq = (JᵀJ + λ²I)⁻¹Jᵀe`` with the angular rows weighted by ``weight`` (mm per rad). A joint at a
+    limit that the step would push further out is held there (an active bound), the step is clamped
+    to the limits and halved up to three times until it lowers the weighted error; when none does,
+    it ends. So the error never rises, and a best effort against the limits converges to the bounded
+    optimum as a reach does to ~1e-9 mm.
     """
     dof = q.shape[0]
     e = np.empty(6)
     tip = np.empty((4, 4))
     frames = np.empty((dof, 4, 4))
-    best = q.copy()
+    trial = q.copy()
     _measure(q, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, tip, frames)
-    best_cost = _weighted_norm(e, weight)
+    cost = _weighted_norm(e, weight)
     done = 0
     for _ in range(max_iterations):
         pos = math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2)
@@ -275,17 +279,31 @@ def _polish(q: Array, target: Array, constant: Array, theta: Array, d: Array, tw
                     A[i, k] += J[r, i] * w * J[r, k] * w
         for i in range(dof):
             A[i, i] += damping * damping
+        for i in range(dof):  # active bounds: this joint stays where it is
+            if (q[i] <= lower[i] and b[i] < 0.0) or (q[i] >= upper[i] and b[i] > 0.0):
+                for k in range(dof):
+                    A[i, k] = 0.0
+                    A[k, i] = 0.0
+                A[i, i] = 1.0
+                b[i] = 0.0
         dq = np.linalg.solve(A, b)
-        for j in range(dof):
-            q[j] = min(max(q[j] + dq[j], lower[j]), upper[j])
-        done += 1
-        _measure(q, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, tip, frames)
-        cost = _weighted_norm(e, weight)
-        if cost >= best_cost:
+        scale = 1.0
+        improved = False
+        new_cost = cost
+        for _try in range(4):
+            for j in range(dof):
+                trial[j] = min(max(q[j] + scale * dq[j], lower[j]), upper[j])
+            _measure(trial, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, tip, frames)
+            new_cost = _weighted_norm(e, weight)
+            if new_cost < cost:
+                improved = True
+                break
+            scale *= 0.5
+        if not improved:
             break
-        best_cost = cost
-        best[:] = q
-    q[:] = best
+        done += 1
+        q[:] = trial
+        cost = new_cost
     return done
 
 
@@ -326,11 +344,14 @@ def _jacobian(q: Array, tip: Array, frames: Array, two_r: Array, prismatic: Arra
 
 @dataclass(frozen=True)
 class PolishConfig:
-    """The opt-in polish after a reach.
+    """The opt-in polish: after a reach, and of a best effort.
 
-    :param weight_mm_per_rad: mm of position error that weigh as much as 1 rad of orientation error.
+    :param weight_mm_per_rad: mm of position error that weigh as much as 1 rad of orientation error
+        (DLS's weighting).
     :param damping: λ of the damped Gauss-Newton step (mm).
-    :param max_iterations: cap (bounds the added time).
+    :param max_iterations: cap after a reach (bounds the added time).
+    :param best_effort_iterations: cap for the best effort of a target the policy did not reach, toward
+        the bounded optimum (0: best efforts are left as the policy made them).
     :param stop_mm: stop when the position error is below this…
     :param stop_deg: …and the orientation error below this.
     """
@@ -338,6 +359,7 @@ class PolishConfig:
     weight_mm_per_rad: float = 10.0
     damping: float = 1e-3
     max_iterations: int = 8
+    best_effort_iterations: int = 30
     stop_mm: float = 1e-7
     stop_deg: float = 1e-7
 
@@ -351,12 +373,14 @@ class Polisher:
         self._args = (k["constant"], k["theta"], k["d"], k["two_r"], k["theta_off"], k["prismatic"],
                       float(k["tool_length"][0]), k["lower"], k["upper"])
 
-    def __call__(self, base2target: Array, q: Array) -> tuple[Array, int]:
-        """The polished configuration ``(5,)`` and the iterations it took."""
+    def __call__(self, base2target: Array, q: Array, max_iterations: int | None = None) -> tuple[Array, int]:
+        """The polished configuration ``(5,)`` and the iterations it took (at most ``max_iterations``,
+        default the config's cap after a reach)."""
         c = self.config
         out = np.array(q, dtype=np.float64)
+        cap = c.max_iterations if max_iterations is None else max_iterations
         n = _polish(out, np.ascontiguousarray(base2target, dtype=np.float64), *self._args, c.weight_mm_per_rad,
-                    c.damping, c.max_iterations, c.stop_mm, math.radians(c.stop_deg))
+                    c.damping, cap, c.stop_mm, math.radians(c.stop_deg))
         return out, int(n)
 
 

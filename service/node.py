@@ -40,7 +40,7 @@ from service.wire import (
 
 log = logging.getLogger("endo_ik.node")
 MAX_PENDING_QUERIES = 64
-TARGET_CHANNEL = 4096  # targets Zenoh holds for the worker; when full, Zenoh waits (nothing is lost)
+TARGET_CHANNEL = 4096  # targets Zenoh holds for the worker, drained at each wake; if full, Zenoh's reception waits
 
 
 @dataclass(frozen=True)

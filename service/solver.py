@@ -17,7 +17,7 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from service.formulation import Formulation, measure, observe, relative_error, step, update_on_goal
+from service.formulation import Formulation, measure, observe, relative_error, step, step_sizes, update_on_goal
 from service.fused import FusedLoop, PolishConfig, Polisher
 from service.kinematics import Array, Instrument, pose_error
 
@@ -254,14 +254,22 @@ class PolicySolver:
             q0 = self.instrument.clamp(np.asarray(q_start, dtype=np.float64))
             path, steps, errors = self.fused.run(base2target, q0, np.array(self._tolerances(tolerance)))
             result = finish(self.instrument, "policy", path, base2target, tolerance, steps=steps, errors=errors)
-        if self.polisher is None or result.status != "reached":
+        if self.polisher is None or result.status == "failed":
             return result
-        return self._polished(result, base2target, tolerance)
+        cap = self.polisher.config.max_iterations if result.status == "reached" else \
+            self.polisher.config.best_effort_iterations
+        if cap <= 0:
+            return result
+        return self._polished(result, base2target, tolerance, cap)
 
-    def _polished(self, r: SolveResult, base2target: Array, tolerance: Tolerance) -> SolveResult:
+    def _polished(self, r: SolveResult, base2target: Array, tolerance: Tolerance, cap: int) -> SolveResult:
+        """``r`` polished; the path goes on from the policy's answer in steps no larger than the policy's."""
         assert self.polisher is not None
-        q, iterations = self.polisher(base2target, r.q)
-        polished = finish(self.instrument, self.name, np.vstack([r.path, q]), base2target, tolerance, r.steps)
+        q, iterations = self.polisher(base2target, r.q, cap)
+        moves = int(np.ceil(np.max(np.abs(q - r.q) / step_sizes(self.formulation, self.instrument))))
+        segment = self.instrument.clamp(r.q + np.linspace(0.0, 1.0, max(moves, 1) + 1)[1:, None] * (q - r.q))
+        segment[-1] = q
+        polished = finish(self.instrument, self.name, np.vstack([r.path, segment]), base2target, tolerance, r.steps)
         info = {"policy_position_error_mm": r.position_error_mm,
                 "policy_orientation_error_deg": r.orientation_error_deg, "polish_iterations": float(iterations)}
         return SolveResult(polished.status, polished.q, polished.path, r.steps, polished.position_error_mm,

@@ -109,9 +109,35 @@ def test_polish_brings_reached_targets_to_1e_6_and_keeps_the_whole_body_configur
         assert r.info["polish_iterations"] <= PolishConfig().max_iterations
 
 
-def test_polish_is_not_applied_to_unreachable_targets(instrument):
-    from service.fused import PolishConfig
+def test_polish_takes_a_best_effort_to_the_bounded_optimum_within_the_step_size(instrument):
+    """Targets past the limits: the polished best effort is never worse than the policy's, as good as
+    scipy's bounded least squares with the same weighting, and its path keeps the policy's step size."""
+    from scipy.optimize import least_squares
 
-    polished = PolicySolver.load(polish=PolishConfig())
-    r = polished.solve(instrument.fk(np.array([24.0, 1.05, 1.05, -1.05, 1.0])), np.zeros(5))
-    assert r.status == "unreachable" and r.solver == "policy"
+    from service.formulation import step_sizes
+    from service.fused import PolishConfig
+    from service.kinematics import pose_error
+
+    plain, polished = PolicySolver.load(), PolicySolver.load(polish=PolishConfig())
+    weight = np.array([1.0] * 3 + [PolishConfig().weight_mm_per_rad] * 3)
+    eps = step_sizes(polished.formulation, instrument)
+    targets = make_targets(instrument, 80, seed=5)
+    checked = 0
+    for T, q0 in zip(targets.base2targets[40:], targets.q_starts[40:], strict=True):
+        a, b = plain.solve(T, q0), polished.solve(T, q0)
+        if a.status == "reached":
+            continue
+        checked += 1
+        assert b.solver == "policy+polish" and b.info["polish_iterations"] <= PolishConfig().best_effort_iterations
+        cost = [float(np.linalg.norm(pose_error(instrument.fk(r.q), T) * weight)) for r in (a, b)]
+        assert cost[1] <= cost[0]
+        assert np.all(instrument.within_limits(b.path))
+        assert np.all(np.abs(np.diff(b.path, axis=0)) <= eps * (1 + 1e-9))
+
+        def residual(q, T=T):
+            return pose_error(instrument.fk_batch(q[None]), T)[0] * weight
+
+        x0 = np.clip(a.q, instrument.lower + 1e-9, instrument.upper - 1e-9)
+        best = least_squares(residual, x0, bounds=(instrument.lower, instrument.upper), method="trf", x_scale="jac")
+        assert cost[1] <= float(np.linalg.norm(best.fun)) * 1.001 + 1e-9
+    assert checked >= 15
