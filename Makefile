@@ -24,7 +24,7 @@ serve: setup
 	$(BIN)/endo-ik serve
 
 bench: setup
-	$(BIN)/endo-ik bench service --out $(OUT)/bench
+	$(BIN)/endo-ik bench all --out $(OUT)/bench
 
 train: setup
 	$(BIN)/endo-ik train --config shipped --out runs --export service/data/policy.onnx
