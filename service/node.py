@@ -337,24 +337,23 @@ class InstrumentNode:
         if r.status == "failed" or (r.status == "unreachable" and not request.allow_approximate):
             return False
         path = r.path
-        inst = self.instrument
         # The last line of defence: nothing non-finite or outside the limits leaves this process.
-        if not (np.all(np.isfinite(path)) and np.all(inst.within_limits(path))):
+        if not np.all(self.instrument.within_limits(path)):  # within_limits is False for NaN and inf
             log.error("%s: request %d produced a path outside the limits; not commanded", self.name, item.sequence)
             return False
         pos, rot = self.solver.errors(q_start, request.base2target)
         near = pos <= self.settings.near_position_mm and rot <= self.settings.near_orientation_deg
         steps = [len(path) - 1] if near or len(path) == 1 else range(1, len(path))
         last = len(path) - 1
+        rows = path.tolist()  # Python floats, one conversion for the whole path
         sent = []
         for k in steps:
             stamp = time.time_ns()
-            data = pack({"id": request.id, "step": int(k), "q": floats(path[k]), "final": k == last,
-                         "stamp_ns": stamp})
+            data = pack({"id": request.id, "step": k, "q": rows[k], "final": k == last, "stamp_ns": stamp})
             self._pub_joints.put(data)
             records.append(("joints", data))
-            self.counters.commands += 1
-            sent.append((int(k), path[k], stamp))
+            sent.append((k, path[k], stamp))
+        self.counters.commands += len(sent)
         self.last_commanded = path[-1].copy()
         if self.viz is not None:
             self.viz.submit(VizJob(self.name, item.sequence, request.base2target, request.id, sent))
