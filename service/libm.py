@@ -8,39 +8,36 @@ long best-effort path. The numpy definitions (:mod:`service.kinematics`, :mod:`s
 :mod:`service.rotations`) therefore use these ufuncs, compiled by numba from the same ``math`` calls:
 one implementation of each function on both paths. ``sin``, ``cos`` and ``sqrt`` need nothing: numpy's
 agree with the C library's bit for bit (``tests/test_policy_solver.py`` checks all of it).
+
+numba is imported on the first call, not with this module: the wire codec and the command-line
+client import the rotations without paying for it.
 """
 
 from __future__ import annotations
 
-import math
+from functools import cache
+from types import ModuleType
 from typing import Any
 
-from numba import vectorize
 
-_F2 = ["float64(float64, float64)"]
+@cache
+def _ufuncs() -> ModuleType:
+    from service import _libm_ufuncs
 
-
-@vectorize(_F2, cache=True)
-def _atan2(y: float, x: float) -> float:
-    return math.atan2(y, x)
+    return _libm_ufuncs
 
 
-@vectorize(["float64(float64)"], cache=True)
-def _log10(x: float) -> float:
-    return math.log10(x)
+def atan2(y: Any, x: Any) -> Any:
+    return _ufuncs().atan2(y, x)
 
 
-@vectorize(_F2, cache=True)
-def _hypot(x: float, y: float) -> float:
-    return math.hypot(x, y)
+def log10(x: Any) -> Any:
+    return _ufuncs().log10(x)
 
 
-@vectorize(_F2, cache=True)
-def _power(x: float, y: float) -> float:
-    return x**y
+def hypot(x: Any, y: Any) -> Any:
+    return _ufuncs().hypot(x, y)
 
 
-atan2: Any = _atan2
-log10: Any = _log10
-hypot: Any = _hypot
-power: Any = _power
+def power(x: Any, y: Any) -> Any:
+    return _ufuncs().power(x, y)
