@@ -73,12 +73,16 @@ def main() -> None:
     dls_fig = figures(runs["dls"])
     lines = [f"Best efforts on the first {len(rows)} targets of the scaled half (paper's protocol, seed 1). "
              "DLS weighs 10 mm/rad = 0.1745 mm/°; the shipped policy ranks its path at 0.2 mm/°.", "",
-             "| solver | pos. median mm | pos. p95 mm | orient. median ° | orient. p95 ° | at or below DLS in |",
-             "|---|---|---|---|---|---|"]
+             "| solver | pos. median mm | pos. p95 mm | orient. median ° | orient. p95 ° | at or below DLS in | "
+             "error at 10 mm/rad median / p95 mm |",
+             "|---|---|---|---|---|---|---|"]
     for name, pairs in runs.items():
         fig = figures(pairs)
         better = sum(f <= g for f, g in zip(fig, dls_fig, strict=True))
-        lines.append(f"| {name} | {fig[0]:.3f} | {fig[1]:.2f} | {fig[2]:.3f} | {fig[3]:.2f} | {better} of 4 |")
+        a = np.asarray(pairs)
+        weighted = np.hypot(a[:, 0], 10.0 * np.radians(a[:, 1]))  # DLS's own weighting
+        lines.append(f"| {name} | {fig[0]:.3f} | {fig[1]:.2f} | {fig[2]:.3f} | {fig[3]:.2f} | {better} of 4 | "
+                     f"{np.median(weighted):.3f} / {np.percentile(weighted, 95):.2f} |")
     table = "\n".join(lines) + "\n"
     print(table)
     if args.out is not None:
