@@ -83,6 +83,10 @@ def main() -> None:
         weighted = np.hypot(a[:, 0], 10.0 * np.radians(a[:, 1]))  # DLS's own weighting
         lines.append(f"| {name} | {fig[0]:.3f} | {fig[1]:.2f} | {fig[2]:.3f} | {fig[3]:.2f} | {better} of 4 | "
                      f"{np.median(weighted):.3f} / {np.percentile(weighted, 95):.2f} |")
+    a, b = (np.hypot(x[:, 0], 10.0 * np.radians(x[:, 1])) for x in (np.asarray(runs["policy+polish"]),
+                                                                     np.asarray(runs["dls"])))
+    lines += ["", f"policy+polish at or below DLS in the error at 10 mm/rad on {int(np.sum(a <= b + 1e-9))} "
+              f"of {len(rows)} targets."]
     table = "\n".join(lines) + "\n"
     print(table)
     if args.out is not None:
