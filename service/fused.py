@@ -62,12 +62,12 @@ _fma: Any = _fma_intrinsic
 
 
 @njit(cache=True, fastmath=False)
-def _matmul4(a: Array, b: Array, out: Array) -> None:
-    """``out = a @ b`` for 4×4 matrices, as numpy's ``@`` computes it: fused multiply-adds in index order."""
-    for r in range(4):
-        for col in range(4):
+def _matmul(a: Array, b: Array, out: Array) -> None:
+    """``out = a @ b`` for small matrices, as numpy's ``@`` computes it: fused multiply-adds in index order."""
+    for r in range(a.shape[0]):
+        for col in range(b.shape[1]):
             s = 0.0
-            for k in range(4):
+            for k in range(a.shape[1]):
                 s = _fma(a[r, k], b[k, col], s)
             out[r, col] = s
 
@@ -80,7 +80,7 @@ def _tip(q: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_
     tmp = np.empty((4, 4))
     part = np.zeros((4, 4))
     for j in range(q.shape[0]):
-        _matmul4(cur, constant[j], tmp)  # the frame before the joint part
+        _matmul(cur, constant[j], tmp)  # the frame before the joint part
         frames[j] = tmp
         is_p = prismatic[j] > 0.5
         q_rot = 0.0 if is_p else q[j]
@@ -96,7 +96,7 @@ def _tip(q: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_
         part[1, 3] = two_r[j] * math.sin(half)
         part[2, 3] = d[j] + (q[j] if is_p else 0.0)
         part[3, 3] = 1.0
-        _matmul4(tmp, part, cur)
+        _matmul(tmp, part, cur)
     # tip = cur @ Tz(tool)
     for r in range(4):
         for col in range(4):
@@ -110,12 +110,7 @@ def _pose_error(tip: Array, target: Array, e: Array) -> None:
     for i in range(3):
         e[i] = target[i, 3] - tip[i, 3]
     R = np.empty((3, 3))
-    for r in range(3):
-        for col in range(3):
-            s = 0.0
-            for k in range(3):
-                s = _fma(target[r, k], tip[col, k], s)
-            R[r, col] = s
+    _matmul(target[:3, :3], tip[:3, :3].T, R)
     m00, m01, m02 = R[0, 0], R[0, 1], R[0, 2]
     m10, m11, m12 = R[1, 0], R[1, 1], R[1, 2]
     m20, m21, m22 = R[2, 0], R[2, 1], R[2, 2]
