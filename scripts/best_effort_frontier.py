@@ -1,16 +1,17 @@
-"""What the unreachable half's best effort can be: the policy and DLS beside the exact constrained optimum.
+"""What the unreachable half's best effort can be: the policy and DLS beside exact constrained optima.
 
-    python scripts/best_effort_frontier.py [--targets 600] [--weights 0.3,0.2,0.1745,0.15,0.12] \
+    python scripts/best_effort_frontier.py [--targets 600] [--weights 0.3,0.2,0.1745,0.15] \
         [--out docs/results/best_effort_frontier.md]
 
 On the scaled half of the paper's protocol (seed 1, the first ``--targets`` of them), each target is
 solved by the shipped policy, the policy with its opt-in polish and DLS from the protocol's start;
-then bounded least squares (scipy ``least_squares``, the joint limits as bounds) minimizes
-``hypot(e_p / w, e_r)`` (mm, degrees: ``w`` mm weigh as much as 1°) from three places: the policy's
-answer, DLS's answer and the start. If the three agree, the best effort has one optimum per
-weighting (no basin to escape); and if no weighting's optimum is at or below DLS in all four figures
-(position and orientation, median and p95), then converging to an optimum, however well, cannot meet
-that goal: the figures trade against each other.
+then bounded least squares (:func:`training.best_effort.best_effort_optimum`, the joint limits as
+bounds) minimizes a measure of the two errors from three places: the policy's answer, DLS's answer
+and the start. The measures: ``hypot(e_p / w, e_r)`` (mm, degrees: ``w`` mm weigh as much as 1°) for
+each ``--weights``, and the shipped model's own (its formulation's ``best_effort_norm`` and
+``best_effort_mm_per_deg``). If the three starts agree, a measure has one optimum (no basin to
+escape); a measure whose optimum is at or below DLS in all four figures (position and orientation,
+median and p95) is one a converging best effort can meet that goal with.
 """
 
 from __future__ import annotations
@@ -19,25 +20,20 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import least_squares
 from tqdm import tqdm
 
+from service.formulation import Formulation
 from service.fused import PolishConfig
 from service.kinematics import Array, Instrument, pose_error
 from service.solver import DLSSolver, PolicySolver
+from training.best_effort import best_effort_optimum
 from training.evaluate import make_targets
 
 
-def optimum(inst: Instrument, base2target: Array, q0: Array, w_mm_per_deg: float) -> tuple[float, float]:
-    """Position (mm) and orientation (°) error of the bounded least-squares optimum from ``q0``."""
-    weight = np.array([1 / w_mm_per_deg] * 3 + [np.degrees(1.0)] * 3)
-
-    def residual(q: Array) -> Array:
-        return pose_error(inst.fk_batch(q[None]), base2target)[0] * weight
-
-    x0 = np.clip(q0, inst.lower + 1e-9, inst.upper - 1e-9)
-    e = least_squares(residual, x0, bounds=(inst.lower, inst.upper), method="trf", x_scale="jac", max_nfev=300).fun
-    e = e / weight
+def optimum(inst: Instrument, base2target: Array, q0: Array, measure: Formulation) -> tuple[float, float]:
+    """Position (mm) and orientation (°) error of the bounded optimum of ``measure``'s relative error from ``q0``."""
+    q, _ = best_effort_optimum(inst, base2target, q0[None], measure, 1.0, 1.0)
+    e = pose_error(inst.fk(q), base2target)
     return float(np.linalg.norm(e[:3])), float(np.degrees(np.linalg.norm(e[3:])))
 
 
@@ -50,7 +46,7 @@ def figures(pairs: list[tuple[float, float]]) -> tuple[float, float, float, floa
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--targets", type=int, default=600)
-    parser.add_argument("--weights", default="0.3,0.2,0.1745,0.15,0.12", help="w, mm per degree")
+    parser.add_argument("--weights", default="0.3,0.2,0.1745,0.15", help="w of hypot(e_p / w, e_r), mm per degree")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     inst = Instrument.default()
@@ -58,7 +54,10 @@ def main() -> None:
     polished = PolicySolver.load(polish=PolishConfig())
     protocol = make_targets(inst, 10_000, seed=1)
     rows = np.flatnonzero(protocol.half == "scaled")[: args.targets]
-    weights = [float(w) for w in args.weights.split(",")]
+    shipped = policy.formulation
+    measures = {f"hypot at {float(w):g} mm/°": Formulation(best_effort_mm_per_deg=float(w))
+                for w in args.weights.split(",")}
+    measures[f"the policy's own (k = {shipped.best_effort_norm:g}, {shipped.best_effort_mm_per_deg} mm/°)"] = shipped
     runs: dict[str, list[tuple[float, float]]] = {"policy": [], "policy+polish": [], "dls": []}
     for i in tqdm(rows, desc="targets"):
         T, q0 = protocol.base2targets[i], protocol.q_starts[i]
@@ -67,12 +66,13 @@ def main() -> None:
         runs["dls"].append((d.position_error_mm, d.orientation_error_deg))
         b = polished.solve(T, q0)
         runs["policy+polish"].append((b.position_error_mm, b.orientation_error_deg))
-        for w in weights:
+        for label, form in measures.items():
             for where, q in (("policy's answer", p.q), ("DLS's answer", d.q), ("the start", q0)):
-                runs.setdefault(f"optimum at {w:g} mm/° from {where}", []).append(optimum(inst, T, q, w))
+                runs.setdefault(f"optimum of {label} from {where}", []).append(optimum(inst, T, q, form))
     dls_fig = figures(runs["dls"])
     lines = [f"Best efforts on the first {len(rows)} targets of the scaled half (paper's protocol, seed 1). "
-             "DLS weighs 10 mm/rad = 0.1745 mm/°; the shipped policy ranks its path at 0.2 mm/°.", "",
+             "DLS weighs 10 mm/rad = 0.1745 mm/°; the shipped policy ranks its path by its own measure "
+             "(service.formulation.relative_error), `k` the norm's exponent.", "",
              "| solver | pos. median mm | pos. p95 mm | orient. median ° | orient. p95 ° | at or below DLS in | "
              "error at 10 mm/rad median / p95 mm |",
              "|---|---|---|---|---|---|---|"]

@@ -17,7 +17,7 @@ Two observation layouts exist:
     12     on goal now (1.0 or 0.0)                         –
     ====== ================================================ =====================
 
-``scaled`` (16 floats, scale-invariant; the shipped one)
+``scaled`` (16 floats, scale-invariant)
     ====== ================================================ =====================
     index  value                                            range
     ====== ================================================ =====================
@@ -30,6 +30,24 @@ Two observation layouts exist:
     14     log10(goal_size / 1 mm) / 3                      current tolerance
     15     log10(goal_rot / 1°) / 3                         current tolerance
     ====== ================================================ =====================
+
+``descent`` (22 floats: ``scaled``, then where the error measure falls fastest; the shipped one)
+    ====== ================================================ =====================
+    index  value                                            range
+    ====== ================================================ =====================
+    0-15   as ``scaled``
+    16-20  unit direction, in action space, of steepest     [-1, 1]
+           descent of ``ρ`` (:func:`relative_error`, at the
+           tolerance shown): ``-∇ρ`` through the Jacobian
+           (linearized error), times the step sizes, a
+           joint at a limit that it would push out held
+    21     log10(‖that gradient‖ / ρ) / 3: ρ's relative     ≈ [-3, 1]
+           fall per unit action (0 at a stationary point)
+    ====== ================================================ =====================
+
+    Both the service's compiled loop and the numpy path take these six from one kernel,
+    :func:`service.fused.descent_features`; a best effort is a stationary point of ``ρ``
+    inside the limits, and this is the observation that says how far from one the policy is.
 
 The step: ``q ← clamp(q + clip(a, -1, 1)·ε·s·g)`` with ``ε`` the per-joint step size (``step_size_rad``
 for rotational joints, ``trans_step_size_mm`` for the prismatic one) and ``s = 1`` (paper) or,
@@ -52,8 +70,8 @@ from service import libm
 from service.kinematics import Array, Instrument, pose_error
 
 FORMULATION_VERSION = "endo-ik-formulation/1"
-ObservationKind = Literal["paper", "scaled"]
-OBSERVATION_SIZE = {"paper": 13, "scaled": 16}
+ObservationKind = Literal["paper", "scaled", "descent"]
+OBSERVATION_SIZE = {"paper": 13, "scaled": 16, "descent": 22}
 _LOG_FLOOR = 1e-9  # below any error the float64 kinematics resolves, keeps log10 finite
 
 
@@ -61,7 +79,7 @@ _LOG_FLOOR = 1e-9  # below any error the float64 kinematics resolves, keeps log1
 class Formulation:
     """How the policy sees the instrument and moves it. Lengths mm, angles as labelled.
 
-    :param observation: ``paper`` (13 raw floats) or ``scaled`` (16, see the module docstring).
+    :param observation: ``paper`` (13 raw floats), ``scaled`` (16) or ``descent`` (22), see the module docstring.
     :param step_size_rad: largest step of a rotational (rolling, revolute) joint per policy step, rad.
     :param trans_step_size_mm: largest step of the prismatic joint per policy step, mm.
     :param adaptive_step: scale the step down in proportion to the remaining error.
@@ -73,6 +91,11 @@ class Formulation:
     :param max_steps: step budget of one solve (Max_Steps_Agent).
     :param gain_action: one more action component scales the whole step down to ``gain_min``.
     :param gain_min: the smallest step multiplier the gain action can choose.
+    :param best_effort_norm: exponent ``k`` of the tolerance-relative error (:func:`relative_error`), the
+        measure a best effort minimizes: 2 is the Euclidean combination of the two errors; below 2 the
+        answer may trade more of one error for less of the other.
+    :param best_effort_mm_per_deg: mm of position error that weigh as much as 1° of orientation error in
+        that measure; ``None``: the tolerance's own ratio ``goal_size_mm / goal_rot_deg``.
     """
 
     observation: ObservationKind = "scaled"
@@ -87,6 +110,8 @@ class Formulation:
     max_steps: int = 300
     gain_action: bool = False
     gain_min: float = 0.01
+    best_effort_norm: float = 2.0
+    best_effort_mm_per_deg: float | None = None
 
     def __post_init__(self) -> None:
         if self.observation not in OBSERVATION_SIZE:
@@ -98,6 +123,11 @@ class Formulation:
                 raise ValueError(f"{name}: expected a positive finite number, got {value!r}")
         if self.on_goal_num < 1 or self.max_steps < 1:
             raise ValueError(f"on_goal_num and max_steps: expected >= 1, got {self.on_goal_num}, {self.max_steps}")
+        if not (np.isfinite(self.best_effort_norm) and self.best_effort_norm >= 1.0):
+            raise ValueError(f"best_effort_norm: expected a finite number >= 1, got {self.best_effort_norm!r}")
+        w = self.best_effort_mm_per_deg
+        if w is not None and not (np.isfinite(w) and w > 0):
+            raise ValueError(f"best_effort_mm_per_deg: expected a positive finite number or null, got {w!r}")
 
     @property
     def observation_size(self) -> int:
@@ -173,6 +203,19 @@ def observe(
     if formulation.observation == "paper":
         obs = np.concatenate([q, m.error[:, :3], m.position_mm[:, None], m.error[:, 3:], on_goal[:, None]], axis=1)
         return obs.astype(np.float32)
+    parts = [_scaled_observation(instrument, q, m, on_goal, tol_p, tol_r)]
+    if formulation.observation == "descent":
+        from service.fused import descent_features  # compiled kernels import this module
+
+        s_p, s_r = error_scales(formulation, tol_p, tol_r)
+        parts.append(descent_features(instrument, formulation, q, m.error, np.broadcast_to(s_p, tol_p.shape),
+                                      np.broadcast_to(s_r, tol_r.shape)))
+    return np.concatenate(parts, axis=1).astype(np.float32)
+
+
+def _scaled_observation(instrument: Instrument, q: Array, m: Measurement, on_goal: Array, tol_p: Array,
+                        tol_r: Array) -> Array:
+    """The 16 floats of the ``scaled`` observation, float64."""
     q_unit = 2.0 * (q - instrument.lower) / (instrument.upper - instrument.lower) - 1.0
     pos_norm = np.maximum(m.position_mm, _LOG_FLOOR)
     rot_norm_rad = np.maximum(np.linalg.norm(m.error[:, 3:], axis=1), _LOG_FLOOR)
@@ -186,7 +229,7 @@ def observe(
         (libm.log10(tol_p) / 3.0)[:, None],
         (libm.log10(tol_r) / 3.0)[:, None],
     ], axis=1)
-    return obs.astype(np.float32)
+    return obs
 
 
 def step_scale(formulation: Formulation, m: Measurement) -> Array:
@@ -216,9 +259,33 @@ def update_on_goal(count: np.ndarray, on_goal: np.ndarray) -> np.ndarray:
     return np.where(on_goal, count + 1, 0)
 
 
-def relative_error(m: Measurement, goal_size_mm: Array | float, goal_rot_deg: Array | float) -> Array:
-    """``hypot(e_p / goal_size, e_r / goal_rot)`` ``(N,)``: 1 on the edge of the tolerance.
+def error_scales(
+    formulation: Formulation, goal_size_mm: Array | float, goal_rot_deg: Array | float,
+) -> tuple[Array | float, Array | float]:
+    """The position (mm) and orientation (°) errors that count as 1 in :func:`relative_error`.
+
+    The orientation scale is the tolerance's; the position scale is the tolerance's too, or with
+    ``best_effort_mm_per_deg`` that many mm per degree of the orientation scale (then how a best effort
+    trades the two errors is the model's, whatever tolerance a request asks for).
+    """
+    w = formulation.best_effort_mm_per_deg
+    return (goal_size_mm if w is None else w * goal_rot_deg), goal_rot_deg
+
+
+def relative_error(
+    formulation: Formulation, m: Measurement, goal_size_mm: Array | float, goal_rot_deg: Array | float,
+) -> Array:
+    """``‖(e_p / s_p, e_r / s_r)‖_k`` ``(N,)`` with the scales of :func:`error_scales` and ``k`` the
+    formulation's ``best_effort_norm`` (``k = 2``: ``hypot``); about 1 on the edge of the tolerance.
 
     The solver's best-effort pick and the training reward both rank configurations by it.
     """
-    return libm.hypot(m.position_mm / goal_size_mm, m.orientation_deg / goal_rot_deg)
+    s_p, s_r = error_scales(formulation, goal_size_mm, goal_rot_deg)
+    return norm_k(m.position_mm / s_p, m.orientation_deg / s_r, formulation.best_effort_norm)
+
+
+def norm_k(x: Array, y: Array, k: float) -> Array:
+    """``(|x|^k + |y|^k)^(1/k)`` for ``x, y >= 0``; ``hypot`` at ``k = 2`` (the fused loop's own formula)."""
+    if k == 2.0:
+        return libm.hypot(x, y)
+    return libm.power(libm.power(x, k) + libm.power(y, k), 1.0 / k)

@@ -12,7 +12,7 @@ the C library (:mod:`service.libm`).
 
 The polish (:func:`_polish`), opt-in, is a few bounded damped Gauss-Newton iterations on the same
 kinematics from the policy's answer: after a reach, to ~1e-9 mm; of a best effort, to the bounded
-optimum (joints held at an active limit, steps halved until the error falls).
+optimum of the policy's own measure (joints held at an active limit, steps halved until it falls).
 """
 
 from __future__ import annotations
@@ -139,8 +139,9 @@ def _pose_error(tip: Array, target: Array, e: Array) -> None:
 
 @njit(cache=True, fastmath=False)
 def _observe(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: bool, tol_p: float, tol_r: float,
-             lower: Array, upper: Array, obs: F32) -> None:
-    """The observation (service.formulation) into ``obs``: ``scaled`` (1, 16) or ``paper`` (1, 13), float32."""
+             lower: Array, upper: Array, desc: Array, obs: F32) -> None:
+    """The observation (service.formulation) into ``obs``: ``paper`` (1, 13), ``scaled`` (1, 16) or
+    ``descent`` (1, 22, its last six from ``desc``, :func:`_descent`), float32."""
     if obs.shape[1] == 13:  # paper: q, position error, its norm, rotation vector, on goal
         for j in range(5):
             obs[0, j] = q[j]
@@ -163,6 +164,72 @@ def _observe(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: bool, t
     obs[0, 13] = 1.0 if on_goal else 0.0
     obs[0, 14] = math.log10(tol_p) / 3.0
     obs[0, 15] = math.log10(tol_r) / 3.0
+    if obs.shape[1] == 22:
+        for i in range(6):
+            obs[0, 16 + i] = desc[i]
+
+
+@njit(cache=True, fastmath=False)
+def _descent(q: Array, e: Array, J: Array, lower: Array, upper: Array, eps: Array, s_p: float, s_r: float,
+             norm: float, out: Array) -> None:
+    """The ``descent`` observation's six floats into ``out`` (see :mod:`service.formulation`).
+
+    ``ρ^k = x^k + y^k`` with ``x = ‖e_p‖/s_p``, ``y = ‖e_r‖/s_r`` (degrees); with ``e`` linearized as
+    ``-J·Δq``, ``-∇(ρ^k) = k·x^(k-1)/s_p·J_pᵀu_p + k·y^(k-1)/s_r·J_ωᵀu_r``; times the step sizes
+    (action space), a joint at a limit that it would push out held at 0; its direction, then
+    ``log10(‖·‖ / (k·ρ^k)) / 3``, the relative fall of ρ per unit action.
+    """
+    floor = 1e-9
+    pn = max(math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]), floor)
+    rn = max(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]), floor)
+    x = pn / s_p
+    y = math.degrees(rn) / s_r
+    cx = norm * math.pow(x, norm - 1.0) / (s_p * pn)
+    cy = norm * math.pow(y, norm - 1.0) * math.degrees(1.0) / (s_r * rn)
+    total = 0.0
+    dof = q.shape[0]
+    for j in range(dof):
+        gp = J[0, j] * e[0] + J[1, j] * e[1] + J[2, j] * e[2]
+        gr = J[3, j] * e[3] + J[4, j] * e[4] + J[5, j] * e[5]
+        g = (cx * gp + cy * gr) * eps[j]
+        if (q[j] <= lower[j] and g < 0.0) or (q[j] >= upper[j] and g > 0.0):
+            g = 0.0
+        out[j] = g
+        total += g * g
+    size = math.sqrt(total)
+    for j in range(dof):
+        out[j] = out[j] / size if size > 0.0 else 0.0
+    f = math.pow(x, norm) + math.pow(y, norm)
+    out[dof] = math.log10(max(size / (norm * f), floor)) / 3.0
+
+
+@njit(cache=True, fastmath=False)
+def _descent_batch(Q: Array, E: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_off: Array,
+                   prismatic: Array, tool_length: float, lower: Array, upper: Array, eps: Array, s_p: Array,
+                   s_r: Array, norm: float) -> Array:
+    """:func:`_descent` of each row ``(N, 5)`` with its pose error ``(N, 6)``: ``(N, 6)``."""
+    n, dof = Q.shape
+    out = np.empty((n, dof + 1))
+    tip = np.empty((4, 4))
+    frames = np.empty((dof, 4, 4))
+    for r in range(n):
+        q = Q[r].copy()
+        _tip(q, constant, theta, d, two_r, theta_off, prismatic, tool_length, tip, frames)
+        J = _jacobian(q, tip, frames, two_r, prismatic, theta)
+        _descent(q, E[r], J, lower, upper, eps, s_p[r], s_r[r], norm, out[r])
+    return out
+
+
+def descent_features(instrument: Instrument, formulation: Formulation, q: Array, error: Array, s_p: Array,
+                     s_r: Array) -> Array:
+    """The ``descent`` observation's last six floats ``(N, 6)`` for ``q`` ``(N, 5)`` and its pose error
+    ``(N, 6)``, with the error scales ``s_p``, ``s_r`` ``(N,)`` (:func:`service.formulation.error_scales`)."""
+    k = chain_constants(instrument)
+    return _descent_batch(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(error, dtype=np.float64),
+                          k["constant"], k["theta"], k["d"], k["two_r"], k["theta_off"], k["prismatic"],
+                          float(k["tool_length"][0]), k["lower"], k["upper"], step_sizes(formulation, instrument),
+                          np.ascontiguousarray(s_p, dtype=np.float64), np.ascontiguousarray(s_r, dtype=np.float64),
+                          float(formulation.best_effort_norm))
 
 
 @njit(cache=True, fastmath=False)
@@ -176,17 +243,30 @@ def _measure(q: Array, target: Array, constant: Array, theta: Array, d: Array, t
 
 
 @njit(cache=True, fastmath=False)
+def _relative(pos: float, rot: float, tols: Array, norm: float) -> float:
+    """:func:`service.formulation.relative_error` of one configuration, the same operations."""
+    x, y = pos / tols[4], rot / tols[5]
+    if norm == 2.0:
+        return math.hypot(x, y)
+    return math.pow(math.pow(x, norm) + math.pow(y, norm), 1.0 / norm)
+
+
+@njit(cache=True, fastmath=False)
 def _start(q: Array, target: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_off: Array,
-           prismatic: Array, tool_length: float, lower: Array, upper: Array, tols: Array, e: Array,
-           obs: F32, state: Array) -> None:
+           prismatic: Array, tool_length: float, lower: Array, upper: Array, eps: Array, tols: Array, norm: float,
+           e: Array, obs: F32, state: Array) -> None:
     """Measure the start, write the first observation, reset the state."""
     tip = np.empty((4, 4))
     frames = np.empty((q.shape[0], 4, 4))
     pos, rot = _measure(q, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, tip, frames)
+    desc = np.zeros(q.shape[0] + 1)
+    if obs.shape[1] == 22:
+        _descent(q, e, _jacobian(q, tip, frames, two_r, prismatic, theta), lower, upper, eps, tols[6], tols[7],
+                 norm, desc)
     # the observation's on-goal flag is against the tolerance the policy is shown (service.solver)
-    _observe(q, e, pos, rot, pos <= tols[2] and rot <= tols[3], tols[2], tols[3], lower, upper, obs)
+    _observe(q, e, pos, rot, pos <= tols[2] and rot <= tols[3], tols[2], tols[3], lower, upper, desc, obs)
     state[S_COUNT] = 0.0
-    state[S_BEST_RHO] = math.hypot(pos / tols[0], rot / tols[1])
+    state[S_BEST_RHO] = _relative(pos, rot, tols, norm)
     state[S_BEST_INDEX] = 0.0
     state[S_POS], state[S_ROT] = pos, rot
     state[S_REACHED] = 0.0
@@ -200,7 +280,9 @@ def _advance(k: int, q: Array, action: F32, target: Array, constant: Array, thet
     """One policy step ``k`` from the action; returns True when reached (on goal ``on_goal_num`` times).
 
     params: step_scale_position_mm, step_scale_orientation_deg, adaptive (0/1), gain (0/1), gain_min,
-    on_goal_num. tols: reach tolerance mm, deg; observed tolerance mm, deg.
+    on_goal_num, best_effort_norm. tols: reach tolerance mm, deg; observed tolerance mm, deg; the
+    relative error's scales mm, deg, at the reach tolerance (the best-effort pick), then at the
+    observed one (the ``descent`` observation).
     """
     dof = q.shape[0]
     scale = 1.0
@@ -226,7 +308,7 @@ def _advance(k: int, q: Array, action: F32, target: Array, constant: Array, thet
         path[k, j] = q[j]
     on_goal = pos <= tols[0] and rot <= tols[1]
     state[S_COUNT] = state[S_COUNT] + 1.0 if on_goal else 0.0
-    rho = math.hypot(pos / tols[0], rot / tols[1])
+    rho = _relative(pos, rot, tols, params[6])
     if rho < state[S_BEST_RHO] or state[S_COUNT] >= params[5]:
         state[S_BEST_RHO] = rho
         state[S_BEST_INDEX] = k
@@ -234,21 +316,27 @@ def _advance(k: int, q: Array, action: F32, target: Array, constant: Array, thet
     if state[S_COUNT] >= params[5]:
         state[S_REACHED] = 1.0
         return True
-    _observe(q, e, pos, rot, pos <= tols[2] and rot <= tols[3], tols[2], tols[3], lower, upper, obs)
+    desc = np.zeros(dof + 1)
+    if obs.shape[1] == 22:
+        _descent(q, e, _jacobian(q, tip, frames, two_r, prismatic, theta), lower, upper, eps, tols[6], tols[7],
+                 params[6], desc)
+    _observe(q, e, pos, rot, pos <= tols[2] and rot <= tols[3], tols[2], tols[3], lower, upper, desc, obs)
     return False
 
 
 @njit(cache=True, fastmath=False)
 def _polish(q: Array, target: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_off: Array,
-            prismatic: Array, tool_length: float, lower: Array, upper: Array, weight: float, damping: float,
-            max_iterations: int, stop_mm: float, stop_rad: float) -> int:
-    """Bounded damped Gauss-Newton on the weighted pose error from ``q`` (in place); returns iterations.
+            prismatic: Array, tool_length: float, lower: Array, upper: Array, weight: float, norm: float,
+            damping: float, max_iterations: int, stop_mm: float, stop_rad: float) -> int:
+    """Bounded damped Gauss-Newton on ``x^k + y^k`` from ``q`` (in place); returns iterations.
 
-    ``Δq = (JᵀJ + λ²I)⁻¹Jᵀe`` with the angular rows weighted by ``weight`` (mm per rad). A joint at a
-    limit that the step would push further out is held there (an active bound), the step is clamped
-    to the limits and halved up to three times until it lowers the weighted error; when none does,
-    it ends. So the error never rises, and a best effort against the limits converges to the bounded
-    optimum as a reach does to ~1e-9 mm.
+    ``x = ‖e_p‖`` (mm), ``y = weight·‖e_r‖`` (``weight`` mm per rad), ``k = norm``. Each iteration is a
+    Gauss-Newton step ``Δq = (JᵀWJ + λ²I)⁻¹JᵀWe`` with row weights that make ``eᵀWe = x^k + y^k`` at the
+    current error (iteratively reweighted least squares; plain weighted least squares at ``k = 2``).
+    A joint at a limit that the step would push further out is held there (an active bound), the
+    step is clamped to the limits and halved up to eleven times until it lowers the cost (a best effort
+    against the limits can need that many); when none does, it ends. So the cost never rises, and a
+    best effort against the limits converges to the bounded optimum as a reach does to ~1e-9 mm.
     """
     dof = q.shape[0]
     e = np.empty(6)
@@ -256,7 +344,7 @@ def _polish(q: Array, target: Array, constant: Array, theta: Array, d: Array, tw
     frames = np.empty((dof, 4, 4))
     trial = q.copy()
     _measure(q, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, tip, frames)
-    cost = _weighted_norm(e, weight)
+    cost = _k_cost(e, weight, norm)
     done = 0
     for _ in range(max_iterations):
         pos = math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2)
@@ -266,8 +354,12 @@ def _polish(q: Array, target: Array, constant: Array, theta: Array, d: Array, tw
         J = _jacobian(q, tip, frames, two_r, prismatic, theta)
         A = np.zeros((dof, dof))
         b = np.zeros(dof)
+        w_pos, w_rot = 1.0, weight
+        if norm != 2.0:  # x^k = x^(k-2)·x²: the factor goes into the rows' weights
+            w_pos = math.pow(pos + 1e-300, 0.5 * (norm - 2.0))
+            w_rot = weight * math.pow(weight * rot + 1e-300, 0.5 * (norm - 2.0))
         for r in range(6):
-            w = 1.0 if r < 3 else weight
+            w = w_pos if r < 3 else w_rot
             for i in range(dof):
                 b[i] += J[r, i] * w * e[r] * w
                 for k in range(dof):
@@ -285,11 +377,11 @@ def _polish(q: Array, target: Array, constant: Array, theta: Array, d: Array, tw
         scale = 1.0
         improved = False
         new_cost = cost
-        for _try in range(4):
+        for _try in range(12):
             for j in range(dof):
                 trial[j] = min(max(q[j] + scale * dq[j], lower[j]), upper[j])
             _measure(trial, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, tip, frames)
-            new_cost = _weighted_norm(e, weight)
+            new_cost = _k_cost(e, weight, norm)
             if new_cost < cost:
                 improved = True
                 break
@@ -303,8 +395,13 @@ def _polish(q: Array, target: Array, constant: Array, theta: Array, d: Array, tw
 
 
 @njit(cache=True, fastmath=False)
-def _weighted_norm(e: Array, weight: float) -> float:
-    return math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2 + weight * weight * (e[3] ** 2 + e[4] ** 2 + e[5] ** 2))
+def _k_cost(e: Array, weight: float, norm: float) -> float:
+    """``x^k + y^k``, ``x = ‖e_p‖``, ``y = weight·‖e_r‖``: what :func:`_polish` lowers."""
+    x2 = e[0] ** 2 + e[1] ** 2 + e[2] ** 2
+    y2 = weight * weight * (e[3] ** 2 + e[4] ** 2 + e[5] ** 2)
+    if norm == 2.0:
+        return x2 + y2
+    return math.pow(x2, 0.5 * norm) + math.pow(y2, 0.5 * norm)
 
 
 @njit(cache=True, fastmath=False)
@@ -342,7 +439,8 @@ class PolishConfig:
     """The opt-in polish: after a reach, and of a best effort.
 
     :param weight_mm_per_rad: mm of position error that weigh as much as 1 rad of orientation error
-        (DLS's weighting).
+        in the polish after a reach (DLS's weighting). A best effort is polished in the policy's own
+        measure instead (:func:`service.formulation.relative_error`), the one it was trained on.
     :param damping: λ of the damped Gauss-Newton step (mm).
     :param max_iterations: cap after a reach (bounds the added time).
     :param best_effort_iterations: cap for the best effort of a target the policy did not reach, toward
@@ -368,13 +466,19 @@ class Polisher:
         self._args = (k["constant"], k["theta"], k["d"], k["two_r"], k["theta_off"], k["prismatic"],
                       float(k["tool_length"][0]), k["lower"], k["upper"])
 
-    def __call__(self, base2target: Array, q: Array, max_iterations: int | None = None) -> tuple[Array, int]:
+    def __call__(self, base2target: Array, q: Array, max_iterations: int | None = None,
+                 measure: tuple[float, float] | None = None) -> tuple[Array, int]:
         """The polished configuration ``(5,)`` and the iterations it took (at most ``max_iterations``,
-        default the config's cap after a reach)."""
+        default the config's cap after a reach).
+
+        :param measure: ``(mm per rad, k)`` of the cost ``‖e_p‖^k + (w·‖e_r‖)^k`` to lower; default
+            the config's weighting with ``k = 2`` (weighted least squares, DLS's measure).
+        """
         c = self.config
         out = np.array(q, dtype=np.float64)
         cap = c.max_iterations if max_iterations is None else max_iterations
-        n = _polish(out, np.ascontiguousarray(base2target, dtype=np.float64), *self._args, c.weight_mm_per_rad,
+        weight, norm = (c.weight_mm_per_rad, 2.0) if measure is None else measure
+        n = _polish(out, np.ascontiguousarray(base2target, dtype=np.float64), *self._args, float(weight), float(norm),
                     c.damping, cap, c.stop_mm, math.radians(c.stop_deg))
         return out, int(n)
 
@@ -399,7 +503,7 @@ class FusedLoop:
         self._eps = step_sizes(formulation, instrument)
         f = formulation
         self._params = np.array([f.step_scale_position_mm, f.step_scale_orientation_deg, float(f.adaptive_step),
-                                 float(f.gain_action), f.gain_min, float(f.on_goal_num)])
+                                 float(f.gain_action), f.gain_min, float(f.on_goal_num), f.best_effort_norm])
         self.obs = np.zeros((1, f.observation_size), dtype=np.float32)
         self.action = np.zeros((1, f.action_size(instrument)), dtype=np.float32)
         import onnxruntime as ort
@@ -422,12 +526,15 @@ class FusedLoop:
     def run(self, base2target: Array, q_start: Array, tols: Array) -> tuple[Array, int, tuple[float, float]]:
         """The path (best-effort or reached configuration last), steps taken, its errors (mm, deg).
 
-        :param tols: reach tolerance (mm, deg), observed tolerance (mm, deg).
+        :param tols: reach tolerance (mm, deg), observed tolerance (mm, deg), the scales of the relative
+            error (mm, deg; :func:`service.formulation.error_scales`) at the reach tolerance (the
+            best-effort pick), then at the observed one (the ``descent`` observation).
         """
         target = np.ascontiguousarray(base2target, dtype=np.float64)
         q = np.array(q_start, dtype=np.float64)
         self.path[0] = q
-        _start(q, target, *self._chain, self._lower, self._upper, tols, self._e, self.obs, self._state)
+        _start(q, target, *self._chain, self._lower, self._upper, self._eps, tols, self.formulation.best_effort_norm,
+               self._e, self.obs, self._state)
         steps = 0
         run = self._session.run_with_iobinding
         for steps in range(1, self.formulation.max_steps + 1):

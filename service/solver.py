@@ -17,7 +17,16 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from service.formulation import Formulation, measure, observe, relative_error, step, step_sizes, update_on_goal
+from service.formulation import (
+    Formulation,
+    error_scales,
+    measure,
+    observe,
+    relative_error,
+    step,
+    step_sizes,
+    update_on_goal,
+)
 from service.fused import FusedLoop, PolishConfig, Polisher
 from service.kinematics import Array, Instrument, pose_error
 
@@ -104,8 +113,9 @@ def finish(
 def _errors(instrument: Instrument, q: Array, base2target: Array) -> tuple[float, float]:
     """Position error (mm) and orientation error (deg) of ``q`` (5,), one forward kinematics."""
     e = pose_error(instrument.fk_batch(q[None])[0], base2target)
-    position = float(np.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2))
-    return position, float(np.degrees(np.sqrt(e[3] ** 2 + e[4] ** 2 + e[5] ** 2)))
+    # products, not ``** 2``: numpy's float64 power is not the correctly rounded square on every CPU
+    position = float(np.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]))
+    return position, float(np.degrees(np.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])))
 
 
 @dataclass(frozen=True)
@@ -241,10 +251,14 @@ class PolicySolver:
             return self.fused.errors(q, base2target)
         return _errors(self.instrument, np.asarray(q, dtype=np.float64), base2target)
 
-    def _tolerances(self, tolerance: Tolerance) -> tuple[float, float, float, float]:
-        """The reach tolerance (mm, deg), then the one the policy is shown: its own."""
+    def _tolerances(self, tolerance: Tolerance) -> tuple[float, ...]:
+        """The reach tolerance (mm, deg), the one the policy is shown (its own), then the relative error's
+        scales (mm, deg) at each: the best effort is ranked at the first, the policy observes the second."""
         form = self.formulation
-        return tolerance.position_mm, tolerance.orientation_deg, form.goal_size_mm, form.goal_rot_deg
+        s_p, s_r = error_scales(form, tolerance.position_mm, tolerance.orientation_deg)
+        o_p, o_r = error_scales(form, form.goal_size_mm, form.goal_rot_deg)
+        return (tolerance.position_mm, tolerance.orientation_deg, form.goal_size_mm, form.goal_rot_deg,
+                float(s_p), float(s_r), float(o_p), float(o_r))
 
     def solve(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
         tolerance = tolerance or self.tolerance
@@ -265,7 +279,11 @@ class PolicySolver:
     def _polished(self, r: SolveResult, base2target: Array, tolerance: Tolerance, cap: int) -> SolveResult:
         """``r`` polished; the path goes on from the policy's answer in steps no larger than the policy's."""
         assert self.polisher is not None
-        q, iterations = self.polisher(base2target, r.q, cap)
+        measure = None
+        if r.status != "reached":  # a best effort: toward the optimum of the measure the policy ranks by
+            s_p, s_r = error_scales(self.formulation, self.formulation.goal_size_mm, self.formulation.goal_rot_deg)
+            measure = (float(s_p) / float(s_r) * float(np.degrees(1.0)), self.formulation.best_effort_norm)
+        q, iterations = self.polisher(base2target, r.q, cap, measure)
         moves = int(np.ceil(np.max(np.abs(q - r.q) / step_sizes(self.formulation, self.instrument))))
         segment = self.instrument.clamp(r.q + np.linspace(0.0, 1.0, max(moves, 1) + 1)[1:, None] * (q - r.q))
         segment[-1] = q
@@ -288,14 +306,14 @@ class PolicySolver:
         """
         form, inst = self.formulation, self.instrument
         tolerance = tolerance or self.tolerance
-        tol_p, tol_r, seen_p, seen_r = self._tolerances(tolerance)
+        tol_p, tol_r, seen_p, seen_r = self._tolerances(tolerance)[:4]
         n = len(base2targets)
         q = inst.clamp(np.asarray(q_starts, dtype=np.float64))
         m = measure(inst, q, base2targets)
         paths = np.empty((form.max_steps + 1, n, inst.dof))
         paths[0] = q
         count = np.zeros(n, dtype=np.int64)
-        best_rho = relative_error(m, tol_p, tol_r)
+        best_rho = relative_error(form, m, tol_p, tol_r)
         best_index = np.zeros(n, dtype=np.int64)
         steps = np.zeros(n, dtype=np.int64)
         active = np.ones(n, dtype=bool)
@@ -305,7 +323,7 @@ class PolicySolver:
             m = measure(inst, q, base2targets)
             paths[k] = q
             count = np.where(active, update_on_goal(count, m.on_goal(tol_p, tol_r)), count)
-            rho = relative_error(m, tol_p, tol_r)
+            rho = relative_error(form, m, tol_p, tol_r)
             better = active & (rho < best_rho)
             best_rho, best_index = np.where(better, rho, best_rho), np.where(better, k, best_index)
             reached = active & (count >= form.on_goal_num)

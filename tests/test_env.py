@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from service.formulation import measure, step_sizes
+from service.formulation import Formulation, measure, relative_error, step_sizes
+from training.best_effort import best_effort_optimum
 from training.config import load_config
 from training.env import REWARD_TERMS, BatchedIKEnv, IKEnv
 
@@ -88,3 +89,21 @@ def test_episode_is_truncated_at_max_steps():
         _, _, terminated, truncated, _ = env.step(np.zeros(env.action_space.shape[0]))
         assert not terminated
         assert truncated == (k == config.formulation.max_steps)
+
+
+@pytest.mark.parametrize("norm, mm_per_deg", [(2.0, None), (1.5, 0.26)])
+def test_best_effort_reference_is_the_lowest_relative_error_inside_the_limits(instrument, rng, norm, mm_per_deg):
+    """ρ* of a target past the limits: its configuration is inside the limits, its error is what
+    relative_error says of it, and no configuration of a dense random sample, nor any small move
+    from it, does better."""
+    form = Formulation(best_effort_norm=norm, best_effort_mm_per_deg=mm_per_deg)
+    samples = instrument.random_q(rng, 20_000)
+    for _ in range(3):
+        q_target = instrument.random_q(rng) * 1.2
+        T = instrument.fk(q_target)
+        q, rho = best_effort_optimum(instrument, T, instrument.clamp(q_target)[None], form, 0.002, 0.01)
+        assert np.all(instrument.within_limits(q[None]))
+        assert relative_error(form, measure(instrument, q[None], T), 0.002, 0.01)[0] == pytest.approx(rho, rel=1e-9)
+        assert rho <= relative_error(form, measure(instrument, samples, T), 0.002, 0.01).min()
+        nearby = instrument.clamp(q + rng.normal(scale=1e-3, size=(2000, 5)))
+        assert rho <= relative_error(form, measure(instrument, nearby, T), 0.002, 0.01).min() * (1 + 1e-6)

@@ -40,3 +40,17 @@ def test_eval_command_writes_table_json_and_box_plot(tmp_path, capsys):
     assert "| dls | reachable |" in table and "| dls | scaled |" in table
     assert (tmp_path / "eval_boxplot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "| dls | reachable |" in capsys.readouterr().out
+
+
+def test_best_effort_comparison_counts_the_figures_at_or_below_the_baseline():
+    from training.evaluate import best_effort_comparison
+
+    def half(pm, pp, om, op):
+        return {"scaled": {"position_error_mm": {"median": pm, "p95": pp},
+                           "orientation_error_deg": {"median": om, "p95": op}}}
+
+    summary = {"solvers": {"policy": half(0.17, 2.9, 1.3, 9.0), "dls": half(0.18, 2.7, 1.3, 9.6)}}
+    text = best_effort_comparison(summary)
+    assert "- policy: pos. median 0.17 vs 0.18 mm ✓; pos. p95 2.9 vs 2.7 mm ✗;" in text
+    assert "orient. median 1.3 vs 1.3 ° ✓" in text and text.rstrip().endswith("(3 of 4)")
+    assert best_effort_comparison({"solvers": {"dls": half(1, 1, 1, 1)}}) == ""

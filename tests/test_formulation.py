@@ -88,7 +88,23 @@ def test_on_goal_counter_and_relative_error(instrument):
     target = instrument.fk(q[0]).copy()
     target[0, 3] += 0.03
     m = measure(instrument, q, target)
-    assert relative_error(m, 0.01, 0.01)[0] == pytest.approx(3.0)
+    assert relative_error(Formulation(), m, 0.01, 0.01)[0] == pytest.approx(3.0)
+
+
+def test_relative_error_with_the_best_effort_norm_and_weighting(instrument, rng):
+    q = instrument.random_q(rng, 200)
+    m = measure(instrument, q, instrument.fk(instrument.random_q(rng, 200)))
+    form = Formulation(best_effort_norm=1.5, best_effort_mm_per_deg=0.26)
+    x, y = m.position_mm / (0.26 * 0.02), m.orientation_deg / 0.02
+    # the tolerance's position size is ignored: the model's mm per degree decides the trade-off
+    np.testing.assert_allclose(relative_error(form, m, 0.5, 0.02), (x**1.5 + y**1.5) ** (1 / 1.5), rtol=1e-12)
+    # k = 2 without a weighting is the tolerance-relative hypot
+    np.testing.assert_array_equal(relative_error(Formulation(), m, 0.5, 0.02),
+                                  np.hypot(m.position_mm / 0.5, m.orientation_deg / 0.02))
+    with pytest.raises(ValueError, match="best_effort_norm"):
+        Formulation(best_effort_norm=0.5)
+    with pytest.raises(ValueError, match="best_effort_mm_per_deg"):
+        Formulation(best_effort_mm_per_deg=0.0)
 
 
 def test_formulation_round_trips_through_json_and_refuses_other_versions():
@@ -100,3 +116,36 @@ def test_formulation_round_trips_through_json_and_refuses_other_versions():
         Formulation(step_size_rad=-1.0)
     with pytest.raises(ValueError, match="observation"):
         Formulation(observation="raw")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("norm, mm_per_deg", [(2.0, None), (1.5, 0.26)])
+def test_descent_observation_points_where_the_relative_error_falls_fastest(instrument, rng, norm, mm_per_deg):
+    """Against finite differences of relative_error (small errors, where the linearized rotation error
+    holds): the direction matches the steepest descent in action space and the last float its rate."""
+    form = Formulation(observation="descent", best_effort_norm=norm, best_effort_mm_per_deg=mm_per_deg)
+    eps = step_sizes(form, instrument)
+    q = instrument.random_q(rng, 40) * 0.9  # off the limits
+    targets = instrument.fk_batch(q + rng.normal(scale=2e-3, size=q.shape))
+    m = measure(instrument, q, targets)
+    obs = observe(form, instrument, q, m).astype(np.float64)
+    assert obs.shape == (40, 22)
+    rho = relative_error(form, m, form.goal_size_mm, form.goal_rot_deg)
+    h = 1e-6
+    for i in range(len(q)):
+        grad = np.empty(5)  # of rho, per unit action
+        for j in range(5):
+            dq = np.zeros(5)
+            dq[j] = h * eps[j]
+            up, down = (relative_error(form, measure(instrument, (q[i] + s * dq)[None], targets[i]),
+                                       form.goal_size_mm, form.goal_rot_deg)[0] for s in (1, -1))
+            grad[j] = (up - down) / (2 * h)
+        assert np.dot(-grad / np.linalg.norm(grad), obs[i, 16:21]) > 0.999
+        assert 10 ** (3 * obs[i, 21]) == pytest.approx(np.linalg.norm(grad) / rho[i], rel=1e-2)
+
+
+def test_descent_observation_holds_a_joint_that_would_leave_its_limit(instrument):
+    form = Formulation(observation="descent")
+    q = np.array([[10.0, 0.88, 0.0, 0.0, 0.0]])  # joint 2 at its upper limit
+    target = instrument.fk(np.array([10.0, 0.95, 0.0, 0.0, 0.0]))  # past it
+    obs = observe(form, instrument, q, measure(instrument, q, target))
+    assert obs[0, 17] == 0.0 and np.linalg.norm(obs[0, 16:21]) == pytest.approx(1.0, rel=1e-6)

@@ -11,10 +11,11 @@ on :mod:`service.formulation` (the observation and step the service uses).
   ``[1, targets.unreachable_scale_max]`` (mostly unreachable: the policy learns a best effort).
 - *Reset*: new target; q uniform inside the limits.
 - *Action*: ``a ∈ [-1, 1]⁵``; ``q ← clamp(q + a·ε·s)`` (:func:`service.formulation.step`).
-- *Observation*: :func:`service.formulation.observe` (13 floats ``paper``, 16 ``scaled``).
+- *Observation*: :func:`service.formulation.observe` (13 floats ``paper``, 16 ``scaled``, 22 ``descent``).
 - *Reward*: ``progress_weight·(log ρ_prev − log ρ) + reach_bonus·[reached] − (position_cost_weight·e_p
   + rot_cost_factor·e_r + time_cost + angle_cost·Σq_rot² + moving_cost_factor·‖Δq‖)`` with
-  ``e_p`` in mm, ``e_r`` in degrees, ``ρ = max(hypot(e_p/goal_size, e_r/goal_rot) − ρ*, progress_floor)``
+  ``e_p`` in mm, ``e_r`` in degrees, ``ρ = max(relative_error − ρ*, progress_floor)`` (the tolerance-relative
+  error of :func:`service.formulation.relative_error`, ``hypot(e_p/goal_size, e_r/goal_rot)`` by default)
   where ``ρ*`` is 0, or with ``best_effort_reference`` and a target past the limits the lowest
   achievable value (:mod:`training.best_effort`; the policy does not observe it).
   Each term is in ``info["reward_terms"]``.
@@ -70,7 +71,7 @@ class EnvBatch:
         self.goal_size_mm, self.goal_rot_deg = goal_size_mm, goal_rot_deg
 
     def _rho(self, m: Measurement) -> Array:
-        rho = relative_error(m, self.goal_size_mm, self.goal_rot_deg) - self.rho_best
+        rho = relative_error(self.form, m, self.goal_size_mm, self.goal_rot_deg) - self.rho_best
         return np.maximum(rho, self.config.reward.progress_floor)
 
     def reset(self, indices: Sequence[int] | np.ndarray) -> None:
@@ -89,7 +90,7 @@ class EnvBatch:
             if unreachable and self.config.reward.best_effort_reference:
                 starts = inst.clamp(q_target)[None]  # the clamped target: as good as more starts, 4x cheaper
                 self.rho_best[i] = best_relative_error(
-                    inst, self.base2target[i], starts, self.goal_size_mm, self.goal_rot_deg
+                    inst, self.base2target[i], starts, self.form, self.goal_size_mm, self.goal_rot_deg
                 )
         self.on_goal_count[idx] = 0
         self.steps[idx] = 0

@@ -144,12 +144,33 @@ def markdown_table(summary: dict[str, Any]) -> str:
             p, o, st, t = s["position_error_mm"], s["orientation_error_deg"], s["steps"], s["time_us"]
             rate = s["success_rate"]
             rows.append(
-                f"| {name} | {half} | {p['median']:.2g} / {p['p95']:.2g} / {p['max']:.2g} "
-                f"| {o['median']:.2g} / {o['p95']:.2g} / {o['max']:.2g} "
+                f"| {name} | {half} | {p['median']:.3g} / {p['p95']:.3g} / {p['max']:.3g} "
+                f"| {o['median']:.3g} / {o['p95']:.3g} / {o['max']:.3g} "
                 f"| {100 * rate['0.1mm_0.1deg']:.2f} % | {100 * rate['0.01mm_0.01deg']:.2f} % "
                 f"| {s['limit_violations']} | {st['median']:.0f} / {st['p95']:.0f} | {t['p50']:.0f} / {t['p99']:.0f} |"
             )
-    return head + "\n".join(rows) + "\n"
+    return head + "\n".join(rows) + "\n" + best_effort_comparison(summary)
+
+
+def best_effort_comparison(summary: dict[str, Any], baseline: str = "dls") -> str:
+    """Each other solver's scaled half against ``baseline``'s: the four figures, and which are at or below."""
+    solvers = summary["solvers"]
+    if baseline not in solvers or len(solvers) < 2:
+        return ""
+    base = solvers[baseline]["scaled"]
+    figures = (("position_error_mm", "median", "pos. median", "mm"), ("position_error_mm", "p95", "pos. p95", "mm"),
+               ("orientation_error_deg", "median", "orient. median", "°"),
+               ("orientation_error_deg", "p95", "orient. p95", "°"))
+    lines = [f"\nScaled half, best effort against {baseline} (at or below it: ✓):\n"]
+    for name, per_half in solvers.items():
+        if name == baseline:
+            continue
+        mine = per_half["scaled"]
+        parts = [f"{label} {mine[key][stat]:.4g} vs {base[key][stat]:.4g} {unit} "
+                 f"{'✓' if mine[key][stat] <= base[key][stat] else '✗'}" for key, stat, label, unit in figures]
+        met = sum(mine[key][stat] <= base[key][stat] for key, stat, _, _ in figures)
+        lines.append(f"- {name}: {'; '.join(parts)} ({met} of 4)")
+    return "\n".join(lines) + "\n"
 
 
 def box_plot(runs: Sequence[SolverRun], targets: TargetSet, path: Path) -> None:
