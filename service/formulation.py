@@ -55,7 +55,10 @@ with ``adaptive_step``, ``s = min(1, max(e_p / step_scale_position_mm, e_r / ste
 the step shrinks in proportion to the remaining error and never exceeds ``ε`` (the velocity limit).
 With ``gain_action`` the action has one more component ``a_g`` and ``g = gain_min^((1 − a_g)/2)`` (from
 ``gain_min`` at ``a_g = −1`` to 1 at ``a_g = 1``): the policy may slow down where the error cannot shrink
-(an unreachable target's best effort); otherwise ``g = 1``.
+(an unreachable target's best effort); otherwise ``g = 1``. With ``cancellation_scale`` ``σ₀``, ``s`` is
+also multiplied by ``min(1, σ / σ₀)``, ``σ`` the :func:`cancellation` of the descent: where the position
+and the orientation error ask for opposite moves (near a best effort's optimum) the step shrinks with
+what is left of their sum, so that the policy settles there instead of circling it.
 """
 
 from __future__ import annotations
@@ -96,6 +99,10 @@ class Formulation:
         answer may trade more of one error for less of the other.
     :param best_effort_mm_per_deg: mm of position error that weigh as much as 1° of orientation error in
         that measure; ``None``: the tolerance's own ratio ``goal_size_mm / goal_rot_deg``.
+    :param cancellation_scale: ``σ₀``: with it, the step is also scaled by ``min(1, σ / σ₀)``, ``σ`` the
+        descent's cancellation (:func:`cancellation`): 1 where moving lowers both errors together, 0 at
+        a best effort's trade-off, where the position and the orientation error pull apart. Needs the
+        ``descent`` observation and ``best_effort_mm_per_deg``.
     """
 
     observation: ObservationKind = "scaled"
@@ -112,6 +119,7 @@ class Formulation:
     gain_min: float = 0.01
     best_effort_norm: float = 2.0
     best_effort_mm_per_deg: float | None = None
+    cancellation_scale: float | None = None
 
     def __post_init__(self) -> None:
         if self.observation not in OBSERVATION_SIZE:
@@ -128,6 +136,12 @@ class Formulation:
         w = self.best_effort_mm_per_deg
         if w is not None and not (np.isfinite(w) and w > 0):
             raise ValueError(f"best_effort_mm_per_deg: expected a positive finite number or null, got {w!r}")
+        c = self.cancellation_scale
+        if c is not None:
+            if not (np.isfinite(c) and c > 0):
+                raise ValueError(f"cancellation_scale: expected a positive finite number or null, got {c!r}")
+            if self.observation != "descent" or w is None:
+                raise ValueError("cancellation_scale: needs observation 'descent' and best_effort_mm_per_deg")
 
     @property
     def observation_size(self) -> int:
@@ -209,7 +223,7 @@ def observe(
 
         s_p, s_r = error_scales(formulation, tol_p, tol_r)
         parts.append(descent_features(instrument, formulation, q, m.error, np.broadcast_to(s_p, tol_p.shape),
-                                      np.broadcast_to(s_r, tol_r.shape)))
+                                      np.broadcast_to(s_r, tol_r.shape))[:, :6])
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 
@@ -241,6 +255,17 @@ def step_scale(formulation: Formulation, m: Measurement) -> Array:
     return np.minimum(ratio, 1.0)
 
 
+def cancellation(formulation: Formulation, instrument: Instrument, q: Array, m: Measurement) -> Array:
+    """``σ = ‖∇ρ‖ / (‖∇ρ_p‖ + ‖∇ρ_r‖)`` ``(N,)`` in [0, 1], in action space at the formulation's tolerance:
+    how much of what the position and the orientation error each ask for survives their sum (a joint at
+    a limit that the sum would push out held). 1 where both fall together; 0 at a trade-off optimum."""
+    from service.fused import descent_features  # compiled kernels import this module
+
+    s_p, s_r = error_scales(formulation, formulation.goal_size_mm, formulation.goal_rot_deg)
+    n = q.shape[0]
+    return descent_features(instrument, formulation, q, m.error, np.full(n, float(s_p)), np.full(n, float(s_r)))[:, 6]
+
+
 def step(formulation: Formulation, instrument: Instrument, q: Array, action: Array, m: Measurement) -> Array:
     """The next configuration ``(N, 5)``: ``clamp(q + clip(a, -1, 1)·ε·s)``; never outside the limits.
 
@@ -248,6 +273,8 @@ def step(formulation: Formulation, instrument: Instrument, q: Array, action: Arr
     """
     a = np.clip(np.nan_to_num(np.asarray(action, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0), -1.0, 1.0)
     scale = step_scale(formulation, m)
+    if formulation.cancellation_scale is not None:
+        scale = scale * np.minimum(cancellation(formulation, instrument, q, m) / formulation.cancellation_scale, 1.0)
     if formulation.gain_action:
         scale = scale * libm.power(formulation.gain_min, 0.5 * (1.0 - a[:, -1]))
     delta = a[:, : instrument.dof] * step_sizes(formulation, instrument) * scale[:, None]

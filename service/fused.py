@@ -32,7 +32,7 @@ from service.kinematics import Array, Instrument
 F32 = np.ndarray  # float32 buffers shared with onnxruntime
 
 # layout of the per-solve float64 state vector
-S_COUNT, S_BEST_RHO, S_BEST_INDEX, S_POS, S_ROT, S_REACHED, S_BEST_POS, S_BEST_ROT = range(8)
+S_COUNT, S_BEST_RHO, S_BEST_INDEX, S_POS, S_ROT, S_REACHED, S_BEST_POS, S_BEST_ROT, S_SIGMA = range(9)
 
 
 def chain_constants(instrument: Instrument) -> dict[str, Array]:
@@ -172,12 +172,14 @@ def _observe(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: bool, t
 @njit(cache=True, fastmath=False)
 def _descent(q: Array, e: Array, J: Array, lower: Array, upper: Array, eps: Array, s_p: float, s_r: float,
              norm: float, out: Array) -> None:
-    """The ``descent`` observation's six floats into ``out`` (see :mod:`service.formulation`).
+    """The ``descent`` observation's six floats into ``out[:6]``, the cancellation σ into ``out[6]``
+    (see :mod:`service.formulation`).
 
     ``ρ^k = x^k + y^k`` with ``x = ‖e_p‖/s_p``, ``y = ‖e_r‖/s_r`` (degrees); with ``e`` linearized as
     ``-J·Δq``, ``-∇(ρ^k) = k·x^(k-1)/s_p·J_pᵀu_p + k·y^(k-1)/s_r·J_ωᵀu_r``; times the step sizes
     (action space), a joint at a limit that it would push out held at 0; its direction, then
-    ``log10(‖·‖ / (k·ρ^k)) / 3``, the relative fall of ρ per unit action.
+    ``log10(‖·‖ / (k·ρ^k)) / 3``, the relative fall of ρ per unit action; ``σ = ‖g‖ / (‖g_p‖ + ‖g_r‖)``
+    of the position and orientation parts before the sum (and before the limits hold a joint).
     """
     floor = 1e-9
     pn = max(math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]), floor)
@@ -187,10 +189,14 @@ def _descent(q: Array, e: Array, J: Array, lower: Array, upper: Array, eps: Arra
     cx = norm * math.pow(x, norm - 1.0) / (s_p * pn)
     cy = norm * math.pow(y, norm - 1.0) * math.degrees(1.0) / (s_r * rn)
     total = 0.0
+    part_p = 0.0
+    part_r = 0.0
     dof = q.shape[0]
     for j in range(dof):
         gp = J[0, j] * e[0] + J[1, j] * e[1] + J[2, j] * e[2]
         gr = J[3, j] * e[3] + J[4, j] * e[4] + J[5, j] * e[5]
+        part_p += (cx * gp * eps[j]) * (cx * gp * eps[j])
+        part_r += (cy * gr * eps[j]) * (cy * gr * eps[j])
         g = (cx * gp + cy * gr) * eps[j]
         if (q[j] <= lower[j] and g < 0.0) or (q[j] >= upper[j] and g > 0.0):
             g = 0.0
@@ -201,6 +207,8 @@ def _descent(q: Array, e: Array, J: Array, lower: Array, upper: Array, eps: Arra
         out[j] = out[j] / size if size > 0.0 else 0.0
     f = math.pow(x, norm) + math.pow(y, norm)
     out[dof] = math.log10(max(size / (norm * f), floor)) / 3.0
+    parts = math.sqrt(part_p) + math.sqrt(part_r)
+    out[dof + 1] = min(size / parts, 1.0) if parts > 0.0 else 1.0
 
 
 @njit(cache=True, fastmath=False)
@@ -209,7 +217,7 @@ def _descent_batch(Q: Array, E: Array, constant: Array, theta: Array, d: Array, 
                    s_r: Array, norm: float) -> Array:
     """:func:`_descent` of each row ``(N, 5)`` with its pose error ``(N, 6)``: ``(N, 6)``."""
     n, dof = Q.shape
-    out = np.empty((n, dof + 1))
+    out = np.empty((n, dof + 2))
     tip = np.empty((4, 4))
     frames = np.empty((dof, 4, 4))
     for r in range(n):
@@ -222,8 +230,9 @@ def _descent_batch(Q: Array, E: Array, constant: Array, theta: Array, d: Array, 
 
 def descent_features(instrument: Instrument, formulation: Formulation, q: Array, error: Array, s_p: Array,
                      s_r: Array) -> Array:
-    """The ``descent`` observation's last six floats ``(N, 6)`` for ``q`` ``(N, 5)`` and its pose error
-    ``(N, 6)``, with the error scales ``s_p``, ``s_r`` ``(N,)`` (:func:`service.formulation.error_scales`)."""
+    """The ``descent`` observation's last six floats, then the cancellation σ, ``(N, 7)``, for ``q``
+    ``(N, 5)`` and its pose error ``(N, 6)``, with the error scales ``s_p``, ``s_r`` ``(N,)``
+    (:func:`service.formulation.error_scales`)."""
     k = chain_constants(instrument)
     return _descent_batch(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(error, dtype=np.float64),
                           k["constant"], k["theta"], k["d"], k["two_r"], k["theta_off"], k["prismatic"],
@@ -259,10 +268,12 @@ def _start(q: Array, target: Array, constant: Array, theta: Array, d: Array, two
     tip = np.empty((4, 4))
     frames = np.empty((q.shape[0], 4, 4))
     pos, rot = _measure(q, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, tip, frames)
-    desc = np.zeros(q.shape[0] + 1)
+    desc = np.zeros(q.shape[0] + 2)
+    desc[q.shape[0] + 1] = 1.0
     if obs.shape[1] == 22:
         _descent(q, e, _jacobian(q, tip, frames, two_r, prismatic, theta), lower, upper, eps, tols[6], tols[7],
                  norm, desc)
+    state[S_SIGMA] = desc[q.shape[0] + 1]
     # the observation's on-goal flag is against the tolerance the policy is shown (service.solver)
     _observe(q, e, pos, rot, pos <= tols[2] and rot <= tols[3], tols[2], tols[3], lower, upper, desc, obs)
     state[S_COUNT] = 0.0
@@ -280,15 +291,17 @@ def _advance(k: int, q: Array, action: F32, target: Array, constant: Array, thet
     """One policy step ``k`` from the action; returns True when reached (on goal ``on_goal_num`` times).
 
     params: step_scale_position_mm, step_scale_orientation_deg, adaptive (0/1), gain (0/1), gain_min,
-    on_goal_num, best_effort_norm. tols: reach tolerance mm, deg; observed tolerance mm, deg; the
-    relative error's scales mm, deg, at the reach tolerance (the best-effort pick), then at the
-    observed one (the ``descent`` observation).
+    on_goal_num, best_effort_norm, cancellation_scale (0: none). tols: reach tolerance mm, deg;
+    observed tolerance mm, deg; the relative error's scales mm, deg, at the reach tolerance (the
+    best-effort pick), then at the observed one (the ``descent`` observation and its σ).
     """
     dof = q.shape[0]
     scale = 1.0
     if params[2] > 0.5:
         ratio = max(state[S_POS] / params[0], state[S_ROT] / params[1])
         scale = min(ratio, 1.0)
+    if params[7] > 0.0:  # cancellation_scale: the step shrinks where the two errors pull apart
+        scale = scale * min(state[S_SIGMA] / params[7], 1.0)
     a = np.empty(action.shape[1])
     for i in range(action.shape[1]):
         v = float(action[0, i])
@@ -316,10 +329,12 @@ def _advance(k: int, q: Array, action: F32, target: Array, constant: Array, thet
     if state[S_COUNT] >= params[5]:
         state[S_REACHED] = 1.0
         return True
-    desc = np.zeros(dof + 1)
+    desc = np.zeros(dof + 2)
+    desc[dof + 1] = 1.0
     if obs.shape[1] == 22:
         _descent(q, e, _jacobian(q, tip, frames, two_r, prismatic, theta), lower, upper, eps, tols[6], tols[7],
                  params[6], desc)
+    state[S_SIGMA] = desc[dof + 1]
     _observe(q, e, pos, rot, pos <= tols[2] and rot <= tols[3], tols[2], tols[3], lower, upper, desc, obs)
     return False
 
@@ -503,7 +518,8 @@ class FusedLoop:
         self._eps = step_sizes(formulation, instrument)
         f = formulation
         self._params = np.array([f.step_scale_position_mm, f.step_scale_orientation_deg, float(f.adaptive_step),
-                                 float(f.gain_action), f.gain_min, float(f.on_goal_num), f.best_effort_norm])
+                                 float(f.gain_action), f.gain_min, float(f.on_goal_num), f.best_effort_norm,
+                                 f.cancellation_scale or 0.0])
         self.obs = np.zeros((1, f.observation_size), dtype=np.float32)
         self.action = np.zeros((1, f.action_size(instrument)), dtype=np.float32)
         import onnxruntime as ort
@@ -515,7 +531,7 @@ class FusedLoop:
         self._binding.bind_cpu_input(inp, self.obs)
         self._binding.bind_output(out, "cpu", 0, np.float32, list(self.action.shape), self.action.ctypes.data)
         self._e = np.zeros(6)
-        self._state = np.zeros(8)
+        self._state = np.zeros(9)
         self.path = np.empty((f.max_steps + 1, instrument.dof))
 
     def errors(self, q: Array, base2target: Array) -> tuple[float, float]:

@@ -1,11 +1,14 @@
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from service.formulation import (
     FORMULATION_VERSION,
     Formulation,
+    cancellation,
     measure,
     observe,
     relative_error,
@@ -149,3 +152,38 @@ def test_descent_observation_holds_a_joint_that_would_leave_its_limit(instrument
     target = instrument.fk(np.array([10.0, 0.95, 0.0, 0.0, 0.0]))  # past it
     obs = observe(form, instrument, q, measure(instrument, q, target))
     assert obs[0, 17] == 0.0 and np.linalg.norm(obs[0, 16:21]) == pytest.approx(1.0, rel=1e-6)
+
+
+def test_cancellation_is_one_where_the_errors_agree_and_zero_at_a_best_effort(instrument, rng):
+    """σ: 1 for a pure position error (nothing to trade), near 0 at the bounded optimum of ρ for a
+    target past the limits (the two errors pull apart there), and the step shrinks by min(1, σ/σ₀)."""
+    from training.best_effort import best_effort_optimum
+
+    form = Formulation(observation="descent", best_effort_norm=1.5, best_effort_mm_per_deg=0.2,
+                       goal_size_mm=0.002, goal_rot_deg=0.01, cancellation_scale=0.6)
+    q = instrument.random_q(rng, 5) * 0.9
+    shifted = instrument.fk_batch(q)
+    shifted[:, :3, 3] += rng.normal(size=(5, 3))  # same orientation, 1-2 mm away
+    np.testing.assert_allclose(cancellation(form, instrument, q, measure(instrument, q, shifted)), 1.0, atol=1e-12)
+    checked = 0
+    while checked < 3:
+        q_target = instrument.random_q(rng) * 1.25
+        T = instrument.fk(q_target)
+        q_opt, rho = best_effort_optimum(instrument, T, instrument.clamp(q_target)[None], form, 0.002, 0.01)
+        if rho < 1.0:  # reachable after all: nothing to trade
+            continue
+        checked += 1
+        # scipy stops a hair inside a bound; a solve's path is clamped onto it
+        q_opt = np.where(np.isclose(q_opt, instrument.lower, atol=1e-6), instrument.lower, q_opt)
+        q_opt = np.where(np.isclose(q_opt, instrument.upper, atol=1e-6), instrument.upper, q_opt)
+        start = instrument.random_q(rng)[None] * 0.5 + 0.25 * (instrument.lower + instrument.upper)
+        assert cancellation(form, instrument, q_opt[None], measure(instrument, q_opt[None], T))[0] < 0.05
+        m = measure(instrument, start, T)
+        sigma = cancellation(form, instrument, start, m)[0]
+        assert 0.0 <= sigma <= 1.0
+        plain = replace(form, cancellation_scale=None)
+        a = np.concatenate([rng.uniform(-0.2, 0.2, size=(1, 5)), [[1.0]]], axis=1)  # small, full gain: no clamp
+        moved, unscaled = step(form, instrument, start, a, m) - start, step(plain, instrument, start, a, m) - start
+        np.testing.assert_allclose(moved, unscaled * min(sigma / 0.6, 1.0), rtol=1e-9, atol=1e-15)
+    with pytest.raises(ValueError, match="cancellation_scale"):
+        Formulation(cancellation_scale=0.6)  # needs the descent observation and a best-effort weighting
