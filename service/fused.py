@@ -252,6 +252,21 @@ def _measure(q: Array, target: Array, constant: Array, theta: Array, d: Array, t
 
 
 @njit(cache=True, fastmath=False)
+def _descent_of(q: Array, e: Array, tip: Array, frames: Array, two_r: Array, prismatic: Array, theta: Array,
+                lower: Array, upper: Array, eps: Array, tols: Array, norm: float, obs: F32, state: Array) -> Array:
+    """:func:`_descent` at ``q`` (the frames of its measure) for a ``descent`` observation, else zeros and
+    σ = 1; σ is kept in the state for the next step's scale."""
+    dof = q.shape[0]
+    desc = np.zeros(dof + 2)
+    desc[dof + 1] = 1.0
+    if obs.shape[1] == 22:
+        _descent(q, e, _jacobian(q, tip, frames, two_r, prismatic, theta), lower, upper, eps, tols[6], tols[7],
+                 norm, desc)
+    state[S_SIGMA] = desc[dof + 1]
+    return desc
+
+
+@njit(cache=True, fastmath=False)
 def _relative(pos: float, rot: float, tols: Array, norm: float) -> float:
     """:func:`service.formulation.relative_error` of one configuration, the same operations."""
     x, y = pos / tols[4], rot / tols[5]
@@ -268,12 +283,7 @@ def _start(q: Array, target: Array, constant: Array, theta: Array, d: Array, two
     tip = np.empty((4, 4))
     frames = np.empty((q.shape[0], 4, 4))
     pos, rot = _measure(q, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, tip, frames)
-    desc = np.zeros(q.shape[0] + 2)
-    desc[q.shape[0] + 1] = 1.0
-    if obs.shape[1] == 22:
-        _descent(q, e, _jacobian(q, tip, frames, two_r, prismatic, theta), lower, upper, eps, tols[6], tols[7],
-                 norm, desc)
-    state[S_SIGMA] = desc[q.shape[0] + 1]
+    desc = _descent_of(q, e, tip, frames, two_r, prismatic, theta, lower, upper, eps, tols, norm, obs, state)
     # the observation's on-goal flag is against the tolerance the policy is shown (service.solver)
     _observe(q, e, pos, rot, pos <= tols[2] and rot <= tols[3], tols[2], tols[3], lower, upper, desc, obs)
     state[S_COUNT] = 0.0
@@ -329,12 +339,7 @@ def _advance(k: int, q: Array, action: F32, target: Array, constant: Array, thet
     if state[S_COUNT] >= params[5]:
         state[S_REACHED] = 1.0
         return True
-    desc = np.zeros(dof + 2)
-    desc[dof + 1] = 1.0
-    if obs.shape[1] == 22:
-        _descent(q, e, _jacobian(q, tip, frames, two_r, prismatic, theta), lower, upper, eps, tols[6], tols[7],
-                 params[6], desc)
-    state[S_SIGMA] = desc[dof + 1]
+    desc = _descent_of(q, e, tip, frames, two_r, prismatic, theta, lower, upper, eps, tols, params[6], obs, state)
     _observe(q, e, pos, rot, pos <= tols[2] and rot <= tols[3], tols[2], tols[3], lower, upper, desc, obs)
     return False
 
