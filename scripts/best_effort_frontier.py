@@ -22,12 +22,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from service.formulation import Formulation
-from service.fused import PolishConfig
-from service.kinematics import Array, Instrument, pose_error
-from service.solver import DLSSolver, PolicySolver
+from service.core.formulation import Formulation
+from service.core.kinematics import Array, Instrument, pose_error
+from service.solvers.dls import DLSSolver
+from service.solvers.policy import PolicySolver
+from service.solvers.polish import PolishConfig
+from service.tools.evaluate import make_targets
 from training.best_effort import best_effort_optimum
-from training.evaluate import make_targets
 
 
 def optimum(inst: Instrument, base2target: Array, q0: Array, measure: Formulation) -> tuple[float, float]:

@@ -21,9 +21,9 @@ from pathlib import Path
 
 import zenoh
 
-from service import harness
-from service.recorder import is_finished, read_complete_records
-from service.wire import ENCODING, pack
+from service.edge.recorder import is_finished, read_complete_records
+from service.edge.wire import ENCODING, pack
+from service.tools import spawn as harness
 
 
 def main() -> int:

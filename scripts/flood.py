@@ -20,11 +20,11 @@ import msgpack
 import numpy as np
 import zenoh
 
-from service import harness
-from service.kinematics import Instrument
-from service.replay import read_recording
-from service.rotations import quaternion_from_matrix
-from service.wire import ENCODING, pack
+from service.core.kinematics import Instrument
+from service.core.rotations import quaternion_from_matrix
+from service.edge.wire import ENCODING, pack
+from service.tools import spawn as harness
+from service.tools.replay import read_recording
 
 
 def rss_mib(pid: int) -> float:

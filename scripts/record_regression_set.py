@@ -21,11 +21,11 @@ import msgpack
 import numpy as np
 import zenoh
 
-from service import harness
-from service.kinematics import Instrument
-from service.rotations import quaternion_from_matrix
-from service.wire import ENCODING, pack
-from service.wire_examples import BAD
+from service.core.kinematics import Instrument
+from service.core.rotations import quaternion_from_matrix
+from service.edge.wire import ENCODING, pack
+from service.edge.wire_examples import BAD
+from service.tools import spawn as harness
 
 INST = Instrument.default()
 

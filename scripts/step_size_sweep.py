@@ -13,10 +13,10 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
-from service.kinematics import Instrument
-from service.solver import PolicySolver
+from service.core.kinematics import Instrument
+from service.solvers.policy import PolicySolver
+from service.tools.evaluate import evaluate
 from training.config import load_config, with_overrides
-from training.evaluate import evaluate
 from training.export import export
 from training.train import train
 

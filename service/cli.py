@@ -11,41 +11,12 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from service.kinematics import Instrument
-from service.solver import Solver
-
-SOLVER_NAMES = ("policy", "policy+polish", "dls", "lsq")
-
-
-def build_solvers(names: str, instrument: Instrument, model: Path | None = None) -> list[Solver]:
-    """Solvers by comma-separated name: ``policy`` (the shipped model, or ``model``), ``policy+polish``,
-    ``dls`` (the paper's baseline), ``lsq`` (scipy bounded least squares)."""
-    from service.fused import PolishConfig
-    from service.solver import DLSSolver
-
-    solvers: list[Solver] = []
-    for name in (n.strip() for n in names.split(",") if n.strip()):
-        if name == "dls":
-            solvers.append(DLSSolver(instrument))
-        elif name in ("policy", "policy+polish"):
-            from service.solver import PolicySolver
-
-            polish = PolishConfig() if name == "policy+polish" else None
-            solvers.append(PolicySolver.load(model, instrument=instrument, polish=polish))
-        elif name == "lsq":
-            from training.baselines import LeastSquaresSolver
-
-            solvers.append(LeastSquaresSolver(instrument))
-        else:
-            raise SystemExit(f"--solvers: unknown solver {name!r}; expected a comma-separated list of "
-                             f"{', '.join(SOLVER_NAMES)}")
-    if not solvers:
-        raise SystemExit("--solvers: expected at least one solver name")
-    return solvers
+from service.core.kinematics import Instrument
+from service.solvers.registry import build_solvers
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from training.evaluate import evaluate, markdown_table
+    from service.tools.evaluate import evaluate, markdown_table
 
     instrument = Instrument.from_file(args.instrument) if args.instrument else Instrument.default()
     solvers = build_solvers(args.solvers, instrument, args.model)
@@ -96,7 +67,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     import os
     from dataclasses import replace
 
-    from service.app import DEFAULT_LISTEN, InstrumentSpec, ServiceConfig, ZenohSettings, default_recordings, serve
+    from service.edge.app import serve
+    from service.edge.config import DEFAULT_LISTEN, InstrumentSpec, ServiceConfig, ZenohSettings, default_recordings
 
     logging.basicConfig(level=getattr(logging, args.log_level.upper()),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -120,7 +92,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _client_settings(args: argparse.Namespace):  # -> ClientSettings
-    from service.client import ClientSettings
+    from service.edge.client import ClientSettings
 
     return ClientSettings(connect=tuple(args.connect or ["tcp/127.0.0.1:7447"]), prefix=args.prefix,
                           instrument=args.instrument, timeout_s=args.timeout)
@@ -130,7 +102,7 @@ def _cmd_client(args: argparse.Namespace) -> int:
     import json
     import time
 
-    from service.client import solve
+    from service.edge.client import solve
 
     request: dict = {"id": args.id or f"cli-{time.time_ns()}"}
     if args.matrix is not None:
@@ -155,7 +127,7 @@ def _cmd_client(args: argparse.Namespace) -> int:
 
 
 def _cmd_health(args: argparse.Namespace) -> int:
-    from service.client import health
+    from service.edge.client import health
 
     ok, text = health(_client_settings(args))
     print(("healthy: " if ok else "unhealthy: ") + text)
@@ -165,10 +137,10 @@ def _cmd_health(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     import json
 
-    from service.bench import bench_service, service_table, write
+    from service.tools.bench import bench_service, service_table, write
 
     if args.what in ("solvers", "all"):
-        from service.bench import bench_solvers, solvers_plot, solvers_table
+        from service.tools.bench import bench_solvers, solvers_plot, solvers_table
 
         solver_results = bench_solvers(n=args.targets, seed=args.seed, passes=args.passes)
         table = solvers_table(solver_results)
@@ -186,8 +158,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-    from service.replay import ReplayTolerance, UnreadableRecording, replay, write_json
-    from service.solver import PolicySolver
+    from service.solvers.policy import PolicySolver
+    from service.tools.replay import ReplayTolerance, UnreadableRecording, replay, write_json
 
     paths = []
     for p in args.recordings:
@@ -196,7 +168,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         print("replay: no recordings given or found")
         return 2
     if args.export_foxglove is not None:
-        from service.viz import export_foxglove
+        from service.tools.foxglove_export import export_foxglove
 
         if len(paths) != 1:
             raise SystemExit("--export-foxglove: give exactly one recording")

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.kinematics import Instrument
+from service.core.kinematics import Instrument
 
 DATA = Path(__file__).parent / "data"
 

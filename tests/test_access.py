@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from service.harness import free_port
-from service.rotations import quaternion_from_matrix
-from service.wire import pack
+from service.core.rotations import quaternion_from_matrix
+from service.edge.wire import pack
+from service.tools.spawn import free_port
 from tests.zenoh_helpers import Listener, stop_service
 
 ROOT = Path(__file__).parents[1]
@@ -71,7 +71,7 @@ def _start_secure(tmp_path: Path, config: Path, port: int):
     import subprocess
     import sys
 
-    from service.harness import ServiceProcess, accepts
+    from service.tools.spawn import ServiceProcess, accepts
 
     log_path = tmp_path / "secure.log"
     with log_path.open("w") as log:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from service.bench import bench_service, bench_solvers, service_table, solvers_table
+from service.tools.bench import bench_service, bench_solvers, service_table, solvers_table
 
 
 def test_the_solver_bench_measures_every_solver_and_the_machines_jitter():

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from service.description import load_description, parse_description
-from service.kinematics import Instrument
+from service.core.description import load_description, parse_description
+from service.core.kinematics import Instrument
 
 SHIPPED = Path(__file__).parents[1] / "service" / "data" / "instrument.json"
 

@@ -3,8 +3,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.kinematics import orientation_error_deg, position_error_mm
-from service.solver import DLSConfig, DLSSolver, Tolerance
+from service.core.kinematics import orientation_error_deg, position_error_mm
+from service.solvers.dls import DLSConfig, DLSSolver
+from service.solvers.result import Tolerance
 
 
 def test_dls_reaches_reachable_targets_and_fk_of_the_answer_is_the_target(instrument, rng):

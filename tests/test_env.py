@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from service.formulation import Formulation, measure, relative_error, step_sizes
+from service.core.formulation import Formulation, measure, relative_error, step_sizes
 from training.best_effort import best_effort_optimum
 from training.config import load_config
 from training.env import REWARD_TERMS, BatchedIKEnv, IKEnv

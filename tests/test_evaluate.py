@@ -5,7 +5,7 @@ import json
 import numpy as np
 
 from service.cli import main
-from training.evaluate import make_targets
+from service.tools.evaluate import make_targets
 
 
 def test_targets_follow_the_protocol(instrument):
@@ -43,7 +43,7 @@ def test_eval_command_writes_table_json_and_box_plot(tmp_path, capsys):
 
 
 def test_best_effort_comparison_counts_the_figures_at_or_below_the_baseline():
-    from training.evaluate import best_effort_comparison
+    from service.tools.evaluate import best_effort_comparison
 
     def half(pm, pp, om, op):
         return {"scaled": {"position_error_mm": {"median": pm, "p95": pp},

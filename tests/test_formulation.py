@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from service.formulation import (
+from service.core.formulation import (
     FORMULATION_VERSION,
     Formulation,
     cancellation,
@@ -17,7 +17,7 @@ from service.formulation import (
     step_sizes,
     update_on_goal,
 )
-from service.kinematics import pose_error
+from service.core.kinematics import pose_error
 
 
 def test_paper_observation_is_the_13_floats_of_section_2c6(instrument, rng):

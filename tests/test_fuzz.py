@@ -15,11 +15,11 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from service.formulation import step_sizes
-from service.kinematics import Instrument
-from service.solver import PolicySolver
-from service.wire import TargetRequest, WireError, Workspace, decode_target, pack
-from service.wire_examples import valid
+from service.core.formulation import step_sizes
+from service.core.kinematics import Instrument
+from service.edge.wire import TargetRequest, WireError, Workspace, decode_target, pack
+from service.edge.wire_examples import valid
+from service.solvers.policy import PolicySolver
 
 INST = Instrument.default()
 WORKSPACE = Workspace.of(INST)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from service.harness import accepts, free_port
+from service.tools.spawn import accepts, free_port
 
 ROOT = Path(__file__).parents[1]
 

@@ -3,14 +3,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.kinematics import (
-    Instrument,
-    check_transform,
-    orientation_error_deg,
-    pose_error,
-    position_error_mm,
-)
-from service.rotations import (
+from service.core.kinematics import Instrument, check_transform, orientation_error_deg, pose_error, position_error_mm
+from service.core.rotations import (
     matrix_from_quaternion,
     matrix_from_rotvec,
     quaternion_from_matrix,

@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.formulation import step_sizes
-from service.kinematics import orientation_error_deg, position_error_mm
-from service.solver import PolicySolver, Tolerance
-from training.evaluate import make_targets
+from service.core.formulation import step_sizes
+from service.core.kinematics import orientation_error_deg, position_error_mm
+from service.solvers.policy import PolicySolver
+from service.solvers.result import Tolerance
+from service.tools.evaluate import make_targets
 
 
 @pytest.fixture(scope="module")
@@ -41,8 +42,8 @@ def test_the_fused_loop_equals_the_plain_loop_on_1000_targets(instrument, fused,
 
 def test_the_kernels_measure_and_observe_as_the_numpy_definitions_do_bit_for_bit(instrument, fused, rng):
     """Stage by stage, on 5,000 random configurations and targets: tip pose, pose error, observation."""
-    from service.formulation import error_scales, measure, observe
-    from service.fused import _descent, _jacobian, _measure, _observe
+    from service.core.formulation import error_scales, measure, observe
+    from service.core.kernels import _descent, _jacobian, _measure, _observe
 
     loop = fused.fused
     form = fused.formulation
@@ -96,7 +97,7 @@ def test_a_looser_requested_tolerance_stops_sooner(instrument, fused, rng):
 
 
 def test_polish_brings_reached_targets_to_1e_6_and_keeps_the_whole_body_configuration(instrument, rng):
-    from service.fused import PolishConfig
+    from service.solvers.polish import PolishConfig
 
     polished = PolicySolver.load(polish=PolishConfig())
     assert polished.name == "policy+polish"
@@ -120,8 +121,8 @@ def test_polish_takes_a_best_effort_to_the_bounded_optimum_within_the_step_size(
     """Targets past the limits: the polished best effort is never worse than the policy's in the policy's
     own measure (the one it ranks its path by and was trained on), as good as scipy's bounded least
     squares on that measure, and its path keeps the policy's step size."""
-    from service.formulation import measure, relative_error, step_sizes
-    from service.fused import PolishConfig
+    from service.core.formulation import measure, relative_error, step_sizes
+    from service.solvers.polish import PolishConfig
     from training.best_effort import best_effort_optimum
 
     plain, polished = PolicySolver.load(), PolicySolver.load(polish=PolishConfig())

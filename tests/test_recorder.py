@@ -6,7 +6,7 @@ import time
 
 from mcap.reader import make_reader
 
-from service.recorder import Recorder, RecorderConfig, find_unfinished, is_finished, read_complete_records, repair
+from service.edge.recorder import Recorder, RecorderConfig, find_unfinished, is_finished, read_complete_records, repair
 
 
 def _count(paths) -> int:

@@ -9,7 +9,7 @@ import pytest
 from mcap.writer import Writer
 
 from service.cli import main
-from service.recorder import read_complete_records
+from service.edge.recorder import read_complete_records
 
 ROOT = Path(__file__).parents[1]
 REGRESSION = ROOT / "recordings" / "regression" / "session.mcap"
@@ -31,7 +31,7 @@ def test_the_committed_set_replays_identically_against_the_shipped_model_twice(c
 
 
 def test_the_committed_set_covers_every_kind_of_request(capsys):
-    from service.replay import read_recording
+    from service.tools.replay import read_recording
 
     rec = read_recording(REGRESSION)
     statuses = {r.result["status"] for r in rec.requests if r.result}

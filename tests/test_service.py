@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from service.kinematics import Instrument, orientation_error_deg, position_error_mm
-from service.recorder import is_finished
-from service.rotations import quaternion_from_matrix
-from service.wire import check_schema, pack
-from service.wire_examples import BAD
+from service.core.kinematics import Instrument, orientation_error_deg, position_error_mm
+from service.core.rotations import quaternion_from_matrix
+from service.edge.recorder import is_finished
+from service.edge.wire import check_schema, pack
+from service.edge.wire_examples import BAD
 from tests.zenoh_helpers import client, query, start_service, stop_service
 
 INST = Instrument.default()

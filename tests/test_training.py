@@ -13,10 +13,10 @@ import torch
 from stable_baselines3 import PPO
 
 from service.cli import main
-from service.description import load_description
-from service.kinematics import Instrument
-from service.policy_model import ModelMismatchError, OnnxPolicy
-from service.solver import PolicySolver
+from service.core.description import load_description
+from service.core.kinematics import Instrument
+from service.solvers.onnx_policy import ModelMismatchError, OnnxPolicy
+from service.solvers.policy import PolicySolver
 from training.config import load_config
 from training.export import export, parity_check, parity_observations
 from training.train import train

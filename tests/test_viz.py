@@ -11,8 +11,8 @@ import pytest
 from mcap.reader import make_reader
 
 from service.cli import main
-from service.rotations import matrix_from_quaternion
-from service.wire import pack
+from service.core.rotations import matrix_from_quaternion
+from service.edge.wire import pack
 from tests.zenoh_helpers import client, query, start_service, stop_service
 
 REGRESSION = Path(__file__).parents[1] / "recordings" / "regression" / "session.mcap"
@@ -70,7 +70,7 @@ def test_the_service_writes_viewer_channels_as_it_records(instrument, tmp_path, 
         with client(svc.port) as (session, _, _):
             target = {"id": "viz", "position": [4.0, -8.0, 44.0], "orientation": [0.0, 0.0, 1.0, 0.0]}
             T = instrument.fk(np.array([12.0, 0.2, 0.1, -0.3, 0.2]))
-            from service.rotations import quaternion_from_matrix
+            from service.core.rotations import quaternion_from_matrix
 
             target.update(position=T[:3, 3].tolist(), orientation=quaternion_from_matrix(T[:3, :3]).tolist())
             ok, r = query(session, "endo/ik/left/solve", pack(target))

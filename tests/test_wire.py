@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from jsonschema import Draft202012Validator
 
-from service.wire import (
+from service.edge.wire import (
     SCHEMA_NAMES,
     WireError,
     Workspace,
@@ -21,7 +21,7 @@ from service.wire import (
     pack,
     schema,
 )
-from service.wire_examples import BAD, valid
+from service.edge.wire_examples import BAD, valid
 
 ROOT = Path(__file__).parents[1]
 
@@ -52,7 +52,7 @@ def test_the_readmes_example_messages_validate():
 def test_a_valid_target_decodes_to_its_pose(instrument, workspace):
     q = np.array([10.0, 0.2, -0.1, 0.3, 0.4])
     T = instrument.fk(q)
-    from service.rotations import quaternion_from_matrix
+    from service.core.rotations import quaternion_from_matrix
 
     msg = valid(position=T[:3, 3].tolist(), orientation=quaternion_from_matrix(T[:3, :3]).tolist(),
                 seed=[1.0, 0, 0, 0, 0], tolerance={"position_mm": 0.05, "orientation_deg": 0.1},

@@ -13,7 +13,7 @@ from pathlib import Path
 import msgpack
 import zenoh
 
-from service.harness import ServiceProcess, accepts, client_config, free_port, start, stop
+from service.tools.spawn import ServiceProcess, accepts, client_config, free_port, start, stop
 
 __all__ = ["Listener", "Service", "accepts", "client", "client_config", "free_port", "query", "start_service",
            "stop_service"]

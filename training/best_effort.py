@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
-from service.formulation import Formulation, error_scales
-from service.kinematics import Array, Instrument, pose_error
+from service.core.formulation import Formulation, error_scales
+from service.core.kinematics import Array, Instrument, pose_error
 
 _TINY = 1e-12  # keeps the residual's scale factor finite at a zero error
 

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
-from service.formulation import Formulation
+from service.core.formulation import Formulation
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 

@@ -32,8 +32,8 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
-from service.formulation import Measurement, measure, observe, relative_error, step, update_on_goal
-from service.kinematics import Array, Instrument
+from service.core.formulation import Measurement, measure, observe, relative_error, step, update_on_goal
+from service.core.kinematics import Array, Instrument
 from training.best_effort import best_relative_error
 from training.config import TrainConfig
 

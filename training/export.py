@@ -19,9 +19,9 @@ import onnx
 import torch
 from stable_baselines3 import PPO
 
-from service.formulation import FORMULATION_VERSION, Formulation
-from service.kinematics import Instrument
-from service.policy_model import OnnxPolicy
+from service.core.formulation import FORMULATION_VERSION, Formulation
+from service.core.kinematics import Instrument
+from service.solvers.onnx_policy import OnnxPolicy
 from training.config import TrainConfig, config_from_dict
 from training.env import BatchedIKEnv
 

@@ -46,7 +46,7 @@ Two observation layouts exist:
     ====== ================================================ =====================
 
     Both the service's compiled loop and the numpy path take these six from one kernel,
-    :func:`service.fused.descent_features`; a best effort is a stationary point of ``ρ``
+    :func:`descent_features` (over :mod:`service.core.kernels`); a best effort is a stationary point of ``ρ``
     inside the limits, and this is the observation that says how far from one the policy is.
 
 The step: ``q ← clamp(q + clip(a, -1, 1)·ε·s·g)`` with ``ε`` the per-joint step size (``step_size_rad``
@@ -69,8 +69,9 @@ from typing import Any, Literal
 
 import numpy as np
 
-from service import libm
-from service.kinematics import Array, Instrument, pose_error
+from service.core import libm
+from service.core.kernels import _descent_batch, chain_constants
+from service.core.kinematics import Array, Instrument, pose_error
 
 FORMULATION_VERSION = "endo-ik-formulation/1"
 ObservationKind = Literal["paper", "scaled", "descent"]
@@ -178,6 +179,19 @@ def step_sizes(formulation: Formulation, instrument: Instrument) -> Array:
     ])
 
 
+def descent_features(instrument: Instrument, formulation: Formulation, q: Array, error: Array, s_p: Array,
+                     s_r: Array) -> Array:
+    """The ``descent`` observation's last six floats, then the cancellation σ, ``(N, 7)``, for ``q``
+    ``(N, 5)`` and its pose error ``(N, 6)``, with the error scales ``s_p``, ``s_r`` ``(N,)``
+    (:func:`error_scales`)."""
+    k = chain_constants(instrument)
+    return _descent_batch(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(error, dtype=np.float64),
+                          k["constant"], k["theta"], k["d"], k["two_r"], k["theta_off"], k["prismatic"],
+                          float(k["tool_length"][0]), k["lower"], k["upper"], step_sizes(formulation, instrument),
+                          np.ascontiguousarray(s_p, dtype=np.float64), np.ascontiguousarray(s_r, dtype=np.float64),
+                          float(formulation.best_effort_norm))
+
+
 @dataclass(frozen=True)
 class Measurement:
     """The pose error of a batch of configurations, what both the observation and the step need.
@@ -219,8 +233,6 @@ def observe(
         return obs.astype(np.float32)
     parts = [_scaled_observation(instrument, q, m, on_goal, tol_p, tol_r)]
     if formulation.observation == "descent":
-        from service.fused import descent_features  # compiled kernels import this module
-
         s_p, s_r = error_scales(formulation, tol_p, tol_r)
         parts.append(descent_features(instrument, formulation, q, m.error, np.broadcast_to(s_p, tol_p.shape),
                                       np.broadcast_to(s_r, tol_r.shape))[:, :6])
@@ -259,8 +271,6 @@ def cancellation(formulation: Formulation, instrument: Instrument, q: Array, m: 
     """``σ = ‖∇ρ‖ / (‖∇ρ_p‖ + ‖∇ρ_r‖)`` ``(N,)`` in [0, 1], in action space at the formulation's tolerance:
     how much of what the position and the orientation error each ask for survives their sum (a joint at
     a limit that the sum would push out held). 1 where both fall together; 0 at a trade-off optimum."""
-    from service.fused import descent_features  # compiled kernels import this module
-
     s_p, s_r = error_scales(formulation, formulation.goal_size_mm, formulation.goal_rot_deg)
     n = q.shape[0]
     return descent_features(instrument, formulation, q, m.error, np.full(n, float(s_p)), np.full(n, float(s_r)))[:, 6]

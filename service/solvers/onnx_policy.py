@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from service.formulation import FORMULATION_VERSION, Formulation
-from service.kinematics import Array, Instrument
+from service.core.formulation import FORMULATION_VERSION, Formulation
+from service.core.kinematics import Array, Instrument
 
 METADATA_KEYS = ("endo_ik.instrument_sha256", "endo_ik.formulation_version", "endo_ik.formulation")
 SHIPPED_MODEL = "policy.onnx"

@@ -21,10 +21,10 @@ import msgpack
 import numpy as np
 import zenoh
 
-from service import harness
-from service.kinematics import Instrument
-from service.rotations import quaternion_from_matrix
-from service.wire import ENCODING, pack
+from service.core.kinematics import Instrument
+from service.core.rotations import quaternion_from_matrix
+from service.edge.wire import ENCODING, pack
+from service.tools import spawn as harness
 
 
 class _Results:
@@ -191,8 +191,8 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
     teleoperation case (a small move from the current configuration, which is the start), batch
     throughput (many targets solved at once), and the polish's precision and added time.
     """
-    from service.cli import build_solvers
-    from training.evaluate import make_targets, run_solver
+    from service.solvers.registry import build_solvers
+    from service.tools.evaluate import make_targets, run_solver
 
     inst = Instrument.default()
     targets = make_targets(inst, n, seed)
@@ -260,7 +260,7 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
 
 
 def position_error(base2tip: np.ndarray, base2target: np.ndarray) -> tuple[float, float]:
-    from service.kinematics import orientation_error_deg, position_error_mm
+    from service.core.kinematics import orientation_error_deg, position_error_mm
 
     return float(position_error_mm(base2tip, base2target)), float(orientation_error_deg(base2tip, base2target))
 

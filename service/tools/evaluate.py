@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from service.kinematics import Array, Instrument
-from service.solver import Solver
+from service.core.kinematics import Array, Instrument
+from service.solvers.result import Solver
 
 HALVES = ("reachable", "scaled")
 HALF_TITLES = {"reachable": "reachable half (q inside limits)", "scaled": "scaled half (q × 1.2, mostly unreachable)"}

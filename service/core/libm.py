@@ -22,7 +22,7 @@ from typing import Any
 
 @cache
 def _ufuncs() -> ModuleType:
-    from service import _libm_ufuncs
+    from service.core import _libm_ufuncs
 
     return _libm_ufuncs
 

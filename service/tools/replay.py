@@ -25,11 +25,12 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from service.formulation import Formulation, step_sizes
-from service.kinematics import Instrument, orientation_error_deg, position_error_mm
-from service.recorder import read_complete_records
-from service.solver import PolicySolver, Tolerance
-from service.wire import WireError, Workspace, decode_target
+from service.core.formulation import Formulation, step_sizes
+from service.core.kinematics import Instrument, orientation_error_deg, position_error_mm
+from service.edge.recorder import read_complete_records
+from service.edge.wire import WireError, Workspace, decode_target
+from service.solvers.policy import PolicySolver
+from service.solvers.result import Tolerance
 
 
 class UnreadableRecording(Exception):

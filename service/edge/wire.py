@@ -20,8 +20,8 @@ import msgpack
 import numpy as np
 from jsonschema import Draft202012Validator
 
-from service.kinematics import Array, Instrument, check_finite_array, check_transform
-from service.rotations import matrix_from_quaternion
+from service.core.kinematics import Array, Instrument, check_finite_array, check_transform
+from service.core.rotations import matrix_from_quaternion
 
 ENCODING = "application/msgpack"
 MAX_PAYLOAD_BYTES = 16 * 1024

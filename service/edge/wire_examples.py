@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.wire import pack
+from service.edge.wire import pack
 
 
 def valid(**over: object) -> dict:

@@ -15,7 +15,7 @@ from typing import Any
 import msgpack
 import zenoh
 
-from service.wire import ENCODING, pack
+from service.edge.wire import ENCODING, pack
 
 
 @dataclass(frozen=True)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
-from service.kinematics import Array, Instrument, pose_error
-from service.solver import SolveResult, Tolerance, finish
+from service.core.kinematics import Array, Instrument, pose_error
+from service.solvers.result import SolveResult, Tolerance, finish
 
 
 class LeastSquaresSolver:

@@ -9,94 +9,24 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import signal
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from importlib.metadata import PackageNotFoundError, version
-from pathlib import Path
 
 import numpy as np
 import zenoh
 
-from service.fused import PolishConfig
-from service.kinematics import Instrument
-from service.node import InstrumentNode, InstrumentSettings, _Sequence
-from service.recorder import Recorder, RecorderConfig
-from service.solver import PolicySolver
-from service.viz import LiveViz
+from service.core.kinematics import Instrument
+from service.edge.config import InstrumentSettings, ServiceConfig
+from service.edge.foxglove import LiveViz
+from service.edge.node import InstrumentNode, _Sequence
+from service.edge.recorder import Recorder, RecorderConfig
+from service.solvers.policy import PolicySolver
+from service.solvers.polish import PolishConfig
 
 log = logging.getLogger("endo_ik.serve")
-DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
-
-
-@dataclass(frozen=True)
-class ZenohSettings:
-    """:param mode: peer, client or router. :param listen, connect: endpoints (``tcp/host:port``).
-    :param config_file: a Zenoh JSON5 file applied first. :param scout: allow multicast scouting."""
-
-    mode: str = "peer"
-    listen: tuple[str, ...] = (DEFAULT_LISTEN,)
-    connect: tuple[str, ...] = ()
-    config_file: Path | None = None
-    scout: bool = False
-
-    def build(self) -> zenoh.Config:
-        if self.mode not in ("peer", "client", "router"):
-            raise ValueError(f"--mode: expected peer, client or router, got {self.mode!r}")
-        config = zenoh.Config.from_file(str(self.config_file)) if self.config_file else zenoh.Config()
-        config.insert_json5("mode", json.dumps(self.mode))
-        if self.listen and self.mode != "client":
-            config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
-        if self.connect:
-            config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
-        config.insert_json5("scouting/multicast/enabled", json.dumps(self.scout))
-        return config
-
-
-@dataclass(frozen=True)
-class InstrumentSpec:
-    """An instrument to serve: its id and its model (``None``: the shipped one)."""
-
-    name: str
-    model: Path | None = None
-    polish: bool = False
-
-    @classmethod
-    def parse(cls, text: str) -> InstrumentSpec:
-        """``NAME`` or ``NAME=MODEL.onnx``; NAME is one key chunk (letters, digits, ``_``, ``-``)."""
-        name, _, model = text.partition("=")
-        if not name or not all(c.isalnum() or c in "_-" for c in name):
-            raise ValueError(
-                f"--instrument: expected NAME or NAME=MODEL with NAME of letters, digits, _ or -, got {text!r}"
-            )
-        return cls(name, Path(model) if model else None)
-
-
-@dataclass(frozen=True)
-class ServiceConfig:
-    """Everything ``serve`` needs, built once from the command line."""
-
-    prefix: str = "endo/ik"
-    instruments: tuple[InstrumentSpec, ...] = (InstrumentSpec("left"),)
-    recordings: Path = Path("recordings")
-    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
-    rotate_bytes: int = 256 * 1024 * 1024
-    rotate_seconds: float = 3600.0
-    flush_seconds: float = 1.0
-    summary_seconds: float = 10.0
-    instrument_description: Path | None = None
-    viz: str = "off"  # Foxglove channels: "final" (per request), "steps" (every command), "off"
-
-    def __post_init__(self) -> None:
-        if not self.prefix or self.prefix.startswith("/") or self.prefix.endswith("/") or any(
-            c in self.prefix for c in "*$?#"
-        ):
-            raise ValueError(f"--prefix: expected a key expression like endo/ik, got {self.prefix!r}")
-        names = [i.name for i in self.instruments]
-        if len(set(names)) != len(names):
-            raise ValueError(f"--instrument: each instrument once, got {names}")
 
 
 def service_version() -> str:
@@ -172,7 +102,3 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
         session.close()
         log.info("stopped; recordings: %s", ", ".join(str(p) for p in recorder.files))
     return 0
-
-
-def default_recordings() -> Path:
-    return Path(os.environ.get("ENDO_IK_RECORDINGS", "recordings"))

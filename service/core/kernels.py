@@ -1,24 +1,17 @@
-"""The policy solve loop, fused: one compiled kernel and one onnxruntime call per step.
+"""The compiled kernels: the kinematics, the observation, one policy step and the polish, in numba.
 
-The plain loop (:meth:`service.solver.PolicySolver.solve_reference`) spends most of its time in numpy's
-per-call overhead on 4×4 matrices: a forward kinematics, a pose error, an observation and a step are
-some sixty small numpy calls per policy step. Here the same arithmetic, in the same order, is compiled
-with numba into :func:`_advance` (step → clamp → measure → reach check → best-effort bookkeeping →
-next observation, written straight into the buffer onnxruntime reads), and the actor runs through a
-pre-bound ``IOBinding`` (no allocation per call). The results are the plain loop's bit for bit
-(``tests/test_policy_solver.py``, 1,000 targets): matrix products accumulate with fused multiply-adds in
-index order, as numpy's ``@`` does, and both paths take ``atan2``, ``log10``, ``hypot`` and ``pow`` from
-the C library (:mod:`service.libm`).
-
-The polish (:func:`_polish`), opt-in, is a few bounded damped Gauss-Newton iterations on the same
-kinematics from the policy's answer: after a reach, to ~1e-9 mm; of a best effort, to the bounded
-optimum of the policy's own measure (joints held at an active limit, steps halved until it falls).
+They take numbers and arrays only and import nothing above :mod:`service.core.kinematics`: the solvers
+(:mod:`service.solvers.fused`, :mod:`service.solvers.polish`) and the formulation's descent features
+(:func:`service.core.formulation.descent_features`) drive them. The arithmetic is the plain numpy path's,
+in the same order: matrix products accumulate with fused multiply-adds in index order, as numpy's ``@``
+does, and both paths take ``atan2``, ``log10``, ``hypot`` and ``pow`` from the C library
+(:mod:`service.core.libm`), so the fused loop equals the plain one bit for bit
+(``tests/test_policy_solver.py``).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -26,8 +19,7 @@ from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
 
-from service.formulation import Formulation, step_sizes
-from service.kinematics import Array, Instrument
+from service.core.kinematics import Array, Instrument
 
 F32 = np.ndarray  # float32 buffers shared with onnxruntime
 
@@ -226,19 +218,6 @@ def _descent_batch(Q: Array, E: Array, constant: Array, theta: Array, d: Array, 
         J = _jacobian(q, tip, frames, two_r, prismatic, theta)
         _descent(q, E[r], J, lower, upper, eps, s_p[r], s_r[r], norm, out[r])
     return out
-
-
-def descent_features(instrument: Instrument, formulation: Formulation, q: Array, error: Array, s_p: Array,
-                     s_r: Array) -> Array:
-    """The ``descent`` observation's last six floats, then the cancellation σ, ``(N, 7)``, for ``q``
-    ``(N, 5)`` and its pose error ``(N, 6)``, with the error scales ``s_p``, ``s_r`` ``(N,)``
-    (:func:`service.formulation.error_scales`)."""
-    k = chain_constants(instrument)
-    return _descent_batch(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(error, dtype=np.float64),
-                          k["constant"], k["theta"], k["d"], k["two_r"], k["theta_off"], k["prismatic"],
-                          float(k["tool_length"][0]), k["lower"], k["upper"], step_sizes(formulation, instrument),
-                          np.ascontiguousarray(s_p, dtype=np.float64), np.ascontiguousarray(s_r, dtype=np.float64),
-                          float(formulation.best_effort_norm))
 
 
 @njit(cache=True, fastmath=False)
@@ -454,55 +433,6 @@ def _jacobian(q: Array, tip: Array, frames: Array, two_r: Array, prismatic: Arra
     return J
 
 
-@dataclass(frozen=True)
-class PolishConfig:
-    """The opt-in polish: after a reach, and of a best effort.
-
-    :param weight_mm_per_rad: mm of position error that weigh as much as 1 rad of orientation error
-        in the polish after a reach (DLS's weighting). A best effort is polished in the policy's own
-        measure instead (:func:`service.formulation.relative_error`), the one it was trained on.
-    :param damping: λ of the damped Gauss-Newton step (mm).
-    :param max_iterations: cap after a reach (bounds the added time).
-    :param best_effort_iterations: cap for the best effort of a target the policy did not reach, toward
-        the bounded optimum (0: best efforts are left as the policy made them).
-    :param stop_mm: stop when the position error is below this…
-    :param stop_deg: …and the orientation error below this.
-    """
-
-    weight_mm_per_rad: float = 10.0
-    damping: float = 1e-3
-    max_iterations: int = 8
-    best_effort_iterations: int = 30
-    stop_mm: float = 1e-7
-    stop_deg: float = 1e-7
-
-
-class Polisher:
-    """Bounded damped Gauss-Newton from a configuration, each step clamped to the limits."""
-
-    def __init__(self, instrument: Instrument, config: PolishConfig | None = None) -> None:
-        self.config = config or PolishConfig()
-        k = chain_constants(instrument)
-        self._args = (k["constant"], k["theta"], k["d"], k["two_r"], k["theta_off"], k["prismatic"],
-                      float(k["tool_length"][0]), k["lower"], k["upper"])
-
-    def __call__(self, base2target: Array, q: Array, max_iterations: int | None = None,
-                 measure: tuple[float, float] | None = None) -> tuple[Array, int]:
-        """The polished configuration ``(5,)`` and the iterations it took (at most ``max_iterations``,
-        default the config's cap after a reach).
-
-        :param measure: ``(mm per rad, k)`` of the cost ``‖e_p‖^k + (w·‖e_r‖)^k`` to lower; default
-            the config's weighting with ``k = 2`` (weighted least squares, DLS's measure).
-        """
-        c = self.config
-        out = np.array(q, dtype=np.float64)
-        cap = c.max_iterations if max_iterations is None else max_iterations
-        weight, norm = (c.weight_mm_per_rad, 2.0) if measure is None else measure
-        n = _polish(out, np.ascontiguousarray(base2target, dtype=np.float64), *self._args, float(weight), float(norm),
-                    c.damping, cap, c.stop_mm, math.radians(c.stop_deg))
-        return out, int(n)
-
-
 @njit(cache=True, fastmath=False)
 def _errors_of(q: Array, target: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_off: Array,
                prismatic: Array, tool_length: float) -> tuple[float, float]:
@@ -511,57 +441,3 @@ def _errors_of(q: Array, target: Array, constant: Array, theta: Array, d: Array,
                     np.empty((q.shape[0], 4, 4)))
 
 
-class FusedLoop:
-    """The policy loop for one instrument and one formulation, with buffers bound to an onnxruntime session."""
-
-    def __init__(self, instrument: Instrument, formulation: Formulation, session: object) -> None:
-        self.instrument, self.formulation = instrument, formulation
-        k = chain_constants(instrument)
-        self._chain = (k["constant"], k["theta"], k["d"], k["two_r"], k["theta_off"], k["prismatic"],
-                       float(k["tool_length"][0]))
-        self._lower, self._upper = k["lower"], k["upper"]
-        self._eps = step_sizes(formulation, instrument)
-        f = formulation
-        self._params = np.array([f.step_scale_position_mm, f.step_scale_orientation_deg, float(f.adaptive_step),
-                                 float(f.gain_action), f.gain_min, float(f.on_goal_num), f.best_effort_norm,
-                                 f.cancellation_scale or 0.0])
-        self.obs = np.zeros((1, f.observation_size), dtype=np.float32)
-        self.action = np.zeros((1, f.action_size(instrument)), dtype=np.float32)
-        import onnxruntime as ort
-
-        assert isinstance(session, ort.InferenceSession)
-        self._session = session
-        self._binding = session.io_binding()
-        inp, out = session.get_inputs()[0].name, session.get_outputs()[0].name
-        self._binding.bind_cpu_input(inp, self.obs)
-        self._binding.bind_output(out, "cpu", 0, np.float32, list(self.action.shape), self.action.ctypes.data)
-        self._e = np.zeros(6)
-        self._state = np.zeros(9)
-        self.path = np.empty((f.max_steps + 1, instrument.dof))
-
-    def errors(self, q: Array, base2target: Array) -> tuple[float, float]:
-        """Position error (mm) and orientation error (deg) of ``q`` against the target, compiled."""
-        return _errors_of(np.asarray(q, dtype=np.float64), np.ascontiguousarray(base2target, dtype=np.float64),
-                          *self._chain)
-
-    def run(self, base2target: Array, q_start: Array, tols: Array) -> tuple[Array, int, tuple[float, float]]:
-        """The path (best-effort or reached configuration last), steps taken, its errors (mm, deg).
-
-        :param tols: reach tolerance (mm, deg), observed tolerance (mm, deg), the scales of the relative
-            error (mm, deg; :func:`service.formulation.error_scales`) at the reach tolerance (the
-            best-effort pick), then at the observed one (the ``descent`` observation).
-        """
-        target = np.ascontiguousarray(base2target, dtype=np.float64)
-        q = np.array(q_start, dtype=np.float64)
-        self.path[0] = q
-        _start(q, target, *self._chain, self._lower, self._upper, self._eps, tols, self.formulation.best_effort_norm,
-               self._e, self.obs, self._state)
-        steps = 0
-        run = self._session.run_with_iobinding
-        for steps in range(1, self.formulation.max_steps + 1):
-            run(self._binding)
-            if _advance(steps, q, self.action, target, *self._chain, self._lower, self._upper, self._eps,
-                        self._params, tols, self._e, self.obs, self.path, self._state):
-                break
-        best = int(self._state[S_BEST_INDEX])
-        return self.path[: best + 1].copy(), steps, (float(self._state[S_BEST_POS]), float(self._state[S_BEST_ROT]))

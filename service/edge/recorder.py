@@ -43,7 +43,7 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from service.wire import schema
+from service.edge.wire import schema
 
 log = logging.getLogger("endo_ik.recorder")
 MAGIC = b"\x89MCAP0\r\n"

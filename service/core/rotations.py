@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from service import libm
+from service.core import libm
 
 Array = NDArray[np.float64]
 

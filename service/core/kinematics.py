@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from service.description import InstrumentDescription, load_description
-from service.rotations import rotvec_from_matrix
+from service.core.description import InstrumentDescription, load_description
+from service.core.rotations import rotvec_from_matrix
 
 Array = NDArray[np.float64]
 

@@ -22,10 +22,10 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from service.recorder import Recorder
-from service.solver import PolicySolver, SolveResult, Tolerance
-from service.viz import LiveViz, VizJob
-from service.wire import (
+from service.edge.config import InstrumentSettings
+from service.edge.foxglove import LiveViz, VizJob
+from service.edge.recorder import Recorder
+from service.edge.wire import (
     ENCODING,
     TargetRequest,
     WireError,
@@ -37,21 +37,12 @@ from service.wire import (
     request_id_of,
     unpack,
 )
+from service.solvers.policy import PolicySolver
+from service.solvers.result import SolveResult, Tolerance
 
 log = logging.getLogger("endo_ik.node")
 MAX_PENDING_QUERIES = 64
 TARGET_CHANNEL = 4096  # targets Zenoh holds for the worker, drained at each wake; if full, Zenoh's reception waits
-
-
-@dataclass(frozen=True)
-class InstrumentSettings:
-    """:param name: instrument id in the keys. :param near_position_mm, near_orientation_deg: a target this close
-    to the current tip is commanded as its final q only (else the path's steps, then the final one)."""
-
-    name: str
-    near_position_mm: float = 1.0
-    near_orientation_deg: float = 1.0
-    home_q: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 @dataclass

@@ -1,0 +1,160 @@
+"""The learned policy, iterated: the solver the service runs (fused) and its plain reference loop."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from service.core.formulation import (
+    Formulation,
+    error_scales,
+    measure,
+    observe,
+    relative_error,
+    step,
+    step_sizes,
+    update_on_goal,
+)
+from service.core.kinematics import Array, Instrument
+from service.solvers.fused import FusedLoop
+from service.solvers.polish import PolishConfig, Polisher
+from service.solvers.result import SolveResult, Tolerance, finish, pose_errors
+
+
+class PolicySolver:
+    """The learned policy, iterated: observation → action → step → clamp → reach check.
+
+    The loop is the training environment's, from the same functions (:mod:`service.core.formulation`):
+    reached when on goal for ``on_goal_num`` consecutive steps, else after ``max_steps`` the best
+    configuration of the path (lowest tolerance-relative error) is the best effort.
+
+    :param policy: ``obs (1, D) float32 -> action (1, 5)``, deterministic.
+    :param formulation: the observation and step the policy was trained with.
+    :param model_id: names the model in results.
+
+    The policy is always shown the tolerance it finished training at (it converges fastest there; a
+    looser one in its observation was measured to slow it down); a request's own tolerance decides
+    when the loop stops and whether the result is ``reached``.
+    """
+
+    name = "policy"
+
+    def __init__(
+        self, policy: Callable[[np.ndarray], Array], formulation: Formulation,
+        instrument: Instrument | None = None, model_id: str = "policy",
+        fused: FusedLoop | None = None, polish: Polisher | None = None,
+    ) -> None:
+        self.policy, self.formulation = policy, formulation
+        self.instrument = instrument or Instrument.default()
+        self.model_id = model_id
+        self.tolerance = Tolerance(formulation.goal_size_mm, formulation.goal_rot_deg)
+        self.fused, self.polisher = fused, polish
+        self.name = "policy+polish" if polish is not None else "policy"
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, instrument: Instrument | None = None, fused: bool = True,
+             polish: PolishConfig | None = None) -> PolicySolver:
+        """The ONNX policy at ``path`` (default: the shipped model) for ``instrument`` (default: Table I).
+
+        :param fused: run the compiled loop (:mod:`service.solvers.fused`, the service's path); else the plain one.
+        :param polish: polish reached configurations (opt-in; results then say ``policy+polish``).
+        """
+        from service.solvers.onnx_policy import OnnxPolicy
+
+        instrument = instrument or Instrument.default()
+        model = OnnxPolicy.load(path, instrument)
+        loop = FusedLoop(instrument, model.formulation, model.session) if fused else None
+        polisher = Polisher(instrument, polish) if polish is not None else None
+        return cls(model, model.formulation, instrument, model.info.model_id, loop, polisher)
+
+    def errors(self, q: Array, base2target: Array) -> tuple[float, float]:
+        """Position (mm) and orientation (deg) error of ``q`` (5,): the compiled kernels when fused."""
+        if self.fused is not None:
+            return self.fused.errors(q, base2target)
+        return pose_errors(self.instrument, np.asarray(q, dtype=np.float64), base2target)
+
+    def _tolerances(self, tolerance: Tolerance) -> tuple[float, ...]:
+        """The reach tolerance (mm, deg), the one the policy is shown (its own), then the relative error's
+        scales (mm, deg) at each: the best effort is ranked at the first, the policy observes the second."""
+        form = self.formulation
+        s_p, s_r = error_scales(form, tolerance.position_mm, tolerance.orientation_deg)
+        o_p, o_r = error_scales(form, form.goal_size_mm, form.goal_rot_deg)
+        return (tolerance.position_mm, tolerance.orientation_deg, form.goal_size_mm, form.goal_rot_deg,
+                float(s_p), float(s_r), float(o_p), float(o_r))
+
+    def solve(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+        tolerance = tolerance or self.tolerance
+        if self.fused is None:
+            result = self.solve_reference(base2target, q_start, tolerance)
+        else:
+            q0 = self.instrument.clamp(np.asarray(q_start, dtype=np.float64))
+            path, steps, errors = self.fused.run(base2target, q0, np.array(self._tolerances(tolerance)))
+            result = finish(self.instrument, "policy", path, base2target, tolerance, steps=steps, errors=errors)
+        if self.polisher is None or result.status == "failed":
+            return result
+        cap = self.polisher.config.max_iterations if result.status == "reached" else \
+            self.polisher.config.best_effort_iterations
+        if cap <= 0:
+            return result
+        return self._polished(result, base2target, tolerance, cap)
+
+    def _polished(self, r: SolveResult, base2target: Array, tolerance: Tolerance, cap: int) -> SolveResult:
+        """``r`` polished; the path goes on from the policy's answer in steps no larger than the policy's."""
+        assert self.polisher is not None
+        measure = None
+        if r.status != "reached":  # a best effort: toward the optimum of the measure the policy ranks by
+            s_p, s_r = error_scales(self.formulation, self.formulation.goal_size_mm, self.formulation.goal_rot_deg)
+            measure = (float(s_p) / float(s_r) * float(np.degrees(1.0)), self.formulation.best_effort_norm)
+        q, iterations = self.polisher(base2target, r.q, cap, measure)
+        moves = int(np.ceil(np.max(np.abs(q - r.q) / step_sizes(self.formulation, self.instrument))))
+        segment = self.instrument.clamp(r.q + np.linspace(0.0, 1.0, max(moves, 1) + 1)[1:, None] * (q - r.q))
+        segment[-1] = q
+        polished = finish(self.instrument, self.name, np.vstack([r.path, segment]), base2target, tolerance, r.steps)
+        info = {"policy_position_error_mm": r.position_error_mm,
+                "policy_orientation_error_deg": r.orientation_error_deg, "polish_iterations": float(iterations)}
+        return SolveResult(polished.status, polished.q, polished.path, r.steps, polished.position_error_mm,
+                           polished.orientation_error_deg, self.name, info)
+
+    def solve_reference(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+        """The plain loop (numpy and onnxruntime per stage): the definition the fused loop keeps."""
+        return self.solve_batch(np.asarray(base2target)[None], np.asarray(q_start)[None], tolerance)[0]
+
+    def solve_batch(
+        self, base2targets: Array, q_starts: Array, tolerance: Tolerance | None = None
+    ) -> list[SolveResult]:
+        """Solve ``N`` targets ``(N, 4, 4)`` from ``q_starts`` ``(N, 5)`` in lockstep: one policy call per step.
+
+        Each row follows the single loop exactly; a row that has reached stops moving and is not counted on.
+        """
+        form, inst = self.formulation, self.instrument
+        tolerance = tolerance or self.tolerance
+        tol_p, tol_r, seen_p, seen_r = self._tolerances(tolerance)[:4]
+        n = len(base2targets)
+        q = inst.clamp(np.asarray(q_starts, dtype=np.float64))
+        m = measure(inst, q, base2targets)
+        paths = np.empty((form.max_steps + 1, n, inst.dof))
+        paths[0] = q
+        count = np.zeros(n, dtype=np.int64)
+        best_rho = relative_error(form, m, tol_p, tol_r)
+        best_index = np.zeros(n, dtype=np.int64)
+        steps = np.zeros(n, dtype=np.int64)
+        active = np.ones(n, dtype=bool)
+        for k in range(1, form.max_steps + 1):
+            action = self.policy(observe(form, inst, q, m, seen_p, seen_r))
+            q = np.where(active[:, None], step(form, inst, q, action, m), q)
+            m = measure(inst, q, base2targets)
+            paths[k] = q
+            count = np.where(active, update_on_goal(count, m.on_goal(tol_p, tol_r)), count)
+            rho = relative_error(form, m, tol_p, tol_r)
+            better = active & (rho < best_rho)
+            best_rho, best_index = np.where(better, rho, best_rho), np.where(better, k, best_index)
+            reached = active & (count >= form.on_goal_num)
+            best_index = np.where(reached, k, best_index)
+            steps = np.where(active, k, steps)
+            active &= ~reached
+            if not active.any():
+                break
+        return [finish(inst, "policy", paths[: best_index[i] + 1, i], base2targets[i], tolerance, steps=int(steps[i]))
+                for i in range(n)]

@@ -1,0 +1,37 @@
+"""Solvers by name, as the command line, the evaluation and the benchmark ask for them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from service.core.kinematics import Instrument
+from service.solvers.result import Solver
+
+SOLVER_NAMES = ("policy", "policy+polish", "dls", "lsq")
+
+
+def build_solvers(names: str, instrument: Instrument, model: Path | None = None) -> list[Solver]:
+    """Solvers by comma-separated name: ``policy`` (the shipped model, or ``model``), ``policy+polish``,
+    ``dls`` (the paper's baseline), ``lsq`` (scipy bounded least squares)."""
+    from service.solvers.dls import DLSSolver
+    from service.solvers.polish import PolishConfig
+
+    solvers: list[Solver] = []
+    for name in (n.strip() for n in names.split(",") if n.strip()):
+        if name == "dls":
+            solvers.append(DLSSolver(instrument))
+        elif name in ("policy", "policy+polish"):
+            from service.solvers.policy import PolicySolver
+
+            polish = PolishConfig() if name == "policy+polish" else None
+            solvers.append(PolicySolver.load(model, instrument=instrument, polish=polish))
+        elif name == "lsq":
+            from service.solvers.least_squares import LeastSquaresSolver  # scipy: the eval extra
+
+            solvers.append(LeastSquaresSolver(instrument))
+        else:
+            raise SystemExit(f"--solvers: unknown solver {name!r}; expected a comma-separated list of "
+                             f"{', '.join(SOLVER_NAMES)}")
+    if not solvers:
+        raise SystemExit("--solvers: expected at least one solver name")
+    return solvers

@@ -1,0 +1,105 @@
+"""What every IK solver shares: the status, the tolerance, the result, the interface and :func:`finish`.
+
+Every solver answers ``solve(base2target, q_start) -> SolveResult`` and keeps every configuration
+it visits inside the joint limits. Status values:
+
+- ``reached``: position and orientation errors within the solver's tolerance;
+- ``unreachable``: the budget ran out or the solver stalled; ``q`` is the best effort within limits;
+- ``failed``: the solver produced no usable configuration (a non-finite value); ``q`` is the start.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import numpy as np
+
+from service.core.kinematics import Array, Instrument, pose_error
+
+Status = Literal["reached", "unreachable", "failed"]
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    """A reach tolerance: both bounds must hold.
+
+    :param position_mm: largest tip position error, mm.
+    :param orientation_deg: largest tip orientation error, degrees.
+    """
+
+    position_mm: float = 0.01
+    orientation_deg: float = 0.01
+
+    def __post_init__(self) -> None:
+        for name in ("position_mm", "orientation_deg"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"Tolerance.{name}: expected a positive finite number, got {value!r}")
+
+    def holds(self, position_error_mm: float, orientation_error_deg: float) -> bool:
+        return position_error_mm <= self.position_mm and orientation_error_deg <= self.orientation_deg
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """What a solver returns.
+
+    :param status: ``reached``, ``unreachable`` or ``failed`` (see the module docstring).
+    :param q: final joint vector ``(5,)``: mm, then rad.
+    :param path: every configuration visited, start first, ``(steps + 1, 5)``.
+    :param steps: iterations (policy steps or DLS iterations) taken.
+    :param position_error_mm: final tip position error, mm.
+    :param orientation_error_deg: final tip orientation error, degrees.
+    :param solver: the solver's name (``dls``, ``policy``…).
+    """
+
+    status: Status
+    q: Array
+    path: Array
+    steps: int
+    position_error_mm: float
+    orientation_error_deg: float
+    solver: str
+    info: dict[str, float] = field(default_factory=dict)
+
+
+class Solver(Protocol):
+    """What the evaluation harness, the benchmark and the service need of an IK solver."""
+
+    name: str
+    instrument: Instrument
+
+    def solve(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+        """Solve for the tip pose ``base2target`` ``(4, 4)`` from ``q_start`` ``(5,)`` inside the limits.
+
+        ``tolerance`` (default: the solver's own) decides when to stop and whether the result is ``reached``.
+        """
+        ...
+
+
+def finish(
+    instrument: Instrument, name: str, path: Array, base2target: Array, tolerance: Tolerance, steps: int,
+    errors: tuple[float, float] | None = None,
+) -> SolveResult:
+    """The :class:`SolveResult` for a path whose last row is the answer: errors measured, status decided.
+
+    Shared by every solver, so that "reached" means the same thing whichever produced it. ``errors``
+    (mm, deg) of the last row, when the caller measured them with the same kinematics, spare a repeat.
+    """
+    if not np.all(np.isfinite(path)):
+        start = path[:1].copy()
+        pos, ori = pose_errors(instrument, start[0], base2target)
+        return SolveResult("failed", start[0].copy(), start, steps, pos, ori, name)
+    q = path[-1]
+    pos, ori = errors if errors is not None else pose_errors(instrument, q, base2target)
+    status: Status = "reached" if tolerance.holds(pos, ori) else "unreachable"
+    return SolveResult(status, q.copy(), path, steps, pos, ori, name)
+
+
+def pose_errors(instrument: Instrument, q: Array, base2target: Array) -> tuple[float, float]:
+    """Position error (mm) and orientation error (deg) of ``q`` (5,), one forward kinematics."""
+    e = pose_error(instrument.fk_batch(q[None])[0], base2target)
+    # products, not ``** 2``: numpy's float64 power is not the correctly rounded square on every CPU
+    position = float(np.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]))
+    return position, float(np.degrees(np.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])))

@@ -1,0 +1,68 @@
+"""``endo-ik replay --export-foxglove``: a copy of a recording with the viewer channels derived for every step."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from service.core.description import parse_description
+from service.core.kinematics import Instrument
+from service.edge.foxglove import SCHEMAS, TOPICS, derive
+from service.edge.recorder import read_complete_records
+from service.edge.wire import WireError, Workspace, decode_target
+from service.tools.replay import read_recording
+
+
+def export_foxglove(src: Path, dst: Path) -> int:
+    """Copy the recording ``src`` to ``dst`` with the viewer channels derived; returns messages added.
+
+    The instrument is the one the recording's metadata describes (else the shipped one).
+    """
+    schemas, channels, messages, metas, _ = read_complete_records(src)
+    rec = read_recording(src)
+    described = rec.metadata.get("endo_ik", {}).get("instrument_description")
+    instrument = Instrument(parse_description(json.loads(described))) if described else Instrument.default()
+    workspace = Workspace.of(instrument)
+    derived: list[tuple[str, int, int, bytes]] = []
+    for req in rec.requests:
+        if req.result is None or req.payload is None:
+            continue
+        try:
+            target = decode_target(req.payload, instrument, workspace).base2target
+        except WireError:
+            continue
+        if req.commands:
+            steps = [(int(c["step"]), np.array(c["q"], dtype=np.float64), int(c["stamp_ns"])) for c in req.commands]
+        elif req.result.get("q") is not None:
+            steps = [(int(req.result["steps"]), np.array(req.result["q"], dtype=np.float64),
+                      int(req.result.get("stamp_ns", 0)))]
+        else:
+            continue
+        derived += [(t, req.sequence, ts, d) for t, ts, d in derive(instrument, req.instrument, target,
+                                                                    req.result.get("id"), steps)]
+    with dst.open("wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="", library="endo-ik export-foxglove")
+        for meta in metas:
+            w.add_metadata(meta.name, meta.metadata)
+        sid = {s.id: w.register_schema(s.name, s.encoding, s.data) for s in schemas if s.name not in SCHEMAS}
+        keep = {c.id: c for c in channels if "/viz/" not in c.topic}
+        cid = {c.id: w.register_channel(c.topic, c.message_encoding, sid.get(c.schema_id, 0), c.metadata)
+               for c in keep.values()}
+        for m in messages:
+            if m.channel_id in cid:
+                w.add_message(cid[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
+        viz_sid = {name: w.register_schema(name, "jsonschema", json.dumps(body).encode())
+                   for name, body in SCHEMAS.items()}
+        viz_cid: dict[str, int] = {}
+        for topic, seq, stamp, data in derived:
+            if topic not in viz_cid:
+                name = TOPICS[topic.rsplit("/", 1)[1]]
+                units = "m (Foxglove)" if name.startswith("foxglove.") else "mm, rad, deg"
+                viz_cid[topic] = w.register_channel(topic, "json", viz_sid[name], {"units": units})
+            w.add_message(viz_cid[topic], stamp, data, stamp, seq & 0xFFFFFFFF)
+        w.finish()
+    return len(derived)
