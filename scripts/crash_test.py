@@ -21,9 +21,12 @@ from pathlib import Path
 
 import zenoh
 
+from service.edge.config import DEFAULT_INSTRUMENT, DEFAULT_PREFIX
 from service.edge.recorder import is_finished, read_complete_records
 from service.edge.wire import ENCODING, pack
 from service.tools import spawn as harness
+
+KEY = f"{DEFAULT_PREFIX}/{DEFAULT_INSTRUMENT}"  # the service's default instrument
 
 
 def main() -> int:
@@ -45,7 +48,7 @@ def main() -> int:
             with zenoh.open(harness.client_config(svc.port)) as session:
                 t0 = time.perf_counter()
                 while time.perf_counter() - t0 < kill_after:
-                    session.put("endo/ik/left/target", pack({"id": f"r{run}-{sent}", "position": [0.0, 0.0, 56.5],
+                    session.put(f"{KEY}/target", pack({"id": f"r{run}-{sent}", "position": [0.0, 0.0, 56.5],
                                                                "orientation": [0.0, 0.0, 1.0, 0.0]}), encoding=ENCODING)
                     sent += 1
                     time.sleep(1.0 / args.rate)

@@ -22,9 +22,12 @@ import zenoh
 
 from service.core.kinematics import Instrument
 from service.core.rotations import quaternion_from_matrix
+from service.edge.config import DEFAULT_INSTRUMENT, DEFAULT_PREFIX
 from service.edge.wire import ENCODING, pack
 from service.tools import spawn as harness
 from service.tools.replay import read_recording
+
+KEY = f"{DEFAULT_PREFIX}/{DEFAULT_INSTRUMENT}"  # the service's default instrument
 
 
 def rss_mib(pid: int) -> float:
@@ -58,7 +61,7 @@ def main() -> None:
                     while not stop.is_set():
                         pos, quat = payloads[k % len(payloads)]
                         t0 = time.perf_counter()
-                        replies = list(s.get("endo/ik/left/solve", payload=pack(
+                        replies = list(s.get(f"{KEY}/solve", payload=pack(
                             {"id": f"q-{k}", "position": pos, "orientation": quat}), timeout=10.0))
                         if replies and replies[0].ok is not None:
                             latencies.append((time.perf_counter() - t0) * 1e3)
@@ -69,7 +72,7 @@ def main() -> None:
             thread.start()
             sent = 0
             with zenoh.open(harness.client_config(svc.port)) as session:
-                pub = session.declare_publisher("endo/ik/left/target", encoding=ENCODING)
+                pub = session.declare_publisher(f"{KEY}/target", encoding=ENCODING)
                 t_start = time.perf_counter()
                 while (elapsed := time.perf_counter() - t_start) < args.seconds:
                     if sent < elapsed * args.rate:
@@ -81,7 +84,7 @@ def main() -> None:
                 time.sleep(2.0)
                 stop.set()
                 thread.join()
-                reply = next(iter(session.get("endo/ik/left/status", timeout=5.0)))
+                reply = next(iter(session.get(f"{KEY}/status", timeout=5.0)))
                 status = msgpack.unpackb(reply.ok.payload.to_bytes())
             rss_after = rss_mib(svc.proc.pid)
         finally:

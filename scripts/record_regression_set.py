@@ -23,9 +23,12 @@ import zenoh
 
 from service.core.kinematics import Instrument
 from service.core.rotations import quaternion_from_matrix
+from service.edge.config import DEFAULT_INSTRUMENT, DEFAULT_PREFIX
 from service.edge.wire import ENCODING, pack
 from service.edge.wire_examples import BAD
 from service.tools import spawn as harness
+
+KEY = f"{DEFAULT_PREFIX}/{DEFAULT_INSTRUMENT}"  # the service's default instrument
 
 INST = Instrument.default()
 
@@ -89,7 +92,7 @@ def main() -> None:
         service = harness.start(Path(tmp) / "rec", "--log-level", "warning", "--viz", "off")
         try:
             with zenoh.open(harness.client_config(service.port)) as session:
-                stats = session_script(session, "endo/ik/left")
+                stats = session_script(session, KEY)
         finally:
             harness.stop(service)
         files = sorted((Path(tmp) / "rec").glob("*.mcap"))

@@ -1,7 +1,17 @@
 """The ``endo-ik`` command: argument parsing at the edge, each subcommand a function of its arguments.
 
-Heavy imports (matplotlib, torch, zenoh) happen inside the subcommand that needs them, so that
-``endo-ik --help`` is instant and the service never imports training code.
+Heavy imports (matplotlib, torch) happen inside the subcommand that needs them, so that
+``endo-ik --help`` is quick. The defaults and help texts of ``serve``, ``client`` and ``health`` are
+the defaults of the configuration's dataclasses (:mod:`service.edge.config`).
+
+Other packages add subcommands through the entry point group :data:`COMMANDS_GROUP`: each entry
+point is a function ``add(subparsers)`` that adds its parsers with a ``func(args) -> int`` (the exit
+code) as their default, and reports its own failures as one line on stderr and a non-zero code. The
+training package contributes ``train`` and ``export`` so (``training/commands.py``, pyproject.toml),
+and the product imports no training code.
+
+A command's expected failures (a bad option or setting, a service it cannot reach) end it with one
+line on stderr and exit code 2, not a traceback.
 """
 
 from __future__ import annotations
@@ -9,17 +19,52 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
+from importlib.metadata import entry_points
 from pathlib import Path
+from typing import Any, TypeVar
 
 from service.core.kinematics import Instrument
+from service.edge.config import (
+    DEFAULT_LISTEN,
+    DEFAULT_RECORDINGS,
+    RECORDINGS_ENV,
+    VIZ_MODES,
+    ZENOH_CONFIG_ENV,
+    ClientSettings,
+    InstrumentSettings,
+    ServiceConfig,
+    SettingsError,
+)
+from service.edge.zenoh_config import MODES
 from service.solvers.registry import build_solvers
+
+COMMANDS_GROUP = "endo_ik.commands"
+MIB = 1024 * 1024
+T = TypeVar("T")
+
+
+class CommandError(Exception):
+    """An expected failure of a command: printed as one line, the command exits with ``code``."""
+
+    def __init__(self, message: str, code: int = 2) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def _given(obj: T, **values: Any) -> T:
+    """``obj`` with the values that were given (not ``None``) replaced."""
+    return replace(obj, **{k: v for k, v in values.items() if v is not None})  # type: ignore[type-var]
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from service.tools.evaluate import evaluate, markdown_table
 
     instrument = Instrument.from_file(args.instrument) if args.instrument else Instrument.default()
-    solvers = build_solvers(args.solvers, instrument, args.model)
+    try:
+        solvers = build_solvers(args.solvers, instrument, args.model)
+    except ValueError as err:
+        raise CommandError(str(err)) from None
     summary = evaluate(solvers, args.targets, args.seed, args.out, progress=not args.no_progress)
     print(markdown_table(summary))
     if args.out is not None:
@@ -27,82 +72,71 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_train(args: argparse.Namespace) -> int:
-    from dataclasses import replace
+def serve_config(args: argparse.Namespace) -> ServiceConfig:
+    """The service's configuration: the defaults, then the ``--settings`` file, then the options given.
 
-    from training.config import load_config, with_overrides
-    from training.train import train
+    ``--instrument`` chooses the instruments served (each keeps what the file says of it, its model
+    replaced when ``NAME=MODEL``); ``--near-*`` and ``--home-q`` apply to each of them; ``--polish``
+    turns the polish on for those it names.
 
-    config = with_overrides(load_config(args.config), args.set)
-    if args.timesteps is not None:
-        config = replace(config, total_timesteps=args.timesteps)
-    if args.name is not None:
-        config = replace(config, name=args.name)
-    if args.seed is not None:
-        config = replace(config, seed=args.seed)
-    run_dir = train(config, args.out, resume=args.resume, progress=not args.no_progress)
-    print(f"trained {run_dir}: model.zip, progress.csv, learning_curve.png, summary.json")
-    if args.export is not None:
-        return _export(run_dir / "model.zip", args.export, run_dir)
-    return 0
-
-
-def _export(model_zip: Path, out: Path, run_dir: Path | None) -> int:
-    from training.export import export
-
-    meta = export(model_zip, out, run_dir)
-    print(f"exported {out} (sha256 {meta['sha256'][:12]}…, parity max |Δ| {meta['parity_max_abs_diff']:.2e} "
-          f"on {meta['endo_ik.parity_observations']} observations)")
-    return 0
-
-
-def _cmd_export(args: argparse.Namespace) -> int:
-    run_dir = args.run
-    model_zip = args.checkpoint or run_dir / "model.zip"
-    return _export(model_zip, args.out, run_dir)
+    :raises SettingsError: on a setting the configuration refuses.
+    """
+    config = ServiceConfig.from_file(args.settings) if args.settings is not None else ServiceConfig()
+    instruments = config.instruments
+    if args.instrument:
+        known = {i.name: i for i in instruments}
+        chosen = []
+        for text in args.instrument:
+            given = InstrumentSettings.parse(text)
+            base = known.get(given.name, given)
+            chosen.append(_given(base, model=given.model))
+        instruments = tuple(chosen)
+    home_q = tuple(args.home_q) if args.home_q else None
+    instruments = tuple(_given(i, near_position_mm=args.near_position_mm,
+                               near_orientation_deg=args.near_orientation_deg, home_q=home_q) for i in instruments)
+    names = [i.name for i in instruments]
+    for name in args.polish:
+        if name != "all" and name not in names:
+            raise SettingsError(f"--polish: no instrument {name!r} is served (serving {', '.join(names)})")
+    instruments = tuple(replace(i, polish=True) if i.name in args.polish or "all" in args.polish else i
+                        for i in instruments)
+    zenoh = _given(config.zenoh, mode=args.mode, listen=tuple(args.listen) if args.listen else None,
+                   connect=tuple(args.connect) if args.connect else None, config_file=args.config, scout=args.scout)
+    recorder = _given(config.recorder, folder=args.recordings, flush_seconds=args.flush_seconds,
+                      max_bytes=args.rotate_mb * MIB if args.rotate_mb is not None else None,
+                      max_seconds=args.rotate_minutes * 60.0 if args.rotate_minutes is not None else None)
+    return _given(config, prefix=args.prefix, instruments=instruments, zenoh=zenoh, recorder=recorder,
+                  summary_seconds=args.summary_seconds, instrument_description=args.description, viz=args.viz)
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
     import logging
-    import os
-    from dataclasses import replace
 
     from service.edge.app import serve
-    from service.edge.config import DEFAULT_LISTEN, InstrumentSpec, ServiceConfig, ZenohSettings, default_recordings
 
+    try:
+        config = serve_config(args)
+    except SettingsError as err:
+        raise CommandError(str(err)) from None
     logging.basicConfig(level=getattr(logging, args.log_level.upper()),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    config_file = args.config or (Path(os.environ["ZENOH_CONFIG"]) if os.environ.get("ZENOH_CONFIG") else None)
-    listen = tuple(args.listen) if args.listen else ((DEFAULT_LISTEN,) if config_file is None else ())
     try:
-        config = ServiceConfig(
-            prefix=args.prefix,
-            instruments=tuple(replace(spec, polish=spec.name in args.polish or "all" in args.polish)
-                              for spec in (InstrumentSpec.parse(t) for t in (args.instrument or ["left"]))),
-            recordings=args.recordings or default_recordings(),
-            zenoh=ZenohSettings(mode=args.mode, listen=listen, connect=tuple(args.connect or ()),
-                                config_file=config_file, scout=args.scout),
-            flush_seconds=args.flush_seconds, rotate_bytes=args.rotate_mb * 1024 * 1024,
-            rotate_seconds=args.rotate_minutes * 60.0, instrument_description=args.description,
-            viz=args.viz,
-        )
-    except ValueError as err:
-        raise SystemExit(str(err)) from None
-    return serve(config)
+        return serve(config)
+    except SettingsError as err:  # what only the instrument or Zenoh can judge, refused before anything starts
+        raise CommandError(str(err)) from None
 
 
-def _client_settings(args: argparse.Namespace):  # -> ClientSettings
-    from service.edge.client import ClientSettings
-
-    return ClientSettings(connect=tuple(args.connect or ["tcp/127.0.0.1:7447"]), prefix=args.prefix,
-                          instrument=args.instrument, timeout_s=args.timeout)
+def _client_settings(args: argparse.Namespace) -> ClientSettings:
+    return _given(ClientSettings(), connect=tuple(args.connect) if args.connect else None, prefix=args.prefix,
+                  instrument=args.instrument, timeout_s=args.timeout)
 
 
 def _cmd_client(args: argparse.Namespace) -> int:
     import json
     import time
 
-    from service.edge.client import solve
+    from service.edge.client import ServiceUnreachable, solve
+    from service.edge.zenoh_config import init_log
 
     request: dict = {"id": args.id or f"cli-{time.time_ns()}"}
     if args.matrix is not None:
@@ -111,16 +145,22 @@ def _cmd_client(args: argparse.Namespace) -> int:
         request["position"] = args.position
         request["orientation"] = args.orientation or [0.0, 0.0, 1.0, 0.0]
     else:
-        raise SystemExit("client: give --position X Y Z [--orientation QX QY QZ QW] or --matrix (16 numbers, rows)")
+        raise CommandError("give --position X Y Z [--orientation QX QY QZ QW] or --matrix (16 numbers, rows)")
     if args.seed is not None:
         request["seed"] = args.seed
     if args.allow_approximate:
         request["allow_approximate"] = True
-    result, commands = solve(_client_settings(args), request, query=args.query)
+    settings = _client_settings(args)
+    init_log()
+    try:
+        result, commands = solve(settings, request, query=args.query)
+    except ServiceUnreachable as err:
+        raise CommandError(str(err)) from None
     for c in commands:
         print("joints", json.dumps(c))
     if result is None:
-        print(f"no result within {args.timeout} s: is the service running and reachable at {args.connect}?")
+        print(f"no result within {settings.timeout_s} s: is the service running and reachable at "
+              f"{list(settings.connect)}?")
         return 2
     print("result", json.dumps(result, indent=2))
     return 0 if result["status"] in ("reached", "unreachable") else 1
@@ -128,7 +168,9 @@ def _cmd_client(args: argparse.Namespace) -> int:
 
 def _cmd_health(args: argparse.Namespace) -> int:
     from service.edge.client import health
+    from service.edge.zenoh_config import init_log
 
+    init_log()
     ok, text = health(_client_settings(args))
     print(("healthy: " if ok else "unhealthy: ") + text)
     return 0 if ok else 1
@@ -151,6 +193,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             (args.out / "bench_solvers.md").write_text(table)
             solvers_plot(solver_results, args.out / "bench_solvers.png")
     if args.what in ("service", "all"):
+        from service.edge.zenoh_config import init_log
+
+        init_log()
         connect = args.connect[0] if args.connect else None
         results = bench_service(n=args.n, connect=connect, seed=args.seed)
         write(results, service_table(results), args.out)
@@ -171,7 +216,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         from service.tools.foxglove_export import export_foxglove
 
         if len(paths) != 1:
-            raise SystemExit("--export-foxglove: give exactly one recording")
+            raise CommandError("--export-foxglove: give exactly one recording")
         added = export_foxglove(paths[0], args.export_foxglove)
         print(f"wrote {args.export_foxglove}: the recording and {added} viewer messages (open it in Foxglove)")
         return 0
@@ -196,35 +241,62 @@ def build_parser() -> argparse.ArgumentParser:
                     "Zenoh and recorded to MCAP. Units: mm and rad.")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    sv = sub.add_parser("serve", help="serve IK over Zenoh (default: a peer on tcp/127.0.0.1:7447, shipped model)")
+    d = ServiceConfig()  # the defaults, which the help texts say
+    instrument = d.instruments[0]
+    sv = sub.add_parser("serve", help=f"serve IK over Zenoh (default: a {d.zenoh.mode} on {DEFAULT_LISTEN}, "
+                                      "the shipped model)")
+    sv.add_argument("--settings", type=Path, default=None, metavar="FILE.json",
+                    help="the service's settings, a JSON file (the README's format; relative paths are relative to "
+                         "it); the options below apply on top")
     sv.add_argument("--instrument", action="append", metavar="NAME[=MODEL]",
-                    help="instrument id (and its ONNX model); repeat for several (default: left)")
-    sv.add_argument("--prefix", default="endo/ik", help="key prefix (default endo/ik)")
-    sv.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh listen endpoint (repeatable)")
+                    help="instrument id (and its ONNX model); repeat for several (default: "
+                         f"{', '.join(i.name for i in d.instruments)}, or the settings file's)")
+    sv.add_argument("--prefix", default=None, help=f"key prefix (default {d.prefix})")
+    sv.add_argument("--listen", action="append", metavar="ENDPOINT",
+                    help=f"Zenoh listen endpoint (repeatable; default {DEFAULT_LISTEN}, or with --config the file's)")
     sv.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to (repeatable)")
-    sv.add_argument("--mode", default="peer", choices=("peer", "client", "router"), help="Zenoh mode (default peer)")
-    sv.add_argument("--config", type=Path, default=None, help="Zenoh JSON5 config file (default: $ZENOH_CONFIG)")
-    sv.add_argument("--scout", action="store_true", help="allow multicast scouting (off by default)")
+    sv.add_argument("--mode", default=None, choices=MODES,
+                    help=f"Zenoh mode (default {d.zenoh.mode})")
+    sv.add_argument("--config", type=Path, default=None,
+                    help=f"Zenoh JSON5 config file, applied first (default: ${ZENOH_CONFIG_ENV})")
+    sv.add_argument("--scout", action=argparse.BooleanOptionalAction, default=None,
+                    help=f"allow multicast scouting (default {'on' if d.zenoh.scout else 'off'})")
     sv.add_argument("--recordings", type=Path, default=None,
-                    help="MCAP folder (default $ENDO_IK_RECORDINGS or recordings/)")
-    sv.add_argument("--flush-seconds", type=float, default=1.0, help="recording flush period (default 1 s)")
-    sv.add_argument("--rotate-mb", type=int, default=256, help="start a new recording past this size (default 256)")
-    sv.add_argument("--rotate-minutes", type=float, default=60.0, help="start a new recording past this age")
+                    help=f"MCAP folder (default ${RECORDINGS_ENV} or {DEFAULT_RECORDINGS}/)")
+    sv.add_argument("--flush-seconds", type=float, default=None,
+                    help=f"recording flush period (default {d.recorder.flush_seconds:g} s)")
+    sv.add_argument("--rotate-mb", type=int, default=None,
+                    help=f"start a new recording past this size (default {d.recorder.max_bytes // MIB} MiB)")
+    sv.add_argument("--rotate-minutes", type=float, default=None,
+                    help=f"start a new recording past this age (default {d.recorder.max_seconds / 60:g} minutes)")
+    sv.add_argument("--summary-seconds", type=float, default=None,
+                    help=f"log a summary per instrument this often (default {d.summary_seconds:g} s)")
     sv.add_argument("--description", type=Path, default=None, help="instrument description JSON (default: shipped)")
     sv.add_argument("--polish", action="append", default=[], metavar="INSTRUMENT",
                     help="polish this instrument's reached solves to ~1e-6 mm and its best efforts to the bounded "
                          "optimum (repeatable; 'all' for every one)")
-    sv.add_argument("--viz", default="off", choices=("final", "steps", "off"),
+    sv.add_argument("--near-position-mm", type=float, default=None, metavar="MM",
+                    help="every instrument: a target this close to the current tip (and --near-orientation-deg) "
+                         f"is commanded as its final q only (default {instrument.near_position_mm:g})")
+    sv.add_argument("--near-orientation-deg", type=float, default=None, metavar="DEG",
+                    help=f"every instrument: see --near-position-mm (default {instrument.near_orientation_deg:g})")
+    sv.add_argument("--home-q", type=float, nargs=len(instrument.home_q), default=None, metavar="Q",
+                    help="every instrument: the configuration assumed commanded before the first request, mm then "
+                         f"rad (default {' '.join(f'{v:g}' for v in instrument.home_q)})")
+    sv.add_argument("--viz", default=None, choices=VIZ_MODES,
                     help="Foxglove channels: the final configuration of each request, every path step, "
-                         "or none (default: off, they cost solve time; see README)")
+                         f"or none (default: {d.viz}; they cost solve time; see README)")
     sv.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     sv.set_defaults(func=_cmd_serve)
 
+    client = ClientSettings()
+
     def zenoh_client_options(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--connect", action="append", metavar="ENDPOINT", help="default tcp/127.0.0.1:7447")
-        p.add_argument("--prefix", default="endo/ik")
-        p.add_argument("--instrument", default="left")
-        p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait (default 5)")
+        p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                       help=f"the service's endpoint (repeatable; default {', '.join(client.connect)})")
+        p.add_argument("--prefix", default=None, help=f"key prefix (default {client.prefix})")
+        p.add_argument("--instrument", default=None, help=f"instrument id (default {client.instrument})")
+        p.add_argument("--timeout", type=float, default=None, help=f"seconds to wait (default {client.timeout_s:g})")
 
     cl = sub.add_parser("client", help="publish (or --query) one target, print its joint commands and result")
     cl.add_argument("--position", type=float, nargs=3, metavar=("X", "Y", "Z"), help="target position, mm")
@@ -279,30 +351,32 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     ev.set_defaults(func=_cmd_eval)
 
-    tr = sub.add_parser("train", help="train a PPO policy with the tolerance curriculum")
-    tr.add_argument("--config", default="shipped", help="config JSON, or a preset name: shipped, paper")
-    tr.add_argument("--out", type=Path, default=Path("runs"), help="runs folder (default runs/)")
-    tr.add_argument("--name", default=None, help="run name (default: the config's)")
-    tr.add_argument("--timesteps", type=int, default=None, help="override total_timesteps")
-    tr.add_argument("--seed", type=int, default=None, help="override the seed")
-    tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a config value, e.g. formulation.step_size_rad=0.02 (repeatable)")
-    tr.add_argument("--resume", action="store_true", help="continue from the run's latest checkpoint")
-    tr.add_argument("--export", type=Path, default=None, help="export the trained actor to this ONNX file")
-    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
-    tr.set_defaults(func=_cmd_train)
-
-    ex = sub.add_parser("export", help="export a trained run's deterministic actor to ONNX (with parity check)")
-    ex.add_argument("run", type=Path, help="run folder (holds config.json, summary.json, model.zip)")
-    ex.add_argument("--checkpoint", type=Path, default=None, help="a checkpoint .zip instead of model.zip")
-    ex.add_argument("--out", type=Path, default=Path("service/data/policy.onnx"), help="ONNX file to write")
-    ex.set_defaults(func=_cmd_export)
+    _contributed_commands(sub)
     return parser
+
+
+def _contributed_commands(sub: argparse._SubParsersAction) -> None:
+    """The subcommands other installed packages contribute (entry point group :data:`COMMANDS_GROUP`)."""
+    seen = set()
+    for ep in sorted(entry_points(group=COMMANDS_GROUP), key=lambda e: e.name):
+        if ep.value in seen:
+            continue
+        seen.add(ep.value)
+        try:
+            add = ep.load()
+        except Exception as err:  # a broken contribution must not take the other commands down
+            print(f"endo-ik: the {ep.name} commands ({ep.value}) are unavailable: {err}", file=sys.stderr)
+            continue
+        add(sub)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return int(args.func(args))
+    try:
+        return int(args.func(args))
+    except CommandError as err:
+        print(f"endo-ik {args.command}: {err}", file=sys.stderr)
+        return err.code
 
 
 if __name__ == "__main__":

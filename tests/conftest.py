@@ -20,7 +20,7 @@ def instrument() -> Instrument:
 
 @pytest.fixture(scope="session")
 def golden() -> tuple[np.ndarray, np.ndarray]:
-    """``(q (n, 5), T (n, 4, 4))`` of shared/reference/fk_golden.json (copied into tests/data)."""
+    """``(q (n, 5), T (n, 4, 4))`` of tests/data/fk_golden.json, the reference cases of docs/kinematics.md."""
     cases = json.loads((DATA / "fk_golden.json").read_text())
     return np.array([c["q"] for c in cases]), np.array([c["T"] for c in cases])
 

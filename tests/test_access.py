@@ -12,8 +12,9 @@ import pytest
 import zenoh
 
 from service.core.rotations import quaternion_from_matrix
+from service.edge import zenoh_config
 from service.edge.wire import pack
-from service.tools.spawn import free_port
+from service.tools.spawn import client_config, free_port
 from tests.zenoh_helpers import Listener, stop_service
 
 ROOT = Path(__file__).parents[1]
@@ -29,11 +30,10 @@ def _secure_config(tmp_path: Path, port: int) -> Path:
 
 
 def _client(port: int, user: str | None = None, password: str | None = None) -> zenoh.Config:
-    conf: dict = {"mode": "client", "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-                  "scouting": {"multicast": {"enabled": False}}}
+    config = client_config(port)
     if user:
-        conf["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
-    return zenoh.Config.from_json5(json.dumps(conf))
+        config.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
+    return config
 
 
 def test_only_authenticated_clients_command_and_only_the_service_publishes_joints(tmp_path, instrument):
@@ -120,9 +120,9 @@ def _tls_client(port: int, folder: Path, name: str | None) -> zenoh.Config:
     if name:
         tls.update(connect_certificate=str(folder / f"{name}.pem"), connect_private_key=str(folder / f"{name}-key.pem"),
                    enable_mtls=True)
-    return zenoh.Config.from_json5(json.dumps({
-        "mode": "client", "connect": {"endpoints": [f"tls/localhost:{port}"]},
-        "scouting": {"multicast": {"enabled": False}}, "transport": {"link": {"tls": tls}}}))
+    config = zenoh_config.client_config(f"tls/localhost:{port}")
+    config.insert_json5("transport/link/tls", json.dumps(tls))
+    return config
 
 
 def test_over_tls_only_clients_with_a_certificate_of_our_ca_command(tmp_path, instrument):

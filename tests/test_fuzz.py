@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import random
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -17,6 +18,8 @@ from hypothesis import strategies as st
 
 from service.core.formulation import step_sizes
 from service.core.kinematics import Instrument
+from service.edge.config import InstrumentSettings
+from service.edge.handler import InstrumentState, RequestHandler
 from service.edge.wire import TargetRequest, WireError, Workspace, decode_target, pack
 from service.edge.wire_examples import valid
 from service.solvers.policy import PolicySolver
@@ -104,13 +107,50 @@ def test_no_solve_ever_leaves_the_limits_or_outruns_the_step_size(scale, start):
     assert math.isfinite(r.position_error_mm) and math.isfinite(r.orientation_error_deg)
 
 
-_cache: dict[str, PolicySolver] = {}
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(fields, hostile_values, st.lists(st.floats(-1.5, 1.5), min_size=5, max_size=5), st.booleans())
+def test_the_handler_answers_any_payload_and_commands_only_what_may_move(field, value, scale, allow):
+    """Through the request handler, in-process: every payload is answered, the rejection says what the
+    decoder said, and whatever is commanded is finite, inside the limits and a verdict that may move."""
+    handler = _handler()
+    mid, half = (INST.lower + INST.upper) / 2, (INST.upper - INST.lower) / 2
+    T = INST.fk(mid + np.array(scale) * half)  # up to 50 % past every limit
+    msg = {"id": "h", "matrix": T.tolist(), "allow_approximate": allow}
+    if field not in ("matrix", "allow_approximate"):
+        msg[field] = value
+    payload = pack(msg)
+    out = handler.answer(payload, "target", "endo/ik/left/target", 1, InstrumentState.home(handler.settings))
+    assert out.result is not None
+    result = dict(out.result.body)
+    refused = check_outcome(payload)
+    if refused != "ok":
+        assert result["status"] == "rejected" and result["message"] == refused and not out.commands
+        return
+    assert result["status"] in ("reached", "unreachable")
+    may = result["status"] == "reached" or allow
+    assert result["commanded"] == bool(out.commands) and (may or not out.commands)
+    for c in out.commands:
+        q = np.array(c.body["q"])
+        assert np.all(np.isfinite(q)) and INST.within_limits(q)
+    if out.commands:
+        assert out.commands[-1].body["final"] and out.commands[-1].body["q"] == result["q"]
+
+
+_cache: dict[str, Any] = {}
 
 
 def _solver() -> PolicySolver:
     if "s" not in _cache:
         _cache["s"] = PolicySolver.load()
-    return _cache["s"]
+    solver: PolicySolver = _cache["s"]
+    return solver
+
+
+def _handler() -> RequestHandler:
+    if "h" not in _cache:
+        _cache["h"] = RequestHandler(_solver(), InstrumentSettings("left"), WORKSPACE)
+    handler: RequestHandler = _cache["h"]
+    return handler
 
 
 def hostile_sample(n: int, seed: int) -> list[bytes]:

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from service.core.formulation import step_sizes
+from service.core.kernels import P_OBSERVATION
 from service.core.kinematics import orientation_error_deg, position_error_mm
 from service.solvers.policy import PolicySolver
-from service.solvers.result import Tolerance
+from service.solvers.result import Tolerance, pose_errors
 from service.tools.evaluate import make_targets
 
 
@@ -36,14 +37,17 @@ def test_the_fused_loop_equals_the_plain_loop_on_1000_targets(instrument, fused,
         assert (a.status, a.steps) == (b.status, b.steps)
         assert np.array_equal(a.path, b.path)
         assert (a.position_error_mm, a.orientation_error_deg) == (b.position_error_mm, b.orientation_error_deg)
+        assert (a.start_position_error_mm, a.start_orientation_error_deg) == \
+            (b.start_position_error_mm, b.start_orientation_error_deg) == pose_errors(instrument, a.path[0], T)
         statuses.append(a.status)
     assert statuses.count("reached") > 500 and statuses.count("unreachable") > 100
 
 
 def test_the_kernels_measure_and_observe_as_the_numpy_definitions_do_bit_for_bit(instrument, fused, rng):
-    """Stage by stage, on 5,000 random configurations and targets: tip pose, pose error, observation."""
+    """Stage by stage, on 5,000 random configurations and targets: tip pose, pose error, errors, observation."""
     from service.core.formulation import error_scales, measure, observe
-    from service.core.kernels import _descent, _jacobian, _measure, _observe
+    from service.core.kernels import _descent, _jacobian, _measure, _observe, errors_of
+    from service.solvers.result import pose_errors
 
     loop = fused.fused
     form = fused.formulation
@@ -52,22 +56,23 @@ def test_the_kernels_measure_and_observe_as_the_numpy_definitions_do_bit_for_bit
     m = measure(instrument, q, targets)
     obs_np = observe(form, instrument, q, m, form.goal_size_mm, form.goal_rot_deg)
     tip, frames, e = np.empty((4, 4)), np.empty((instrument.dof, 4, 4)), np.empty(6)
-    obs = np.zeros((1, form.observation_size), dtype=np.float32)
+    obs = np.zeros((1, form.observation_width(instrument)), dtype=np.float32)
     tips = instrument.fk_batch(q)
+    kind = int(loop.params[P_OBSERVATION])
     for i in range(len(q)):
-        pos, rot = _measure(q[i], np.ascontiguousarray(targets[i]), *loop._chain, e, tip, frames)
+        target = np.ascontiguousarray(targets[i])
+        pos, rot = _measure(q[i], target, loop.chain, e, tip, frames)
         assert np.array_equal(tip, tips[i])
         assert np.array_equal(e, m.error[i])
         assert (pos, rot) == (m.position_mm[i], m.orientation_deg[i])
+        assert errors_of(q[i], target, loop.chain) == (pos, rot) == pose_errors(instrument, q[i], target)
         on_goal = pos <= form.goal_size_mm and rot <= form.goal_rot_deg
-        desc = np.zeros(instrument.dof + 1)
+        desc = np.zeros(instrument.dof + 2)
         if form.observation == "descent":
             s_p, s_r = error_scales(form, form.goal_size_mm, form.goal_rot_deg)
-            jac = _jacobian(q[i], tip, frames, loop._chain[3], loop._chain[5], loop._chain[1])
-            _descent(q[i], e, jac, instrument.lower, instrument.upper, step_sizes(form, instrument), s_p, s_r,
-                     form.best_effort_norm, desc)
-        _observe(q[i], e, pos, rot, on_goal, form.goal_size_mm, form.goal_rot_deg, instrument.lower,
-                 instrument.upper, desc, obs)
+            jac = _jacobian(q[i], tip, frames, loop.chain)
+            _descent(q[i], e, jac, loop.chain, loop.params, s_p, s_r, desc)
+        _observe(q[i], e, pos, rot, on_goal, form.goal_size_mm, form.goal_rot_deg, loop.chain, kind, desc, obs)
         assert np.array_equal(obs[0], obs_np[i])
 
 

@@ -6,7 +6,15 @@ import time
 
 from mcap.reader import make_reader
 
-from service.edge.recorder import Recorder, RecorderConfig, find_unfinished, is_finished, read_complete_records, repair
+from service.edge.recorder import (
+    Recorder,
+    RecorderConfig,
+    copy_records,
+    find_unfinished,
+    is_finished,
+    read_complete_records,
+    repair,
+)
 
 
 def _count(paths) -> int:
@@ -60,3 +68,42 @@ def test_a_file_cut_after_a_flush_is_repaired_with_everything_flushed(tmp_path):
     assert is_finished(path)
     _, _, messages, _, truncated = read_complete_records(path)
     assert [m.data for m in messages] == [bytes([i]) for i in range(10)] and not truncated
+
+
+def test_copy_records_keeps_what_it_is_told_with_its_schemas_times_and_sequences(tmp_path):
+    from mcap.writer import Writer
+
+    from service.edge import config, recorder
+
+    assert recorder.RecorderConfig is config.RecorderConfig  # one definition, the service configuration's
+    src = tmp_path / "src"
+    rec = Recorder(RecorderConfig(src), {"who": "test"}).start()
+    for i in range(6):
+        rec.write("left", "request", bytes([i]), i, log_time_ns=1000 + i)
+        rec.write("left", "result", bytes([10 + i]), i, log_time_ns=2000 + i)
+        rec.write_json("/endo_ik/left/viz/plot", "endo_ik.plot", {"type": "object"}, b"{}", i, 3000 + i)
+    rec.close()
+    schemas, channels, messages, metas, _ = read_complete_records(rec.files[0])
+    out = tmp_path / "copy.mcap"
+    with out.open("wb") as f:
+        writer = Writer(f)
+        writer.start()
+        copied = copy_records(writer, schemas, channels, messages, metas, keep=lambda c: "/viz/" not in c.topic)
+        writer.finish()
+    assert copied == 12
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        got = [(c.topic, s.name, m.data, m.log_time, m.publish_time, m.sequence)
+               for s, c, m in reader.iter_messages(log_time_order=False)]
+    with out.open("rb") as f:
+        summary = make_reader(f).get_summary()
+        assert summary is not None
+        assert sorted(s.name for s in summary.schemas.values()) == ["ik_result", "target_pose"]  # not the viz one
+    with out.open("rb") as f:
+        assert {m.name: m.metadata for m in make_reader(f).iter_metadata()}["endo_ik"] == {"who": "test"}
+    topic = {c.id: (c.topic, {s.id: s.name for s in schemas}[c.schema_id]) for c in channels}
+    expected = [(*topic[m.channel_id], m.data, m.log_time, m.publish_time, m.sequence) for m in messages
+                if "/viz/" not in topic[m.channel_id][0]]
+    assert got == expected and len(got) == 12
+    # each channel once, though the source's summary repeats them
+    assert sorted(c.topic for c in summary.channels.values()) == ["/endo_ik/left/request", "/endo_ik/left/result"]

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -140,3 +142,31 @@ def test_config_overrides_apply_and_unknown_keys_are_refused():
         with_overrides(base, ["formulation.step_size_rad"])
     with pytest.raises(ValueError, match="observation"):
         with_overrides(base, ["formulation.observation=raw"])
+
+
+def _endo_ik(*argv: str, no_torch: bool = False) -> subprocess.CompletedProcess:
+    """``endo-ik ARGV`` in a fresh interpreter; ``no_torch``: as if the training extras were not installed."""
+    hide = "import sys; sys.modules['torch'] = None; " if no_torch else ""
+    code = f"{hide}import sys; from service.cli import main; sys.exit(main({list(argv)!r}))"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+
+
+def test_without_the_training_extras_train_says_what_to_install_in_one_line(tmp_path):
+    for argv in (["train", "--timesteps", "1", "--out", str(tmp_path)], ["export", str(tmp_path)]):
+        out = _endo_ik(*argv, no_torch=True)
+        assert out.returncode == 2 and out.stdout == "", out.stderr
+        assert out.stderr.splitlines() == [f"endo-ik {argv[0]}: needs the training extras (torch is not installed): "
+                                           "pip install 'endo-ik[train]'"]
+    assert "train" in _endo_ik("--help", no_torch=True).stdout
+    assert not list(tmp_path.iterdir())
+
+
+def test_trains_user_errors_are_one_line_and_exit_code_2(tmp_path):
+    for argv, message in ((["train", "--config", "nonesuch"], "config: no file 'nonesuch' and no preset"),
+                          (["train", "--set", "formulation.step_size=1"], "unknown key 'step_size'"),
+                          (["train", "--resume", "--out", str(tmp_path), "--name", "none"], "resume: no checkpoint"),
+                          (["export", str(tmp_path / "none")], "no ")):
+        out = _endo_ik(*argv)
+        assert out.returncode == 2 and len(out.stderr.splitlines()) == 1, out.stderr
+        assert out.stderr.startswith(f"endo-ik {argv[0]}: ") and message in out.stderr, out.stderr
+    assert not list(tmp_path.iterdir())  # refused before anything was written

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from jsonschema import Draft202012Validator
 
+from service.core.kinematics import FieldError, check_finite_array, check_transform
 from service.edge.wire import (
     SCHEMA_NAMES,
     WireError,
@@ -101,3 +102,20 @@ def test_joint_states_are_checked(instrument):
         decode_joint_state(msgpack.packb({"q": [25.0, 0, 0, 0, 0]}), instrument)
     with pytest.raises(WireError, match="finite"):
         decode_joint_state(msgpack.packb({"q": [float("nan"), 0, 0, 0, 0]}), instrument)
+
+
+def test_a_kinematics_check_names_its_field_and_the_decoder_passes_the_same_field_on(instrument, workspace):
+    """The field travels as an attribute (FieldError), not as text to split; WireError is one."""
+    T = instrument.fk(np.zeros(5))
+    T[3, 2] = 1.0
+    with pytest.raises(FieldError) as checked:
+        check_transform(T, "matrix", batch=False)
+    assert checked.value.field == "matrix[3]" and checked.value.problem.startswith("last row must be")
+    assert str(checked.value) == f"{checked.value.field}: {checked.value.problem}"
+    with pytest.raises(WireError) as decoded:
+        decode_target(pack({"id": 1, "matrix": T.tolist()}), instrument, workspace)
+    assert (decoded.value.field, decoded.value.problem) == (checked.value.field, checked.value.problem)
+    assert isinstance(decoded.value, FieldError) and isinstance(decoded.value, ValueError)
+    with pytest.raises(FieldError) as finite:
+        check_finite_array([0.0, float("nan")], "position: x", (2,), batch=False)  # a name with ": " in it
+    assert finite.value.field == "position: x" and finite.value.problem.startswith("expected finite values")

@@ -13,6 +13,7 @@ from pathlib import Path
 import msgpack
 import zenoh
 
+from service.edge.config import DEFAULT_INSTRUMENT, DEFAULT_PREFIX
 from service.tools.spawn import ServiceProcess, accepts, client_config, free_port, start, stop
 
 __all__ = ["Listener", "Service", "accepts", "client", "client_config", "free_port", "query", "start_service",
@@ -22,10 +23,12 @@ __all__ = ["Listener", "Service", "accepts", "client", "client_config", "free_po
 Service = ServiceProcess
 
 
-def start_service(tmp: Path, *extra: str, port: int | None = None, recordings: Path | None = None) -> Service:
-    """``endo-ik serve`` on a free loopback port, recording to ``tmp/recordings`` unless told otherwise."""
+def start_service(tmp: Path, *extra: str, port: int | None = None, recordings: Path | None = None,
+                  prefix: str | None = None, instrument: str | None = None) -> Service:
+    """``endo-ik serve`` on a free loopback port, recording to ``tmp/recordings`` unless told otherwise;
+    ready when ``prefix``/``instrument``'s status answers (see :func:`service.tools.spawn.start`)."""
     return start(recordings or tmp / "recordings", *extra, port=port,
-                 log_path=tmp / f"service-{time.monotonic_ns()}.log")
+                 log_path=tmp / f"service-{time.monotonic_ns()}.log", prefix=prefix, instrument=instrument)
 
 
 def stop_service(service: Service, sig: int = signal.SIGTERM, timeout: float = 10.0) -> float:
@@ -64,7 +67,7 @@ class Listener:
 
 
 @contextmanager
-def client(port: int, prefix: str = "endo/ik", instrument: str = "left") -> Iterator[tuple]:
+def client(port: int, prefix: str = DEFAULT_PREFIX, instrument: str = DEFAULT_INSTRUMENT) -> Iterator[tuple]:
     """A client session subscribed to joints and result; yields ``(session, joints, results)``."""
     joints, results = Listener(), Listener()
     with zenoh.open(client_config(port)) as session:

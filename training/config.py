@@ -172,9 +172,25 @@ def with_overrides(config: TrainConfig, assignments: list[str]) -> TrainConfig:
     return config_from_dict(raw)
 
 
+def presets() -> list[str]:
+    """The names of the shipped presets (``training/configs/*.json``)."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.json"))
+
+
 def load_config(path: str | Path) -> TrainConfig:
-    """Read a config file; a bare name (``paper``, ``shipped``) reads the preset of that name."""
+    """Read a config file; a bare name (``paper``, ``shipped``) reads the preset of that name.
+
+    :raises FileNotFoundError: when there is neither such a file nor such a preset.
+    :raises ValueError: when the file is not JSON or not a valid config.
+    """
     p = Path(path)
     if not p.exists() and (CONFIG_DIR / f"{path}.json").exists():
         p = CONFIG_DIR / f"{path}.json"
-    return config_from_dict(json.loads(p.read_text()))
+    if not p.exists():
+        raise FileNotFoundError(f"config: no file {str(path)!r} and no preset of that name "
+                                f"(presets: {', '.join(presets())})")
+    try:
+        raw = json.loads(p.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"config {p}: not JSON: {err}") from None
+    return config_from_dict(raw)

@@ -28,6 +28,10 @@ from training.config import TrainConfig
 from training.env import BatchedIKEnv
 
 
+class NoCheckpoint(FileNotFoundError):
+    """Resume was asked for and the run has no checkpoint."""
+
+
 @dataclass
 class CurriculumState:
     """Where the curriculum stands: the level index and every switch so far."""
@@ -144,15 +148,20 @@ def make_model(config: TrainConfig, env: BatchedIKEnv, run_dir: Path) -> PPO:
 
 
 def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool = True) -> Path:
-    """Train (or resume) the run ``out/<config.name>``; returns the run folder."""
+    """Train (or resume) the run ``out/<config.name>``; returns the run folder.
+
+    :raises NoCheckpoint: when ``resume`` and the run has no checkpoint.
+    """
     torch.set_num_threads(1)
     run_dir = out / config.name
     ckpt_dir = run_dir / "checkpoints"
+    checkpoint = latest_checkpoint(ckpt_dir) if resume else None
+    if resume and checkpoint is None:  # refused before anything is written
+        raise NoCheckpoint(f"resume: no checkpoint in {ckpt_dir}")
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
     env = BatchedIKEnv(config)
     state = CurriculumState()
-    checkpoint = latest_checkpoint(ckpt_dir) if resume else None
     if checkpoint is not None:
         model = PPO.load(checkpoint, env=env, device="cpu")
         extra = pickle.loads(checkpoint.with_suffix("").with_suffix(".state.pkl").read_bytes())
@@ -161,8 +170,6 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
         for rng, rng_state in zip(env.batch.rngs, extra["rngs"], strict=True):
             rng.bit_generator.state = rng_state
         tqdm.write(f"resuming {checkpoint.name} at {model.num_timesteps} steps, curriculum level {state.level}")
-    elif resume:
-        raise SystemExit(f"--resume: no checkpoint in {ckpt_dir}")
     else:
         model = make_model(config, env, run_dir)
     model.set_logger(configure(str(run_dir), ["csv", "tensorboard"]))

@@ -4,7 +4,8 @@ Everything here is batched over a leading dimension ``N`` and pure numpy. A mode
 :class:`Formulation` it was trained with (ONNX metadata), and the service rebuilds it from there,
 so a policy is always served with the observation and step it learned.
 
-Two observation layouts exist:
+Three observation layouts exist, shown for the 5-joint instrument (with ``J`` joints, ``q`` takes ``J``
+entries and everything after it moves along; the descent direction takes ``J``: :meth:`Formulation.observation_width`):
 
 ``paper`` (13 floats, section II.C.6, taken literally)
     ====== ================================================ =====================
@@ -70,12 +71,45 @@ from typing import Any, Literal
 import numpy as np
 
 from service.core import libm
-from service.core.kernels import _descent_batch, chain_constants
+from service.core.kernels import (
+    OBS_DESCENT,
+    OBS_PAPER,
+    OBS_SCALED,
+    P_ADAPTIVE,
+    P_CANCELLATION,
+    P_GAIN,
+    P_GAIN_MIN,
+    P_NORM,
+    P_OBSERVATION,
+    P_ON_GOAL_NUM,
+    P_SCALE_DEG,
+    P_SCALE_MM,
+    P_STEP,
+    T_REACH_DEG,
+    T_REACH_MM,
+    T_SCALE_DEG,
+    T_SCALE_MM,
+    T_SHOWN_DEG,
+    T_SHOWN_MM,
+    T_SHOWN_SCALE_DEG,
+    T_SHOWN_SCALE_MM,
+    T_SIZE,
+    chain_array,
+    descent_batch,
+)
 from service.core.kinematics import Array, Instrument, pose_error
 
 FORMULATION_VERSION = "endo-ik-formulation/1"
 ObservationKind = Literal["paper", "scaled", "descent"]
-OBSERVATION_SIZE = {"paper": 13, "scaled": 16, "descent": 22}
+
+
+def _observation_width(kind: str, dof: int) -> int:
+    """``J + 8`` (paper), ``J + 11`` (scaled), ``2·J + 12`` (descent: ``scaled``, then ``J + 1`` descent features)."""
+    return {"paper": dof + 8, "scaled": dof + 11, "descent": 2 * dof + 12}[kind]
+
+
+OBSERVATION_SIZE = {kind: _observation_width(kind, 5) for kind in ("paper", "scaled", "descent")}  # 5 joints
+OBSERVATION_CODE = {"paper": OBS_PAPER, "scaled": OBS_SCALED, "descent": OBS_DESCENT}  # the kernels' kind
 _LOG_FLOOR = 1e-9  # below any error the float64 kinematics resolves, keeps log10 finite
 
 
@@ -146,7 +180,13 @@ class Formulation:
 
     @property
     def observation_size(self) -> int:
+        """The observation's width for the 5-joint instrument (the shipped one); :meth:`observation_width`
+        for any."""
         return OBSERVATION_SIZE[self.observation]
+
+    def observation_width(self, instrument: Instrument) -> int:
+        """The observation's width for ``instrument``'s ``J`` joints (13, 16, 22 at ``J = 5``)."""
+        return _observation_width(self.observation, instrument.dof)
 
     def action_size(self, instrument: Instrument) -> int:
         """One component per joint, and the gain when ``gain_action``."""
@@ -172,24 +212,50 @@ class Formulation:
 
 
 def step_sizes(formulation: Formulation, instrument: Instrument) -> Array:
-    """Largest step per joint ``(5,)``: mm for the prismatic joint, rad for the others."""
+    """Largest step per joint ``(J,)``: mm for the prismatic joint, rad for the others."""
     return np.array([
         formulation.trans_step_size_mm if kind == "prismatic" else formulation.step_size_rad
         for kind in instrument.joint_types
     ])
 
 
+def step_params(formulation: Formulation, instrument: Instrument) -> Array:
+    """The formulation's step and observation for the compiled kernels, ``(P_STEP + J,)`` float64, laid out
+    by :mod:`service.core.kernels`' ``P_*`` indices (the step sizes of :func:`step_sizes` last)."""
+    f = formulation
+    params = np.empty(P_STEP + instrument.dof)
+    params[P_SCALE_MM], params[P_SCALE_DEG] = f.step_scale_position_mm, f.step_scale_orientation_deg
+    params[P_ADAPTIVE], params[P_GAIN], params[P_GAIN_MIN] = float(f.adaptive_step), float(f.gain_action), f.gain_min
+    params[P_ON_GOAL_NUM], params[P_NORM] = float(f.on_goal_num), f.best_effort_norm
+    params[P_CANCELLATION] = f.cancellation_scale or 0.0
+    params[P_OBSERVATION] = OBSERVATION_CODE[f.observation]
+    params[P_STEP:] = step_sizes(f, instrument)
+    return params
+
+
+def tolerance_array(formulation: Formulation, position_mm: float, orientation_deg: float) -> Array:
+    """One request's tolerances for the policy loops, ``(T_SIZE,)`` float64, laid out by
+    :mod:`service.core.kernels`' ``T_*`` indices: the reach tolerance (mm, deg) decides when the loop
+    stops and whether it reached; the policy is always shown the formulation's own (it finished training
+    there); each with the scales of :func:`error_scales` (the best effort is ranked at the first)."""
+    s_p, s_r = error_scales(formulation, position_mm, orientation_deg)
+    o_p, o_r = error_scales(formulation, formulation.goal_size_mm, formulation.goal_rot_deg)
+    tols = np.empty(T_SIZE)
+    tols[T_REACH_MM], tols[T_REACH_DEG] = position_mm, orientation_deg
+    tols[T_SHOWN_MM], tols[T_SHOWN_DEG] = formulation.goal_size_mm, formulation.goal_rot_deg
+    tols[T_SCALE_MM], tols[T_SCALE_DEG] = s_p, s_r
+    tols[T_SHOWN_SCALE_MM], tols[T_SHOWN_SCALE_DEG] = o_p, o_r
+    return tols
+
+
 def descent_features(instrument: Instrument, formulation: Formulation, q: Array, error: Array, s_p: Array,
                      s_r: Array) -> Array:
-    """The ``descent`` observation's last six floats, then the cancellation σ, ``(N, 7)``, for ``q``
-    ``(N, 5)`` and its pose error ``(N, 6)``, with the error scales ``s_p``, ``s_r`` ``(N,)``
-    (:func:`error_scales`)."""
-    k = chain_constants(instrument)
-    return _descent_batch(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(error, dtype=np.float64),
-                          k["constant"], k["theta"], k["d"], k["two_r"], k["theta_off"], k["prismatic"],
-                          float(k["tool_length"][0]), k["lower"], k["upper"], step_sizes(formulation, instrument),
-                          np.ascontiguousarray(s_p, dtype=np.float64), np.ascontiguousarray(s_r, dtype=np.float64),
-                          float(formulation.best_effort_norm))
+    """The ``descent`` observation's last ``J + 1`` floats, then the cancellation σ, ``(N, J + 2)``, for ``q``
+    ``(N, J)`` and its pose error ``(N, 6)``, with the error scales ``s_p``, ``s_r`` ``(N,)`` (mm, deg;
+    :func:`error_scales`)."""
+    return descent_batch(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(error, dtype=np.float64),
+                         chain_array(instrument), step_params(formulation, instrument),
+                         np.ascontiguousarray(s_p, dtype=np.float64), np.ascontiguousarray(s_r, dtype=np.float64))
 
 
 @dataclass(frozen=True)
@@ -211,7 +277,7 @@ class Measurement:
 
 
 def measure(instrument: Instrument, q: Array, base2target: Array) -> Measurement:
-    """Pose errors of ``q`` ``(N, 5)`` against ``base2target`` ``(N, 4, 4)`` (or one ``(4, 4)`` for all)."""
+    """Pose errors of ``q`` ``(N, J)`` against ``base2target`` ``(N, 4, 4)`` (or one ``(4, 4)`` for all)."""
     error = pose_error(instrument.fk_batch(q), base2target)
     return Measurement(error, np.linalg.norm(error[:, :3], axis=1), np.degrees(np.linalg.norm(error[:, 3:], axis=1)))
 
@@ -220,7 +286,7 @@ def observe(
     formulation: Formulation, instrument: Instrument, q: Array, m: Measurement,
     goal_size_mm: Array | float | None = None, goal_rot_deg: Array | float | None = None,
 ) -> Array:
-    """The policy's observation ``(N, observation_size)`` as float32 (see the module docstring).
+    """The policy's observation ``(N, observation_width)`` as float32 (see the module docstring).
 
     ``goal_size_mm``/``goal_rot_deg`` override the formulation's tolerance (the curriculum's current
     level during training, per environment); the service uses the formulation's own.
@@ -235,7 +301,7 @@ def observe(
     if formulation.observation == "descent":
         s_p, s_r = error_scales(formulation, tol_p, tol_r)
         parts.append(descent_features(instrument, formulation, q, m.error, np.broadcast_to(s_p, tol_p.shape),
-                                      np.broadcast_to(s_r, tol_r.shape))[:, :6])
+                                      np.broadcast_to(s_r, tol_r.shape))[:, : instrument.dof + 1])
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 
@@ -273,11 +339,12 @@ def cancellation(formulation: Formulation, instrument: Instrument, q: Array, m: 
     a limit that the sum would push out held). 1 where both fall together; 0 at a trade-off optimum."""
     s_p, s_r = error_scales(formulation, formulation.goal_size_mm, formulation.goal_rot_deg)
     n = q.shape[0]
-    return descent_features(instrument, formulation, q, m.error, np.full(n, float(s_p)), np.full(n, float(s_r)))[:, 6]
+    features = descent_features(instrument, formulation, q, m.error, np.full(n, float(s_p)), np.full(n, float(s_r)))
+    return features[:, instrument.dof + 1]
 
 
 def step(formulation: Formulation, instrument: Instrument, q: Array, action: Array, m: Measurement) -> Array:
-    """The next configuration ``(N, 5)``: ``clamp(q + clip(a, -1, 1)·ε·s)``; never outside the limits.
+    """The next configuration ``(N, J)``: ``clamp(q + clip(a, -1, 1)·ε·s)``; never outside the limits.
 
     A non-finite action component moves nothing (it is treated as 0), so no command can become NaN.
     """

@@ -1,12 +1,18 @@
 """The compiled kernels: the kinematics, the observation, one policy step and the polish, in numba.
 
-They take numbers and arrays only and import nothing above :mod:`service.core.kinematics`: the solvers
+They take numbers and a few arrays and import nothing above :mod:`service.core.kinematics`: the solvers
 (:mod:`service.solvers.fused`, :mod:`service.solvers.polish`) and the formulation's descent features
-(:func:`service.core.formulation.descent_features`) drive them. The arithmetic is the plain numpy path's,
-in the same order: matrix products accumulate with fused multiply-adds in index order, as numpy's ``@``
-does, and both paths take ``atan2``, ``log10``, ``hypot`` and ``pow`` from the C library
-(:mod:`service.core.libm`), so the fused loop equals the plain one bit for bit
-(``tests/test_policy_solver.py``).
+(:func:`service.core.formulation.descent_features`) drive them. The instrument is data: one
+:func:`chain_array` per instrument, the number of joints its width (and ``q``'s length); the
+formulation is data too: one :func:`service.core.formulation.step_params` array per formulation, one
+:func:`service.core.formulation.tolerance_array` per request tolerance, laid out by the index constants
+below (the only definition of each layout). One stacked array is also the cheapest way through numba's
+dispatcher (about half the per-call cost of the same numbers as separate arguments).
+
+The arithmetic is the plain numpy path's, in the same order: matrix products accumulate with fused
+multiply-adds in index order, as numpy's ``@`` does, and both paths take ``atan2``, ``log10``, ``hypot``
+and ``pow`` from the C library (:mod:`service.core.libm`), so the fused loop equals the plain one bit for
+bit (``tests/test_policy_solver.py``).
 """
 
 from __future__ import annotations
@@ -23,19 +29,71 @@ from service.core.kinematics import Array, Instrument
 
 F32 = np.ndarray  # float32 buffers shared with onnxruntime
 
-# layout of the per-solve float64 state vector
-S_COUNT, S_BEST_RHO, S_BEST_INDEX, S_POS, S_ROT, S_REACHED, S_BEST_POS, S_BEST_ROT, S_SIGMA = range(9)
+# Rows of the chain array (chain_array), one column per joint, base to tip. Lengths mm, angles rad.
+C_CONSTANT = 0  # rows 0-15: the joint's constant part Rx(α)·Tx(a), entry (r, c) at row C_CONSTANT + 4·r + c
+C_THETA = 16  # θ, the fixed part of the joint angle
+C_D = 17  # d, the link offset along z
+C_TWO_R = 18  # 2·rolling radius (0 for other joints)
+C_THETA_OFF = 19  # θ_off of a rolling joint (0 for other joints)
+C_PRISMATIC = 20  # 1.0 for the prismatic joint, else 0.0
+C_LOWER = 21  # lower joint limit (mm or rad)
+C_UPPER = 22  # upper joint limit
+C_TOOL = 23  # the tool length along the last z, mm, the same in every column
+C_ROWS = 24
+
+# The observation kinds (service.core.formulation's module docstring has their layouts).
+OBS_PAPER, OBS_SCALED, OBS_DESCENT = 0, 1, 2
+
+# The step parameters (formulation.step_params): P_STEP + J entries, the formulation's step and observation.
+P_SCALE_MM = 0  # step_scale_position_mm
+P_SCALE_DEG = 1  # step_scale_orientation_deg
+P_ADAPTIVE = 2  # adaptive_step, 1.0 or 0.0
+P_GAIN = 3  # gain_action, 1.0 or 0.0
+P_GAIN_MIN = 4  # gain_min
+P_ON_GOAL_NUM = 5  # on_goal_num
+P_NORM = 6  # best_effort_norm k of the relative error
+P_CANCELLATION = 7  # cancellation_scale σ₀ (0.0: none)
+P_OBSERVATION = 8  # OBS_PAPER, OBS_SCALED or OBS_DESCENT
+P_STEP = 9  # P_STEP + j: joint j's largest step (mm or rad), formulation.step_sizes
+
+# The tolerances of one request (formulation.tolerance_array), T_SIZE floats.
+T_REACH_MM = 0  # the reach tolerance: when the loop stops and whether the result is reached
+T_REACH_DEG = 1
+T_SHOWN_MM = 2  # the tolerance shown to the policy (the formulation's own) and its on-goal flag
+T_SHOWN_DEG = 3
+T_SCALE_MM = 4  # the relative error's scales (formulation.error_scales) at the reach tolerance:
+T_SCALE_DEG = 5  # the best-effort pick ranks by them
+T_SHOWN_SCALE_MM = 6  # the scales at the shown tolerance: the descent observation and its σ
+T_SHOWN_SCALE_DEG = 7
+T_SIZE = 8
+
+# The per-solve state vector, S_SIZE floats (written by start and advance).
+S_COUNT = 0  # consecutive steps on goal
+S_BEST_RHO = 1  # the lowest relative error of the path so far
+S_BEST_INDEX = 2  # its step
+S_POS = 3  # position error now, mm
+S_ROT = 4  # orientation error now, deg
+S_REACHED = 5  # 1.0 once reached
+S_BEST_POS = 6  # errors of the best step, mm
+S_BEST_ROT = 7  # deg
+S_SIGMA = 8  # the descent's cancellation σ now (1.0 without a descent observation)
+S_START_POS = 9  # errors of the start, mm
+S_START_ROT = 10  # deg
+S_SIZE = 11
 
 
-def chain_constants(instrument: Instrument) -> dict[str, Array]:
-    """The description as flat arrays for the kernels (the same numbers :class:`Instrument` uses)."""
-    c = instrument._chain
-    return {
-        "constant": np.ascontiguousarray(c.constant), "theta": c.theta.copy(), "d": c.d.copy(),
-        "two_r": c.two_r.copy(), "theta_off": c.theta_off.copy(),
-        "prismatic": c.prismatic.astype(np.float64), "tool_length": np.array([instrument.description.tool_length]),
-        "lower": instrument.lower.copy(), "upper": instrument.upper.copy(),
-    }
+def chain_array(instrument: Instrument) -> Array:
+    """The instrument for the kernels: ``(C_ROWS, J)`` float64, rows ``C_*`` (the numbers :class:`Instrument`
+    computes with, copied)."""
+    c = instrument.chain
+    dof = instrument.dof
+    out = np.zeros((C_ROWS, dof))
+    out[C_CONSTANT:C_CONSTANT + 16] = c.constant.reshape(dof, 16).T
+    out[C_THETA], out[C_D], out[C_TWO_R], out[C_THETA_OFF] = c.theta, c.d, c.two_r, c.theta_off
+    out[C_PRISMATIC] = c.prismatic.astype(np.float64)
+    out[C_LOWER], out[C_UPPER] = instrument.lower, instrument.upper
+    out[C_TOOL] = instrument.description.tool_length
+    return out
 
 
 @intrinsic
@@ -65,31 +123,43 @@ def _matmul(a: Array, b: Array, out: Array) -> None:
 
 
 @njit(cache=True, fastmath=False)
-def _tip(q: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_off: Array, prismatic: Array,
-         tool_length: float, out: Array, frames: Array) -> None:
+def _matmul_constant(a: Array, chain: Array, j: int, out: Array) -> None:
+    """``out = a @ C_j`` (4, 4), ``C_j`` joint ``j``'s constant part read from the chain's rows, as :func:`_matmul`."""
+    for r in range(4):
+        for col in range(4):
+            s = 0.0
+            for k in range(4):
+                s = _fma(a[r, k], chain[C_CONSTANT + 4 * k + col, j], s)
+            out[r, col] = s
+
+
+@njit(cache=True, fastmath=False)
+def _tip(q: Array, chain: Array, out: Array, frames: Array) -> None:
     """Tip pose into ``out`` (4, 4); the frame before each joint part into ``frames`` (J, 4, 4)."""
     cur = np.eye(4)
     tmp = np.empty((4, 4))
     part = np.zeros((4, 4))
     for j in range(q.shape[0]):
-        _matmul(cur, constant[j], tmp)  # the frame before the joint part
+        _matmul_constant(cur, chain, j, tmp)  # the frame before the joint part
         frames[j] = tmp
-        is_p = prismatic[j] > 0.5
+        is_p = chain[C_PRISMATIC, j] > 0.5
+        theta = chain[C_THETA, j]
         q_rot = 0.0 if is_p else q[j]
-        phi = theta[j] + q_rot + theta_off[j]
-        half = theta[j] + 0.5 * q[j]
+        phi = theta + q_rot + chain[C_THETA_OFF, j]
+        half = theta + 0.5 * q[j]
         cp, sp = math.cos(phi), math.sin(phi)
         part[0, 0] = cp
         part[0, 1] = -sp
         part[1, 0] = sp
         part[1, 1] = cp
         part[2, 2] = 1.0
-        part[0, 3] = two_r[j] * math.cos(half)
-        part[1, 3] = two_r[j] * math.sin(half)
-        part[2, 3] = d[j] + (q[j] if is_p else 0.0)
+        part[0, 3] = chain[C_TWO_R, j] * math.cos(half)
+        part[1, 3] = chain[C_TWO_R, j] * math.sin(half)
+        part[2, 3] = chain[C_D, j] + (q[j] if is_p else 0.0)
         part[3, 3] = 1.0
         _matmul(tmp, part, cur)
     # tip = cur @ Tz(tool)
+    tool_length = chain[C_TOOL, 0]
     for r in range(4):
         for col in range(4):
             out[r, col] = cur[r, col]
@@ -98,7 +168,7 @@ def _tip(q: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_
 
 @njit(cache=True, fastmath=False)
 def _pose_error(tip: Array, target: Array, e: Array) -> None:
-    """``e`` (6,) = position error mm, rotation vector rad of ``R_t·R_tipᵀ`` (as service.kinematics)."""
+    """``e`` (6,) = position error mm, rotation vector rad of ``R_t·R_tipᵀ`` (as kinematics.pose_error)."""
     for i in range(3):
         e[i] = target[i, 3] - tip[i, 3]
     R = np.empty((3, 3))
@@ -131,41 +201,42 @@ def _pose_error(tip: Array, target: Array, e: Array) -> None:
 
 @njit(cache=True, fastmath=False)
 def _observe(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: bool, tol_p: float, tol_r: float,
-             lower: Array, upper: Array, desc: Array, obs: F32) -> None:
-    """The observation (service.formulation) into ``obs``: ``paper`` (1, 13), ``scaled`` (1, 16) or
-    ``descent`` (1, 22, its last six from ``desc``, :func:`_descent`), float32."""
-    if obs.shape[1] == 13:  # paper: q, position error, its norm, rotation vector, on goal
-        for j in range(5):
+             chain: Array, kind: int, desc: Array, obs: F32) -> None:
+    """The observation of ``kind`` (``OBS_*``, layouts in service.core.formulation) into ``obs`` (1, width)
+    float32; ``desc`` (J + 2,) is :func:`_descent`'s, read for ``OBS_DESCENT`` only."""
+    dof = q.shape[0]
+    if kind == OBS_PAPER:  # q, position error, its norm, rotation vector, on goal
+        for j in range(dof):
             obs[0, j] = q[j]
         for i in range(3):
-            obs[0, 5 + i] = e[i]
-            obs[0, 9 + i] = e[3 + i]
-        obs[0, 8] = pos_mm
-        obs[0, 12] = 1.0 if on_goal else 0.0
+            obs[0, dof + i] = e[i]
+            obs[0, dof + 4 + i] = e[3 + i]
+        obs[0, dof + 3] = pos_mm
+        obs[0, dof + 7] = 1.0 if on_goal else 0.0
         return
     floor = 1e-9
-    for j in range(5):
-        obs[0, j] = 2.0 * (q[j] - lower[j]) / (upper[j] - lower[j]) - 1.0
+    for j in range(dof):
+        lower = chain[C_LOWER, j]
+        obs[0, j] = 2.0 * (q[j] - lower) / (chain[C_UPPER, j] - lower) - 1.0
     pn = max(pos_mm, floor)
     rn = max(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]), floor)
     for i in range(3):
-        obs[0, 5 + i] = e[i] / pn
-        obs[0, 9 + i] = e[3 + i] / rn
-    obs[0, 8] = math.log10(pn) / 3.0
-    obs[0, 12] = math.log10(max(rot_deg, floor)) / 3.0
-    obs[0, 13] = 1.0 if on_goal else 0.0
-    obs[0, 14] = math.log10(tol_p) / 3.0
-    obs[0, 15] = math.log10(tol_r) / 3.0
-    if obs.shape[1] == 22:
-        for i in range(6):
-            obs[0, 16 + i] = desc[i]
+        obs[0, dof + i] = e[i] / pn
+        obs[0, dof + 4 + i] = e[3 + i] / rn
+    obs[0, dof + 3] = math.log10(pn) / 3.0
+    obs[0, dof + 7] = math.log10(max(rot_deg, floor)) / 3.0
+    obs[0, dof + 8] = 1.0 if on_goal else 0.0
+    obs[0, dof + 9] = math.log10(tol_p) / 3.0
+    obs[0, dof + 10] = math.log10(tol_r) / 3.0
+    if kind == OBS_DESCENT:
+        for i in range(dof + 1):
+            obs[0, dof + 11 + i] = desc[i]
 
 
 @njit(cache=True, fastmath=False)
-def _descent(q: Array, e: Array, J: Array, lower: Array, upper: Array, eps: Array, s_p: float, s_r: float,
-             norm: float, out: Array) -> None:
-    """The ``descent`` observation's six floats into ``out[:6]``, the cancellation σ into ``out[6]``
-    (see :mod:`service.formulation`).
+def _descent(q: Array, e: Array, J: Array, chain: Array, params: Array, s_p: float, s_r: float, out: Array) -> None:
+    """The ``descent`` observation's J + 1 floats into ``out[:J + 1]``, the cancellation σ into ``out[J + 1]``
+    (see :mod:`service.core.formulation`).
 
     ``ρ^k = x^k + y^k`` with ``x = ‖e_p‖/s_p``, ``y = ‖e_r‖/s_r`` (degrees); with ``e`` linearized as
     ``-J·Δq``, ``-∇(ρ^k) = k·x^(k-1)/s_p·J_pᵀu_p + k·y^(k-1)/s_r·J_ωᵀu_r``; times the step sizes
@@ -174,6 +245,7 @@ def _descent(q: Array, e: Array, J: Array, lower: Array, upper: Array, eps: Arra
     of the position and orientation parts before the sum (and before the limits hold a joint).
     """
     floor = 1e-9
+    norm = params[P_NORM]
     pn = max(math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]), floor)
     rn = max(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]), floor)
     x = pn / s_p
@@ -185,12 +257,13 @@ def _descent(q: Array, e: Array, J: Array, lower: Array, upper: Array, eps: Arra
     part_r = 0.0
     dof = q.shape[0]
     for j in range(dof):
+        eps = params[P_STEP + j]
         gp = J[0, j] * e[0] + J[1, j] * e[1] + J[2, j] * e[2]
         gr = J[3, j] * e[3] + J[4, j] * e[4] + J[5, j] * e[5]
-        part_p += (cx * gp * eps[j]) * (cx * gp * eps[j])
-        part_r += (cy * gr * eps[j]) * (cy * gr * eps[j])
-        g = (cx * gp + cy * gr) * eps[j]
-        if (q[j] <= lower[j] and g < 0.0) or (q[j] >= upper[j] and g > 0.0):
+        part_p += (cx * gp * eps) * (cx * gp * eps)
+        part_r += (cy * gr * eps) * (cy * gr * eps)
+        g = (cx * gp + cy * gr) * eps
+        if (q[j] <= chain[C_LOWER, j] and g < 0.0) or (q[j] >= chain[C_UPPER, j] and g > 0.0):
             g = 0.0
         out[j] = g
         total += g * g
@@ -204,26 +277,25 @@ def _descent(q: Array, e: Array, J: Array, lower: Array, upper: Array, eps: Arra
 
 
 @njit(cache=True, fastmath=False)
-def _descent_batch(Q: Array, E: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_off: Array,
-                   prismatic: Array, tool_length: float, lower: Array, upper: Array, eps: Array, s_p: Array,
-                   s_r: Array, norm: float) -> Array:
-    """:func:`_descent` of each row ``(N, 5)`` with its pose error ``(N, 6)``: ``(N, 6)``."""
+def descent_batch(Q: Array, E: Array, chain: Array, params: Array, s_p: Array, s_r: Array) -> Array:
+    """:func:`_descent` of each row of ``Q`` ``(N, J)`` with its pose error ``E`` ``(N, 6)`` and the error
+    scales ``s_p``, ``s_r`` ``(N,)`` (mm, deg): ``(N, J + 2)``."""
     n, dof = Q.shape
     out = np.empty((n, dof + 2))
     tip = np.empty((4, 4))
     frames = np.empty((dof, 4, 4))
     for r in range(n):
         q = Q[r].copy()
-        _tip(q, constant, theta, d, two_r, theta_off, prismatic, tool_length, tip, frames)
-        J = _jacobian(q, tip, frames, two_r, prismatic, theta)
-        _descent(q, E[r], J, lower, upper, eps, s_p[r], s_r[r], norm, out[r])
+        _tip(q, chain, tip, frames)
+        J = _jacobian(q, tip, frames, chain)
+        _descent(q, E[r], J, chain, params, s_p[r], s_r[r], out[r])
     return out
 
 
 @njit(cache=True, fastmath=False)
-def _measure(q: Array, target: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_off: Array,
-             prismatic: Array, tool_length: float, e: Array, tip: Array, frames: Array) -> tuple[float, float]:
-    _tip(q, constant, theta, d, two_r, theta_off, prismatic, tool_length, tip, frames)
+def _measure(q: Array, target: Array, chain: Array, e: Array, tip: Array, frames: Array) -> tuple[float, float]:
+    """Pose error of ``q`` into ``e`` (6,), tip and frames as :func:`_tip`; returns its norms (mm, deg)."""
+    _tip(q, chain, tip, frames)
     _pose_error(tip, target, e)
     pos = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
     rot = math.degrees(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]))
@@ -231,118 +303,131 @@ def _measure(q: Array, target: Array, constant: Array, theta: Array, d: Array, t
 
 
 @njit(cache=True, fastmath=False)
-def _descent_of(q: Array, e: Array, tip: Array, frames: Array, two_r: Array, prismatic: Array, theta: Array,
-                lower: Array, upper: Array, eps: Array, tols: Array, norm: float, obs: F32, state: Array) -> Array:
+def errors_of(q: Array, target: Array, chain: Array) -> tuple[float, float]:
+    """Position error (mm) and orientation error (deg) of ``q`` (J,) against ``target`` (4, 4), compiled
+    (the numpy definition: :func:`service.solvers.result.pose_errors`, the same numbers)."""
+    return _measure(q, target, chain, np.empty(6), np.empty((4, 4)), np.empty((q.shape[0], 4, 4)))
+
+
+@njit(cache=True, fastmath=False)
+def _descent_of(q: Array, e: Array, tip: Array, frames: Array, chain: Array, params: Array, tols: Array,
+                state: Array) -> Array:
     """:func:`_descent` at ``q`` (the frames of its measure) for a ``descent`` observation, else zeros and
     σ = 1; σ is kept in the state for the next step's scale."""
     dof = q.shape[0]
     desc = np.zeros(dof + 2)
     desc[dof + 1] = 1.0
-    if obs.shape[1] == 22:
-        _descent(q, e, _jacobian(q, tip, frames, two_r, prismatic, theta), lower, upper, eps, tols[6], tols[7],
-                 norm, desc)
+    if params[P_OBSERVATION] == OBS_DESCENT:
+        _descent(q, e, _jacobian(q, tip, frames, chain), chain, params, tols[T_SHOWN_SCALE_MM],
+                 tols[T_SHOWN_SCALE_DEG], desc)
     state[S_SIGMA] = desc[dof + 1]
     return desc
 
 
 @njit(cache=True, fastmath=False)
 def _relative(pos: float, rot: float, tols: Array, norm: float) -> float:
-    """:func:`service.formulation.relative_error` of one configuration, the same operations."""
-    x, y = pos / tols[4], rot / tols[5]
+    """:func:`service.core.formulation.relative_error` of one configuration, the same operations."""
+    x, y = pos / tols[T_SCALE_MM], rot / tols[T_SCALE_DEG]
     if norm == 2.0:
         return math.hypot(x, y)
     return math.pow(math.pow(x, norm) + math.pow(y, norm), 1.0 / norm)
 
 
 @njit(cache=True, fastmath=False)
-def _start(q: Array, target: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_off: Array,
-           prismatic: Array, tool_length: float, lower: Array, upper: Array, eps: Array, tols: Array, norm: float,
-           e: Array, obs: F32, state: Array) -> None:
-    """Measure the start, write the first observation, reset the state."""
+def _next_observation(q: Array, e: Array, pos: float, rot: float, tip: Array, frames: Array, chain: Array,
+                      params: Array, tols: Array, obs: F32, state: Array) -> None:
+    """The observation at ``q`` (just measured) into ``obs``, σ into the state."""
+    desc = _descent_of(q, e, tip, frames, chain, params, tols, state)
+    # the on-goal flag is against the tolerance the policy is shown (service.solvers.policy)
+    shown_p, shown_r = tols[T_SHOWN_MM], tols[T_SHOWN_DEG]
+    _observe(q, e, pos, rot, pos <= shown_p and rot <= shown_r, shown_p, shown_r, chain,
+             int(params[P_OBSERVATION]), desc, obs)
+
+
+@njit(cache=True, fastmath=False)
+def start(q: Array, target: Array, chain: Array, params: Array, tols: Array, e: Array, obs: F32,
+          state: Array) -> None:
+    """Measure the start ``q`` (J,) against ``target`` (4, 4), write the first observation into ``obs``,
+    reset ``state`` (S_SIZE,); ``e`` (6,) is the pose error buffer :func:`advance` goes on with."""
     tip = np.empty((4, 4))
     frames = np.empty((q.shape[0], 4, 4))
-    pos, rot = _measure(q, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, tip, frames)
-    desc = _descent_of(q, e, tip, frames, two_r, prismatic, theta, lower, upper, eps, tols, norm, obs, state)
-    # the observation's on-goal flag is against the tolerance the policy is shown (service.solver)
-    _observe(q, e, pos, rot, pos <= tols[2] and rot <= tols[3], tols[2], tols[3], lower, upper, desc, obs)
+    pos, rot = _measure(q, target, chain, e, tip, frames)
+    _next_observation(q, e, pos, rot, tip, frames, chain, params, tols, obs, state)
     state[S_COUNT] = 0.0
-    state[S_BEST_RHO] = _relative(pos, rot, tols, norm)
+    state[S_BEST_RHO] = _relative(pos, rot, tols, params[P_NORM])
     state[S_BEST_INDEX] = 0.0
     state[S_POS], state[S_ROT] = pos, rot
     state[S_REACHED] = 0.0
     state[S_BEST_POS], state[S_BEST_ROT] = pos, rot
+    state[S_START_POS], state[S_START_ROT] = pos, rot
 
 
 @njit(cache=True, fastmath=False)
-def _advance(k: int, q: Array, action: F32, target: Array, constant: Array, theta: Array, d: Array,
-             two_r: Array, theta_off: Array, prismatic: Array, tool_length: float, lower: Array, upper: Array,
-             eps: Array, params: Array, tols: Array, e: Array, obs: F32, path: Array, state: Array) -> bool:
-    """One policy step ``k`` from the action; returns True when reached (on goal ``on_goal_num`` times).
-
-    params: step_scale_position_mm, step_scale_orientation_deg, adaptive (0/1), gain (0/1), gain_min,
-    on_goal_num, best_effort_norm, cancellation_scale (0: none). tols: reach tolerance mm, deg;
-    observed tolerance mm, deg; the relative error's scales mm, deg, at the reach tolerance (the
-    best-effort pick), then at the observed one (the ``descent`` observation and its σ).
-    """
+def advance(k: int, q: Array, action: F32, target: Array, chain: Array, params: Array, tols: Array, e: Array,
+            obs: F32, path: Array, state: Array) -> bool:
+    """Policy step ``k`` (from 1) from ``action`` (1, J or J + 1) float32: ``q`` (J,) moved in place and
+    stored in ``path[k]``, measured, the state updated and, unless reached, the next observation
+    written; returns True when reached (on goal ``on_goal_num`` times in a row)."""
     dof = q.shape[0]
     scale = 1.0
-    if params[2] > 0.5:
-        ratio = max(state[S_POS] / params[0], state[S_ROT] / params[1])
+    if params[P_ADAPTIVE] > 0.5:
+        ratio = max(state[S_POS] / params[P_SCALE_MM], state[S_ROT] / params[P_SCALE_DEG])
         scale = min(ratio, 1.0)
-    if params[7] > 0.0:  # cancellation_scale: the step shrinks where the two errors pull apart
-        scale = scale * min(state[S_SIGMA] / params[7], 1.0)
+    if params[P_CANCELLATION] > 0.0:  # the step shrinks where the two errors pull apart
+        scale = scale * min(state[S_SIGMA] / params[P_CANCELLATION], 1.0)
     a = np.empty(action.shape[1])
     for i in range(action.shape[1]):
         v = float(action[0, i])
         if not math.isfinite(v):
             v = 0.0
         a[i] = min(max(v, -1.0), 1.0)
-    if params[3] > 0.5:
-        scale = scale * params[4] ** (0.5 * (1.0 - a[dof]))
+    if params[P_GAIN] > 0.5:
+        scale = scale * params[P_GAIN_MIN] ** (0.5 * (1.0 - a[dof]))
     for j in range(dof):
-        qj = q[j] + a[j] * eps[j] * scale
-        q[j] = min(max(qj, lower[j]), upper[j])
+        qj = q[j] + a[j] * params[P_STEP + j] * scale
+        q[j] = min(max(qj, chain[C_LOWER, j]), chain[C_UPPER, j])
     tip = np.empty((4, 4))
     frames = np.empty((dof, 4, 4))
-    pos, rot = _measure(q, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, tip, frames)
+    pos, rot = _measure(q, target, chain, e, tip, frames)
     state[S_POS], state[S_ROT] = pos, rot
     for j in range(dof):
         path[k, j] = q[j]
-    on_goal = pos <= tols[0] and rot <= tols[1]
+    on_goal = pos <= tols[T_REACH_MM] and rot <= tols[T_REACH_DEG]
     state[S_COUNT] = state[S_COUNT] + 1.0 if on_goal else 0.0
-    rho = _relative(pos, rot, tols, params[6])
-    if rho < state[S_BEST_RHO] or state[S_COUNT] >= params[5]:
+    rho = _relative(pos, rot, tols, params[P_NORM])
+    reached = state[S_COUNT] >= params[P_ON_GOAL_NUM]
+    if rho < state[S_BEST_RHO] or reached:
         state[S_BEST_RHO] = rho
         state[S_BEST_INDEX] = k
         state[S_BEST_POS], state[S_BEST_ROT] = pos, rot
-    if state[S_COUNT] >= params[5]:
+    if reached:
         state[S_REACHED] = 1.0
         return True
-    desc = _descent_of(q, e, tip, frames, two_r, prismatic, theta, lower, upper, eps, tols, params[6], obs, state)
-    _observe(q, e, pos, rot, pos <= tols[2] and rot <= tols[3], tols[2], tols[3], lower, upper, desc, obs)
+    _next_observation(q, e, pos, rot, tip, frames, chain, params, tols, obs, state)
     return False
 
 
 @njit(cache=True, fastmath=False)
-def _polish(q: Array, target: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_off: Array,
-            prismatic: Array, tool_length: float, lower: Array, upper: Array, weight: float, norm: float,
-            damping: float, max_iterations: int, stop_mm: float, stop_rad: float) -> int:
-    """Bounded damped Gauss-Newton on ``x^k + y^k`` from ``q`` (in place); returns iterations.
+def polish(q: Array, target: Array, chain: Array, weight: float, norm: float, damping: float, max_iterations: int,
+           stop_mm: float, stop_rad: float) -> int:
+    """Bounded damped Gauss-Newton on ``x^k + y^k`` from ``q`` (J,) (in place) toward ``target`` (4, 4);
+    returns the iterations taken (at most ``max_iterations``).
 
-    ``x = ‖e_p‖`` (mm), ``y = weight·‖e_r‖`` (``weight`` mm per rad), ``k = norm``. Each iteration is a
-    Gauss-Newton step ``Δq = (JᵀWJ + λ²I)⁻¹JᵀWe`` with row weights that make ``eᵀWe = x^k + y^k`` at the
-    current error (iteratively reweighted least squares; plain weighted least squares at ``k = 2``).
-    A joint at a limit that the step would push further out is held there (an active bound), the
-    step is clamped to the limits and halved up to eleven times until it lowers the cost (a best effort
-    against the limits can need that many); when none does, it ends. So the cost never rises, and a
-    best effort against the limits converges to the bounded optimum as a reach does to ~1e-9 mm.
+    ``x = ‖e_p‖`` (mm), ``y = weight·‖e_r‖`` (``weight`` mm per rad), ``k = norm``; ``damping`` λ (mm);
+    it stops once ``‖e_p‖ <= stop_mm`` and ``‖e_r‖ <= stop_rad``. Each iteration is a Gauss-Newton
+    step ``Δq = (JᵀWJ + λ²I)⁻¹JᵀWe`` with row weights that make ``eᵀWe = x^k + y^k`` at the current
+    error (iteratively reweighted least squares; plain weighted least squares at ``k = 2``). A joint at
+    a limit that the step would push further out is held there (an active bound), the step is clamped
+    to the limits and halved up to eleven times until it lowers the cost (a best effort against the
+    limits can need that many); when none does, it ends. So the cost never rises, and a best effort
+    against the limits converges to the bounded optimum as a reach does to ~1e-9 mm.
     """
     dof = q.shape[0]
     e = np.empty(6)
     tip = np.empty((4, 4))
     frames = np.empty((dof, 4, 4))
     trial = q.copy()
-    _measure(q, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, tip, frames)
+    _measure(q, target, chain, e, tip, frames)
     cost = _k_cost(e, weight, norm)
     done = 0
     for _ in range(max_iterations):
@@ -350,7 +435,7 @@ def _polish(q: Array, target: Array, constant: Array, theta: Array, d: Array, tw
         rot = math.sqrt(e[3] ** 2 + e[4] ** 2 + e[5] ** 2)
         if pos <= stop_mm and rot <= stop_rad:
             break
-        J = _jacobian(q, tip, frames, two_r, prismatic, theta)
+        J = _jacobian(q, tip, frames, chain)
         A = np.zeros((dof, dof))
         b = np.zeros(dof)
         w_pos, w_rot = 1.0, weight
@@ -366,7 +451,7 @@ def _polish(q: Array, target: Array, constant: Array, theta: Array, d: Array, tw
         for i in range(dof):
             A[i, i] += damping * damping
         for i in range(dof):  # active bounds: this joint stays where it is
-            if (q[i] <= lower[i] and b[i] < 0.0) or (q[i] >= upper[i] and b[i] > 0.0):
+            if (q[i] <= chain[C_LOWER, i] and b[i] < 0.0) or (q[i] >= chain[C_UPPER, i] and b[i] > 0.0):
                 for k in range(dof):
                     A[i, k] = 0.0
                     A[k, i] = 0.0
@@ -378,8 +463,8 @@ def _polish(q: Array, target: Array, constant: Array, theta: Array, d: Array, tw
         new_cost = cost
         for _try in range(12):
             for j in range(dof):
-                trial[j] = min(max(q[j] + scale * dq[j], lower[j]), upper[j])
-            _measure(trial, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, tip, frames)
+                trial[j] = min(max(q[j] + scale * dq[j], chain[C_LOWER, j]), chain[C_UPPER, j])
+            _measure(trial, target, chain, e, tip, frames)
             new_cost = _k_cost(e, weight, norm)
             if new_cost < cost:
                 improved = True
@@ -395,7 +480,7 @@ def _polish(q: Array, target: Array, constant: Array, theta: Array, d: Array, tw
 
 @njit(cache=True, fastmath=False)
 def _k_cost(e: Array, weight: float, norm: float) -> float:
-    """``x^k + y^k``, ``x = ‖e_p‖``, ``y = weight·‖e_r‖``: what :func:`_polish` lowers."""
+    """``x^k + y^k``, ``x = ‖e_p‖``, ``y = weight·‖e_r‖``: what :func:`polish` lowers."""
     x2 = e[0] ** 2 + e[1] ** 2 + e[2] ** 2
     y2 = weight * weight * (e[3] ** 2 + e[4] ** 2 + e[5] ** 2)
     if norm == 2.0:
@@ -404,21 +489,22 @@ def _k_cost(e: Array, weight: float, norm: float) -> float:
 
 
 @njit(cache=True, fastmath=False)
-def _jacobian(q: Array, tip: Array, frames: Array, two_r: Array, prismatic: Array, theta: Array) -> Array:
+def _jacobian(q: Array, tip: Array, frames: Array, chain: Array) -> Array:
     """Geometric Jacobian (6, J) from the frames of :func:`_tip` (as Instrument.fk_and_jacobian)."""
     dof = q.shape[0]
     J = np.zeros((6, dof))
     for j in range(dof):
         z = frames[j, :3, 2]
         o = frames[j, :3, 3]
-        if prismatic[j] > 0.5:
+        if chain[C_PRISMATIC, j] > 0.5:
             for i in range(3):
                 J[i, j] = z[i]
             continue
         lever = np.empty(3)
-        if two_r[j] > 0.0:
-            half = theta[j] + 0.5 * q[j]
-            tx, ty = two_r[j] * math.cos(half), two_r[j] * math.sin(half)
+        two_r = chain[C_TWO_R, j]
+        if two_r > 0.0:
+            half = chain[C_THETA, j] + 0.5 * q[j]
+            tx, ty = two_r * math.cos(half), two_r * math.sin(half)
             for i in range(3):
                 centre = o[i] + frames[j, i, 0] * tx + frames[j, i, 1] * ty
                 lever[i] = 0.5 * ((tip[i, 3] - o[i]) + (tip[i, 3] - centre))
@@ -431,13 +517,3 @@ def _jacobian(q: Array, tip: Array, frames: Array, two_r: Array, prismatic: Arra
         for i in range(3):
             J[3 + i, j] = z[i]
     return J
-
-
-@njit(cache=True, fastmath=False)
-def _errors_of(q: Array, target: Array, constant: Array, theta: Array, d: Array, two_r: Array, theta_off: Array,
-               prismatic: Array, tool_length: float) -> tuple[float, float]:
-    e = np.empty(6)
-    return _measure(q, target, constant, theta, d, two_r, theta_off, prismatic, tool_length, e, np.empty((4, 4)),
-                    np.empty((q.shape[0], 4, 4)))
-
-

@@ -31,22 +31,36 @@ from service.core.rotations import rotvec_from_matrix
 Array = NDArray[np.float64]
 
 
+class FieldError(ValueError):
+    """A value a check refused, naming it: ``str()`` is ``"<field>: <problem>"``.
+
+    Callers that must say which input was wrong (the wire decoder) read the attributes, not the text.
+
+    :param field: the value's name as the caller gave it, with an index where one part is wrong (``matrix[3]``).
+    :param problem: what is wrong, with what was received and what was expected.
+    """
+
+    def __init__(self, field: str, problem: str) -> None:
+        super().__init__(f"{field}: {problem}")
+        self.field, self.problem = field, problem
+
+
 def check_finite_array(value: object, name: str, shape_tail: tuple[int, ...], batch: bool = True) -> Array:
     """``value`` as a float64 array of shape ``shape_tail`` or ``(N, *shape_tail)``, all finite.
 
-    :raises ValueError: saying what was received and what was expected.
+    :raises FieldError: (a ValueError) named ``name``, saying what was received and what was expected.
     """
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name}: expected numbers of shape {shape_tail}, got {value!r} ({exc})") from None
+        raise FieldError(name, f"expected numbers of shape {shape_tail}, got {value!r} ({exc})") from None
     ok_shape = arr.shape == shape_tail or (batch and arr.ndim == len(shape_tail) + 1 and arr.shape[1:] == shape_tail)
     if not ok_shape:
         expected = f"{shape_tail} or (N, {', '.join(map(str, shape_tail))})" if batch else f"{shape_tail}"
-        raise ValueError(f"{name}: expected shape {expected}, got {arr.shape}")
+        raise FieldError(name, f"expected shape {expected}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         bad = np.argwhere(~np.isfinite(arr))[0].tolist()
-        raise ValueError(f"{name}: expected finite values, got {arr[tuple(bad)]} at index {bad}")
+        raise FieldError(name, f"expected finite values, got {arr[tuple(bad)]} at index {bad}")
     return arr
 
 
@@ -103,6 +117,12 @@ class Instrument:
     @classmethod
     def from_file(cls, path: str | Path) -> Instrument:
         return cls(load_description(path))
+
+    @property
+    def chain(self) -> _Chain:
+        """The description as per-joint arrays ``(J,)`` (mm, rad), the numbers every kinematics here uses;
+        read, never written (:func:`service.core.kernels.chain_array` copies them for the compiled kernels)."""
+        return self._chain
 
     # -- kinematics ---------------------------------------------------------------------------------
 
@@ -244,17 +264,18 @@ def orientation_error_deg(base2tip: Array, base2target: Array) -> Array:
 def check_transform(value: object, name: str = "T", batch: bool = True, atol: float = 1e-6) -> Array:
     """``value`` as a homogeneous transform ``(4, 4)`` (or ``(N, 4, 4)``): finite, rotation proper.
 
-    :raises ValueError: on a wrong shape, a non-finite value, a rotation that is not orthonormal
-        with determinant +1 (within ``atol``), or a last row other than ``0 0 0 1``.
+    :raises FieldError: (a ValueError) named ``name`` (``name[3]`` for the last row) on a wrong shape, a
+        non-finite value, a rotation that is not orthonormal with determinant +1 (within ``atol``), or a
+        last row other than ``0 0 0 1``.
     """
     T = check_finite_array(value, name, (4, 4), batch=batch)
     R = T[..., :3, :3]
     ortho = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max()
     if ortho > atol:
-        raise ValueError(f"{name}: rotation part is not orthonormal (max |R·Rᵀ - I| = {ortho:.3g} > {atol})")
+        raise FieldError(name, f"rotation part is not orthonormal (max |R·Rᵀ - I| = {ortho:.3g} > {atol})")
     det = np.linalg.det(R)
     if np.any(np.abs(det - 1.0) > atol):
-        raise ValueError(f"{name}: rotation part has determinant {np.min(det):.6g}, expected +1")
+        raise FieldError(name, f"rotation part has determinant {np.min(det):.6g}, expected +1")
     if np.abs(T[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max() > 0.0:
-        raise ValueError(f"{name}[3]: last row must be [0, 0, 0, 1], got {T[..., 3, :].tolist()}")
+        raise FieldError(f"{name}[3]", f"last row must be [0, 0, 0, 1], got {T[..., 3, :].tolist()}")
     return T

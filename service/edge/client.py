@@ -1,7 +1,8 @@
 """``endo-ik client``: publish or query one target and print the result and the joint commands.
 
 Also the ``health`` check the Docker image runs: the liveliness token is present and the
-instrument's status queryable answers (its worker is alive).
+instrument's status queryable answers (its worker is alive). The settings, :class:`ClientSettings`,
+live in :mod:`service.edge.config` beside the service's (the same defaults).
 """
 
 from __future__ import annotations
@@ -9,37 +10,26 @@ from __future__ import annotations
 import json
 import threading
 import time
-from dataclasses import dataclass
 from typing import Any
 
 import msgpack
 import zenoh
 
+from service.edge.config import ClientSettings
 from service.edge.wire import ENCODING, pack
 
+__all__ = ["ClientSettings", "ServiceUnreachable", "health", "solve"]
 
-@dataclass(frozen=True)
-class ClientSettings:
-    """:param connect: endpoints of the service (or a router). :param prefix, instrument: the keys."""
 
-    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
-    prefix: str = "endo/ik"
-    instrument: str = "left"
-    timeout_s: float = 5.0
-
-    def zenoh_config(self) -> zenoh.Config:
-        config = zenoh.Config()
-        config.insert_json5("mode", '"client"')
-        config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
-        config.insert_json5("scouting/multicast/enabled", "false")
-        return config
-
-    def key(self, kind: str) -> str:
-        return f"{self.prefix}/{self.instrument}/{kind}"
+class ServiceUnreachable(ConnectionError):
+    """No Zenoh session could be opened to the service's endpoints."""
 
 
 def solve(settings: ClientSettings, request: dict[str, Any], query: bool) -> tuple[dict[str, Any] | None, list[dict]]:
-    """Send ``request`` (a TargetPose map); returns the IKResult (``None`` on time-out) and the commands seen."""
+    """Send ``request`` (a TargetPose map); returns the IKResult (``None`` on time-out) and the commands seen.
+
+    :raises ServiceUnreachable: when no session to ``settings.connect`` opens.
+    """
     commands: list[dict[str, Any]] = []
     results: list[dict[str, Any]] = []
     done = threading.Event()
@@ -58,7 +48,7 @@ def solve(settings: ClientSettings, request: dict[str, Any], query: bool) -> tup
     try:
         session_cm = zenoh.open(settings.zenoh_config())
     except zenoh.ZError as err:
-        raise SystemExit(f"client: cannot reach the service at {list(settings.connect)}: {err}") from None
+        raise ServiceUnreachable(f"cannot reach the service at {list(settings.connect)}: {err}") from None
     with session_cm as session:
         session.declare_subscriber(settings.key("joints"), on_joints)
         session.declare_subscriber(settings.key("result"), on_result)

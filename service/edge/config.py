@@ -1,95 +1,262 @@
-"""The service's configuration: frozen dataclasses built once at start-up (from the command line) and passed down."""
+"""The service's configuration: frozen dataclasses built once at start-up and passed down.
+
+:class:`ServiceConfig` is everything ``endo-ik serve`` needs: the key prefix, one
+:class:`InstrumentSettings` per instrument, the :class:`ZenohSettings`, the :class:`RecorderConfig`,
+the live viewer channels and the summary period. It is built from its defaults, then a settings file
+(``endo-ik serve --settings FILE.json``, :meth:`ServiceConfig.from_file`), then the command line's
+options on top. The file is the JSON form of :meth:`ServiceConfig.to_dict` (the same JSON the
+recordings keep in their ``endo_ik`` metadata, ``configuration``); it names only what differs from
+the defaults, refuses unknown keys, and its relative paths are relative to the file's folder.
+
+The defaults of the command line (``endo-ik serve``, ``client``, ``health``) are the defaults here.
+"""
 
 from __future__ import annotations
 
 import json
+import math
 import os
-from dataclasses import dataclass, field
+import types
+import typing
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
+from service.edge.zenoh_config import MODES, client_config, zenoh_config
+
+DEFAULT_PREFIX = "endo/ik"
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+DEFAULT_INSTRUMENT = "left"
+DEFAULT_RECORDINGS = Path("recordings")
+RECORDINGS_ENV = "ENDO_IK_RECORDINGS"  # the recordings folder when neither the file nor --recordings names one
+ZENOH_CONFIG_ENV = "ZENOH_CONFIG"  # Zenoh's own convention: its JSON5 file, when none is named
+VIZ_MODES = ("final", "steps", "off")  # Foxglove channels: per request, every command, none
+
+
+class SettingsError(ValueError):
+    """A configuration that cannot be served: the message names the setting and what was expected."""
+
+
+def default_recordings() -> Path:
+    return Path(os.environ.get(RECORDINGS_ENV) or DEFAULT_RECORDINGS)
+
+
+def default_zenoh_config_file() -> Path | None:
+    return Path(os.environ[ZENOH_CONFIG_ENV]) if os.environ.get(ZENOH_CONFIG_ENV) else None
+
+
+def _check_name(name: str, where: str) -> None:
+    if not name or not all(c.isalnum() or c in "_-" for c in name):
+        raise SettingsError(f"{where}: expected a name of letters, digits, _ or - (one key chunk), got {name!r}")
 
 
 @dataclass(frozen=True)
 class ZenohSettings:
-    """:param mode: peer, client or router. :param listen, connect: endpoints (``tcp/host:port``).
-    :param config_file: a Zenoh JSON5 file applied first. :param scout: allow multicast scouting."""
+    """:param mode: peer, client or router. :param listen: endpoints (``tcp/host:port``); ``None``:
+    :data:`DEFAULT_LISTEN`, or the config file's own when ``config_file`` is given. :param connect:
+    endpoints to connect to. :param config_file: a Zenoh JSON5 file applied first (default
+    ``$ZENOH_CONFIG``). :param scout: allow multicast scouting."""
 
     mode: str = "peer"
-    listen: tuple[str, ...] = (DEFAULT_LISTEN,)
+    listen: tuple[str, ...] | None = None
     connect: tuple[str, ...] = ()
-    config_file: Path | None = None
+    config_file: Path | None = field(default_factory=default_zenoh_config_file)
     scout: bool = False
 
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise SettingsError(f"zenoh.mode: expected one of {', '.join(MODES)}, got {self.mode!r}")
+
+    @property
+    def listen_endpoints(self) -> tuple[str, ...]:
+        if self.listen is not None:
+            return self.listen
+        return () if self.config_file is not None else (DEFAULT_LISTEN,)
+
     def build(self) -> zenoh.Config:
-        if self.mode not in ("peer", "client", "router"):
-            raise ValueError(f"--mode: expected peer, client or router, got {self.mode!r}")
-        config = zenoh.Config.from_file(str(self.config_file)) if self.config_file else zenoh.Config()
-        config.insert_json5("mode", json.dumps(self.mode))
-        if self.listen and self.mode != "client":
-            config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
-        if self.connect:
-            config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
-        config.insert_json5("scouting/multicast/enabled", json.dumps(self.scout))
-        return config
+        return zenoh_config(self.mode, self.listen_endpoints, self.connect, self.config_file, self.scout)
 
 
 @dataclass(frozen=True)
-class InstrumentSpec:
-    """An instrument to serve: its id and its model (``None``: the shipped one)."""
+class RecorderConfig:
+    """:param folder: where files go (default ``$ENDO_IK_RECORDINGS`` or ``recordings``). :param max_bytes:
+    rotate past this size. :param max_seconds: rotate past this age. :param flush_seconds: close and
+    write the open chunk this often (bounds crash loss)."""
+
+    folder: Path = field(default_factory=default_recordings)
+    max_bytes: int = 256 * 1024 * 1024
+    max_seconds: float = 3600.0
+    flush_seconds: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("max_bytes", "max_seconds", "flush_seconds"):
+            if not getattr(self, name) > 0:
+                raise SettingsError(f"recorder.{name}: expected a positive number, got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True)
+class InstrumentSettings:
+    """An instrument to serve.
+
+    :param name: instrument id in the keys. :param model: its ONNX policy (``None``: the shipped one).
+    :param polish: polish its reached solves and best efforts (the opt-in polish).
+    :param near_position_mm, near_orientation_deg: a target this close to the current tip is commanded
+        as its final q only (else the path's steps, then the final one).
+    :param home_q: the configuration assumed commanded before the first request (mm, then rad).
+    """
 
     name: str
     model: Path | None = None
     polish: bool = False
+    near_position_mm: float = 1.0
+    near_orientation_deg: float = 1.0
+    home_q: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        _check_name(self.name, "instrument name")
+        for name in ("near_position_mm", "near_orientation_deg"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise SettingsError(f"instrument {self.name!r}: {name}: expected a finite number >= 0, got {value!r}")
+        if not all(math.isfinite(v) for v in self.home_q):
+            raise SettingsError(f"instrument {self.name!r}: home_q: expected finite numbers, got {list(self.home_q)}")
 
     @classmethod
-    def parse(cls, text: str) -> InstrumentSpec:
-        """``NAME`` or ``NAME=MODEL.onnx``; NAME is one key chunk (letters, digits, ``_``, ``-``)."""
+    def parse(cls, text: str) -> InstrumentSettings:
+        """``NAME`` or ``NAME=MODEL.onnx`` (the command line's ``--instrument``)."""
         name, _, model = text.partition("=")
-        if not name or not all(c.isalnum() or c in "_-" for c in name):
-            raise ValueError(
-                f"--instrument: expected NAME or NAME=MODEL with NAME of letters, digits, _ or -, got {text!r}"
-            )
+        _check_name(name, f"--instrument {text!r}: NAME or NAME=MODEL")
         return cls(name, Path(model) if model else None)
 
 
 @dataclass(frozen=True)
 class ServiceConfig:
-    """Everything ``serve`` needs, built once from the command line."""
+    """Everything ``serve`` needs. :param prefix: the keys' prefix. :param instruments: what is served.
+    :param zenoh: the session. :param recorder: the MCAP files. :param summary_seconds: log a summary per
+    instrument this often. :param instrument_description: the instrument JSON (``None``: the shipped one).
+    :param viz: Foxglove channels: ``final`` (per request), ``steps`` (every command) or ``off``."""
 
-    prefix: str = "endo/ik"
-    instruments: tuple[InstrumentSpec, ...] = (InstrumentSpec("left"),)
-    recordings: Path = Path("recordings")
+    prefix: str = DEFAULT_PREFIX
+    instruments: tuple[InstrumentSettings, ...] = (InstrumentSettings(DEFAULT_INSTRUMENT),)
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
-    rotate_bytes: int = 256 * 1024 * 1024
-    rotate_seconds: float = 3600.0
-    flush_seconds: float = 1.0
+    recorder: RecorderConfig = field(default_factory=RecorderConfig)
     summary_seconds: float = 10.0
     instrument_description: Path | None = None
-    viz: str = "off"  # Foxglove channels: "final" (per request), "steps" (every command), "off"
+    viz: str = "off"
 
     def __post_init__(self) -> None:
         if not self.prefix or self.prefix.startswith("/") or self.prefix.endswith("/") or any(
             c in self.prefix for c in "*$?#"
         ):
-            raise ValueError(f"--prefix: expected a key expression like endo/ik, got {self.prefix!r}")
+            raise SettingsError(f"prefix: expected a key expression like {DEFAULT_PREFIX}, got {self.prefix!r}")
         names = [i.name for i in self.instruments]
+        if not names:
+            raise SettingsError("instruments: expected at least one")
         if len(set(names)) != len(names):
-            raise ValueError(f"--instrument: each instrument once, got {names}")
+            raise SettingsError(f"instruments: each instrument once, got {names}")
+        if self.viz not in VIZ_MODES:
+            raise SettingsError(f"viz: expected one of {', '.join(VIZ_MODES)}, got {self.viz!r}")
+        if not self.summary_seconds > 0:
+            raise SettingsError(f"summary_seconds: expected a positive number, got {self.summary_seconds!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON form (paths as strings): what a settings file holds, and what :meth:`from_dict` reads."""
+        plain: dict[str, Any] = json.loads(json.dumps(asdict(self), default=str))
+        return plain
+
+    @classmethod
+    def from_dict(cls, raw: Any, base: Path | None = None) -> ServiceConfig:
+        """A configuration from its JSON form; only what differs from the defaults need be given.
+
+        :param base: the folder relative paths are relative to (``None``: as given).
+        :raises SettingsError: on an unknown key, a value of the wrong type or an invalid setting.
+        """
+        config: ServiceConfig = _build(cls, raw, "settings", base)
+        return config
+
+    @classmethod
+    def from_file(cls, path: Path) -> ServiceConfig:
+        """Read a settings file (JSON); relative paths in it are relative to its folder."""
+        try:
+            raw = json.loads(path.read_text())
+        except OSError as err:
+            raise SettingsError(f"settings file {path}: {err.strerror or err}") from None
+        except json.JSONDecodeError as err:
+            raise SettingsError(f"settings file {path}: not JSON: {err}") from None
+        try:
+            return cls.from_dict(raw, base=path.parent)
+        except SettingsError as err:
+            raise SettingsError(f"{path}: {err}") from None
 
 
 @dataclass(frozen=True)
-class InstrumentSettings:
-    """:param name: instrument id in the keys. :param near_position_mm, near_orientation_deg: a target this close
-    to the current tip is commanded as its final q only (else the path's steps, then the final one)."""
+class ClientSettings:
+    """A client of the service (``endo-ik client``, ``endo-ik health``). :param connect: endpoints of the
+    service (or a router). :param prefix, instrument: the keys. :param timeout_s: how long to wait."""
 
-    name: str
-    near_position_mm: float = 1.0
-    near_orientation_deg: float = 1.0
-    home_q: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    connect: tuple[str, ...] = (DEFAULT_LISTEN,)
+    prefix: str = DEFAULT_PREFIX
+    instrument: str = DEFAULT_INSTRUMENT
+    timeout_s: float = 5.0
+
+    def zenoh_config(self) -> zenoh.Config:
+        return client_config(self.connect)
+
+    def key(self, kind: str) -> str:
+        return f"{self.prefix}/{self.instrument}/{kind}"
 
 
-def default_recordings() -> Path:
-    return Path(os.environ.get("ENDO_IK_RECORDINGS", "recordings"))
+def _build(cls: Any, raw: Any, where: str, base: Path | None) -> Any:
+    if not isinstance(raw, dict):
+        raise SettingsError(f"{where}: expected an object, got {raw!r}")
+    known = {f.name: f for f in fields(cls)}
+    for key in raw:
+        if key not in known:
+            raise SettingsError(f"{where}: unknown key {key!r}; known: {', '.join(known)}")
+    hints = typing.get_type_hints(cls)
+    kwargs = {name: _value(hints[name], value, f"{where}.{name}", base) for name, value in raw.items()}
+    missing = [f.name for f in known.values()
+               if f.name not in kwargs and f.default is MISSING and f.default_factory is MISSING]
+    if missing:
+        raise SettingsError(f"{where}: missing key {missing[0]!r}")
+    return cls(**kwargs)
+
+
+def _value(hint: Any, value: Any, where: str, base: Path | None) -> Any:
+    """``value`` (from JSON) as the type ``hint`` says, or a :class:`SettingsError` naming ``where``."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (types.UnionType, typing.Union):  # X | None
+        if value is None and type(None) in args:
+            return None
+        (hint,) = [a for a in args if a is not type(None)]
+        return _value(hint, value, where, base)
+    if is_dataclass(hint):
+        return _build(hint, value, where, base)
+    if origin is tuple:
+        if not isinstance(value, list):
+            raise SettingsError(f"{where}: expected a list, got {value!r}")
+        return tuple(_value(args[0], v, f"{where}[{i}]", base) for i, v in enumerate(value))
+    if hint is Path:
+        if not isinstance(value, str) or not value:
+            raise SettingsError(f"{where}: expected a path (a string), got {value!r}")
+        path = Path(value).expanduser()
+        return base / path if base is not None and not path.is_absolute() else path
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise SettingsError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise SettingsError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise SettingsError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise SettingsError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise TypeError(f"{where}: no reader for {hint!r}")  # a new field type: teach _value

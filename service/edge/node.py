@@ -1,4 +1,8 @@
-"""The Zenoh node: per instrument, targets and queries in, joint commands and results out, all recorded.
+"""The Zenoh node: per instrument, its keys, its two workers and conflation; the rules are the handler's.
+
+Each request goes to :class:`~service.edge.handler.RequestHandler`, which returns an ``Outcome``; the node
+applies it (state, counters), publishes its joint commands then its result (and replies to a query),
+then writes its records: what reaches the robot goes first, the recording after.
 
 Threads, per instrument: the **target worker** blocks in Zenoh's own FIFO channel of the target
 subscriber (no Python runs on Zenoh's threads for a target, and no hand-off in between: measured
@@ -16,53 +20,23 @@ import logging
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import zenoh
 
 from service.edge.config import InstrumentSettings
+from service.edge.counters import Count, Counters, Tally
 from service.edge.foxglove import LiveViz, VizJob
+from service.edge.handler import InstrumentState, Outcome, RequestHandler, conflate
+from service.edge.messages import status_reply
 from service.edge.recorder import Recorder
-from service.edge.wire import (
-    ENCODING,
-    TargetRequest,
-    WireError,
-    Workspace,
-    decode_joint_state,
-    decode_target,
-    floats,
-    pack,
-    request_id_of,
-    unpack,
-)
+from service.edge.wire import ENCODING, WireError, Workspace, decode_joint_state
 from service.solvers.policy import PolicySolver
-from service.solvers.result import SolveResult, Tolerance
 
 log = logging.getLogger("endo_ik.node")
 MAX_PENDING_QUERIES = 64
 TARGET_CHANNEL = 4096  # targets Zenoh holds for the worker, drained at each wake; if full, Zenoh's reception waits
-
-
-@dataclass
-class Counters:
-    requests: int = 0
-    reached: int = 0
-    unreachable: int = 0
-    failed: int = 0
-    rejected: int = 0
-    dropped: int = 0
-    commands: int = 0
-    solve_us: list[float] = field(default_factory=list)
-
-    def as_dict(self) -> dict[str, Any]:
-        times = np.array(self.solve_us) if self.solve_us else np.zeros(1)
-        return {
-            "requests": self.requests, "reached": self.reached, "unreachable": self.unreachable, "failed": self.failed,
-            "rejected": self.rejected, "dropped": self.dropped, "commands": self.commands,
-            "solve_us_p50": float(np.percentile(times, 50)), "solve_us_p99": float(np.percentile(times, 99)),
-        }
 
 
 @dataclass
@@ -76,7 +50,7 @@ class _Pending:
 
 
 class InstrumentNode:
-    """One instrument's keys, state and worker. Start with :meth:`start`, stop with :meth:`close`."""
+    """One instrument's keys, state and workers. Start with :meth:`start`, stop with :meth:`close`."""
 
     def __init__(
         self, settings: InstrumentSettings, solver: PolicySolver, session: zenoh.Session, prefix: str,
@@ -86,21 +60,29 @@ class InstrumentNode:
         self.viz = viz
         self.name = settings.name
         self.instrument = solver.instrument
-        self.workspace = Workspace.of(self.instrument)
+        self.handler = RequestHandler(solver, settings, Workspace.of(self.instrument))
         self.keys = {k: f"{prefix}/{self.name}/{k}" for k in
                      ("target", "solve", "joints", "result", "joint_state", "alive", "status", "ping")}
         self._sequence = sequence
-        self._cv = threading.Condition()
+        self._cv = threading.Condition()  # guards the query queue, the stop flag and the state
         self._busy = threading.Lock()  # one solve at a time, across both workers
         self._queries: deque[_Pending] = deque()
         self._stop = False
-        self.last_commanded = np.array(settings.home_q, dtype=np.float64)
-        self.measured: np.ndarray | None = None
-        self.counters = Counters()
-        self._window = Counters()
+        self._state = InstrumentState.home(settings)
+        self._tally = Tally()
         self._entities: list[Any] = []
         self._workers = [threading.Thread(target=self._run_targets, name=f"targets-{self.name}", daemon=True),
                          threading.Thread(target=self._run_queries, name=f"queries-{self.name}", daemon=True)]
+
+    @property
+    def counters(self) -> Counters:
+        """The totals since start (the ``…/status`` payload)."""
+        return self._tally.totals
+
+    @property
+    def state(self) -> InstrumentState:
+        with self._cv:
+            return self._state
 
     # -- Zenoh side -------------------------------------------------------------------------------
 
@@ -147,13 +129,15 @@ class InstrumentNode:
     def _enqueue_query(self, item: _Pending) -> None:
         with self._cv:
             if len(self._queries) >= MAX_PENDING_QUERIES:
-                busy = f"busy: {MAX_PENDING_QUERIES} queries already waiting on {self.name}"
                 assert item.query is not None
-                item.query.reply_err(pack(self._rejection(None, busy)), encoding=ENCODING)
+                outcome = self.handler.busy(self.keys[item.source],
+                                            f"busy: {MAX_PENDING_QUERIES} queries already waiting on {self.name}")
+                assert outcome.result is not None
+                item.query.reply_err(outcome.result.data, encoding=ENCODING)
                 item.query.drop()
-                if item.source == "solve":
-                    self._record_request(item)
-                    self._record_rejected(item, None, WireError("payload", busy))
+                if item.source == "solve":  # a refused status query is answered, not counted or recorded
+                    self._tally.add(outcome.count)
+                    self._record(item, outcome)
                 return
             self._queries.append(item)
             self._cv.notify()
@@ -163,15 +147,17 @@ class InstrumentNode:
         try:
             q = decode_joint_state(payload, self.instrument)
             with self._cv:
-                self.measured = q
+                self._state = self._state.with_measured(q)
         except WireError as err:
             item = _Pending(self._sequence.next(), payload, time.time_ns(), "joint_state")
-            self._record_rejected(item, None, err, key=self.keys["joint_state"], include_payload=True)
+            outcome = self.handler.refuse_joint_state(payload, err, self.keys["joint_state"])
+            self._tally.add(outcome.count)
+            self._write(item, outcome)
             log.warning("%s: joint_state refused: %s", self.name, err)
         except Exception:
             log.exception("%s: joint_state callback failed", self.name)
 
-    # -- worker -----------------------------------------------------------------------------------
+    # -- workers ----------------------------------------------------------------------------------
 
     def _run_targets(self) -> None:
         """Take the newest target Zenoh holds, solve it, record the ones it superseded; until closed."""
@@ -200,16 +186,14 @@ class InstrumentNode:
             for item in items:
                 self._record_request(item)
             return
-        newest, superseded = items[-1], items[:-1]
-        self.counters.dropped += len(superseded)  # counted now (status sees them), recorded once answered
-        self._window.dropped += len(superseded)
-        total = self.counters.dropped
+        by_sequence = {item.sequence: item for item in items}
+        batch = conflate(list(by_sequence), self._tally.dropped())  # only this worker drops: no race on the total
+        self._tally.add(batch.count)  # counted now (status sees them), recorded once the newest is answered
         with self._busy:
-            self._serve(newest)
-        for k, old in enumerate(superseded):
-            self._record_request(old)
-            self.recorder.write(self.name, "dropped", pack({
-                "superseded_by": newest.sequence, "dropped_total": total - len(superseded) + k + 1}), old.sequence)
+            self._serve(by_sequence[batch.newest])
+        for sequence, record in batch.dropped:
+            self._record_request(by_sequence[sequence])
+            self.recorder.write(self.name, record.kind, record.data, sequence)
 
     def _run_queries(self) -> None:
         while True:
@@ -236,7 +220,7 @@ class InstrumentNode:
             if item.source != "status":
                 self._record_request(item)
             if item.query is not None:
-                item.query.reply_err(pack(self._rejection(None, f"internal error: {exc}")), encoding=ENCODING)
+                item.query.reply_err(self.handler.rejection(f"internal error: {exc}").data, encoding=ENCODING)
         finally:
             if item.query is not None:
                 item.query.drop()
@@ -244,113 +228,51 @@ class InstrumentNode:
     def _handle(self, item: _Pending) -> None:
         if item.source == "status":
             assert item.query is not None
-            status = {"instrument": self.name, "model": self.solver.model_id, **self.counters.as_dict()}
-            item.query.reply(self.keys["status"], pack(status), encoding=ENCODING)
+            item.query.reply(self.keys["status"], status_reply(self.name, self.solver.model_id, self._tally.as_dict()),
+                             encoding=ENCODING)
             return
-        self.counters.requests += 1
-        self._window.requests += 1
-        key = self.keys[item.source]
+        with self._cv:
+            state = self._state
         try:
-            request = decode_target(item.payload, self.instrument, self.workspace)
-        except WireError as err:
-            rid = _safe_id(item.payload)
-            result = self._rejection(rid, str(err))
-            data = pack(result)
-            self._pub_result.put(data)
-            if item.query is not None:
-                item.query.reply_err(data, encoding=ENCODING)
-            self._record_request(item)
-            self._record_rejected(item, rid, err, key=key)
-            self.recorder.write(self.name, "result", data, item.sequence)
-            return
-        records: list[tuple[str, bytes]] = []
-        result = self._solve(request, item, records)
-        data = pack(result)
+            outcome = self.handler.answer(item.payload, item.source, self.keys[item.source], item.received_ns, state)
+        except Exception:
+            self._tally.add(Count(requests=1))  # a request all the same; _serve answers the error
+            raise
+        if outcome.commanded_q is not None:
+            with self._cv:
+                self._state = self._state.with_command(outcome.commanded_q)
+        self._tally.add(outcome.count)  # before the result goes out: a status query after it sees this request
+        self._send(item, outcome)
+        if outcome.alarm is not None:
+            log.error("%s: request %d %s", self.name, item.sequence, outcome.alarm)
+        if self.viz is not None and outcome.commands:
+            self.viz.submit(VizJob(self.name, item.sequence, outcome.base2target, outcome.request_id, outcome.sent))
+        # Recorded once everything is sent, off the path to the robot; all in this request's sequence.
+        self._record(item, outcome)
+
+    def _send(self, item: _Pending, outcome: Outcome) -> None:
+        """The joint commands, in order, then the result; to a query, the result as its reply."""
+        for command in outcome.commands:
+            self._pub_joints.put(command.data)
+        assert outcome.result is not None
+        data = outcome.result.data
         self._pub_result.put(data)
         if item.query is not None:
-            item.query.reply(self.keys["solve"], data, encoding=ENCODING)
-        # Recorded once everything is sent, off the path to the robot; all in this request's sequence.
+            if outcome.ok:
+                item.query.reply(self.keys["solve"], data, encoding=ENCODING)
+            else:
+                item.query.reply_err(data, encoding=ENCODING)
+
+    # -- recording --------------------------------------------------------------------------------
+
+    def _record(self, item: _Pending, outcome: Outcome) -> None:
+        """The request's bytes, then the outcome's records."""
         self._record_request(item)
-        for kind, record in records:
-            self.recorder.write(self.name, kind, record, item.sequence)
-        self.recorder.write(self.name, "result", data, item.sequence)
+        self._write(item, outcome)
 
-    def _start_state(self, request: TargetRequest) -> tuple[np.ndarray, str]:
-        if request.seed is not None:
-            return request.seed, "seed"
-        with self._cv:
-            measured = self.measured
-        if measured is not None:
-            return measured, "joint_state"
-        return self.last_commanded.copy(), "last_command"
-
-    def _solve(self, request: TargetRequest, item: _Pending, records: list[tuple[str, bytes]]) -> dict[str, Any]:
-        """Solve and command; the records to write (start, joint commands) are appended to ``records``."""
-        q_start, source = self._start_state(request)
-        tol = self.solver.tolerance
-        if request.tolerance is not None:  # a bound the request leaves out stays the model's
-            asked = request.tolerance
-            tol = Tolerance(tol.position_mm if asked.position_mm is None else asked.position_mm,
-                            tol.orientation_deg if asked.orientation_deg is None else asked.orientation_deg)
-        t0 = time.perf_counter_ns()
-        r = self.solver.solve(request.base2target, q_start, tolerance=tol)
-        solve_us = (time.perf_counter_ns() - t0) / 1e3
-        self.counters.solve_us.append(solve_us)
-        self._window.solve_us.append(solve_us)
-        if len(self.counters.solve_us) > 10_000:
-            del self.counters.solve_us[:5_000]
-        records.append(("start", pack({
-            "id": request.id, "q_start": floats(q_start), "start_source": source,
-            "tolerance": {"position_mm": tol.position_mm, "orientation_deg": tol.orientation_deg},
-            "allow_approximate": request.allow_approximate, "source": item.source, "received_ns": item.received_ns,
-        })))
-        commanded = self._command(request, r, q_start, item, records)
-        status = r.status
-        setattr(self.counters, status, getattr(self.counters, status) + 1)
-        setattr(self._window, status, getattr(self._window, status) + 1)
-        message = {
-            "reached": f"reached in {r.steps} steps",
-            "unreachable": (f"best effort after {r.steps} steps: {r.position_error_mm:.3g} mm, "
-                            f"{r.orientation_error_deg:.3g}° from the target; "
-                            + ("commanded (allow_approximate)" if commanded else "not commanded")),
-            "failed": "no usable solution; the instrument does not move",
-        }[status]
-        return {
-            "id": request.id, "status": status, "q": floats(r.q), "q_start": floats(q_start), "start_source": source,
-            "position_error_mm": r.position_error_mm, "orientation_error_deg": r.orientation_error_deg,
-            "steps": r.steps, "commanded": commanded, "solve_time_us": solve_us, "solver": r.solver,
-            "model": self.solver.model_id, "instrument": self.name, "message": message, "stamp_ns": time.time_ns(),
-        }
-
-    def _command(self, request: TargetRequest, r: SolveResult, q_start: np.ndarray, item: _Pending,
-                 records: list[tuple[str, bytes]]) -> bool:
-        """Publish the joint commands of a solve (their records appended); ``False`` when nothing may move."""
-        if r.status == "failed" or (r.status == "unreachable" and not request.allow_approximate):
-            return False
-        path = r.path
-        # The last line of defence: nothing non-finite or outside the limits leaves this process.
-        if not np.all(self.instrument.within_limits(path)):  # within_limits is False for NaN and inf
-            log.error("%s: request %d produced a path outside the limits; not commanded", self.name, item.sequence)
-            return False
-        pos, rot = self.solver.errors(q_start, request.base2target)
-        near = pos <= self.settings.near_position_mm and rot <= self.settings.near_orientation_deg
-        steps = [len(path) - 1] if near or len(path) == 1 else range(1, len(path))
-        last = len(path) - 1
-        rows = path.tolist()  # Python floats, one conversion for the whole path
-        sent = []
-        for k in steps:
-            stamp = time.time_ns()
-            data = pack({"id": request.id, "step": k, "q": rows[k], "final": k == last, "stamp_ns": stamp})
-            self._pub_joints.put(data)
-            records.append(("joints", data))
-            sent.append((k, path[k], stamp))
-        self.counters.commands += len(sent)
-        self.last_commanded = path[-1].copy()
-        if self.viz is not None:
-            self.viz.submit(VizJob(self.name, item.sequence, request.base2target, request.id, sent))
-        return True
-
-    # -- helpers ----------------------------------------------------------------------------------
+    def _write(self, item: _Pending, outcome: Outcome) -> None:
+        for record in outcome.records:
+            self.recorder.write(self.name, record.kind, record.data, item.sequence)
 
     def _record_request(self, item: _Pending) -> None:
         """The request's exact bytes, once (``request`` channel, ``source`` target|solve)."""
@@ -359,26 +281,9 @@ class InstrumentNode:
             self.recorder.write(self.name, "request", item.payload, item.sequence, source=item.source,
                                 log_time_ns=item.received_ns)
 
-    def _rejection(self, rid: str | int | None, message: str) -> dict[str, Any]:
-        return {
-            "id": rid, "status": "rejected", "q": None, "q_start": None, "start_source": None,
-            "position_error_mm": None, "orientation_error_deg": None, "steps": 0, "commanded": False,
-            "solve_time_us": 0.0, "solver": self.solver.name, "model": self.solver.model_id, "instrument": self.name,
-            "message": message, "stamp_ns": time.time_ns(),
-        }
-
-    def _record_rejected(self, item: _Pending, rid: str | int | None, err: WireError, key: str | None = None,
-                         include_payload: bool = False) -> None:
-        self.counters.rejected += 1
-        self._window.rejected += 1
-        record = {"id": rid, "key": key or self.keys["target"], "field": err.field, "problem": err.problem,
-                  "message": str(err), "payload": item.payload.hex() if include_payload else None}
-        self.recorder.write(self.name, "rejected", pack(record), item.sequence)
-
     def take_window(self) -> Counters:
         """The counters since the last call (for periodic log summaries)."""
-        window, self._window = self._window, Counters()
-        return window
+        return self._tally.take_window()
 
     def close(self) -> None:
         with self._cv:
@@ -404,15 +309,8 @@ class InstrumentNode:
             if item.source == "solve":
                 self._record_request(item)
             if item.query is not None:
-                item.query.reply_err(pack(self._rejection(None, "service stopping")), encoding=ENCODING)
+                item.query.reply_err(self.handler.rejection("service stopping").data, encoding=ENCODING)
                 item.query.drop()
-
-
-def _safe_id(payload: bytes) -> str | int | None:
-    try:
-        return request_id_of(unpack(payload))
-    except WireError:
-        return None
 
 
 class _Sequence:

@@ -33,7 +33,7 @@ import os
 import struct
 import threading
 import time
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import BinaryIO
 
@@ -43,6 +43,7 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from service.edge.config import RecorderConfig
 from service.edge.wire import schema
 
 log = logging.getLogger("endo_ik.recorder")
@@ -57,17 +58,6 @@ TOPIC_SCHEMAS = {
 
 def topic(instrument: str, kind: str) -> str:
     return f"/endo_ik/{instrument}/{kind}"
-
-
-@dataclass(frozen=True)
-class RecorderConfig:
-    """:param folder: where files go. :param max_bytes: rotate past this size. :param max_seconds: rotate
-    past this age. :param flush_seconds: close and write the open chunk this often (bounds crash loss)."""
-
-    folder: Path
-    max_bytes: int = 256 * 1024 * 1024
-    max_seconds: float = 3600.0
-    flush_seconds: float = 1.0
 
 
 class Recorder:
@@ -234,6 +224,36 @@ def read_complete_records(path: Path) -> tuple[list[Schema], list[Channel], list
     return schemas, channels, messages, metas, truncated
 
 
+def copy_records(writer: Writer, schemas: Iterable[Schema], channels: Iterable[Channel], messages: Iterable[Message],
+                 metas: Iterable[Metadata], keep: Callable[[Channel], bool] | None = None) -> int:
+    """Copy records (as :func:`read_complete_records` returns them) into a started ``writer``: the metadata,
+    then the channels that ``keep`` accepts (all by default) with their schemas, then those channels'
+    messages in order, each with its log and publish times and sequence. Returns the messages copied.
+
+    Ids are the writer's own; each schema and channel is written once, and a schema no kept channel
+    uses is left out.
+    """
+    for meta in metas:
+        writer.add_metadata(meta.name, meta.metadata)
+    by_id = {s.id: s for s in schemas}
+    schema_ids: dict[int, int] = {}
+    channel_ids: dict[int, int] = {}
+    for c in channels:
+        if c.id in channel_ids or (keep is not None and not keep(c)):
+            continue  # a finished file repeats its channels (and schemas) in its summary: each once
+        s = by_id.get(c.schema_id)  # None: schema id 0 (none), or one the cut lost
+        if s is not None and s.id not in schema_ids:
+            schema_ids[s.id] = writer.register_schema(s.name, s.encoding, s.data)
+        channel_ids[c.id] = writer.register_channel(c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0),
+                                                    c.metadata)
+    copied = 0
+    for m in messages:
+        if m.channel_id in channel_ids:
+            writer.add_message(channel_ids[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
+            copied += 1
+    return copied
+
+
 def repair(path: Path) -> Path:
     """Rewrite an unfinished recording as a complete MCAP file with every record it holds.
 
@@ -246,21 +266,12 @@ def repair(path: Path) -> Path:
     with tmp.open("wb") as f:
         writer = Writer(f, compression=CompressionType.ZSTD)
         writer.start(profile="", library="endo-ik (repaired)")
-        for meta in metas:
-            writer.add_metadata(meta.name, meta.metadata)
-        schema_ids = {s.id: writer.register_schema(s.name, s.encoding, s.data) for s in schemas}
-        channel_ids = {
-            c.id: writer.register_channel(c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0), c.metadata)
-            for c in channels
-        }
-        for m in messages:
-            if m.channel_id in channel_ids:
-                writer.add_message(channel_ids[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
-        writer.add_metadata("endo_ik.repair", {"from": backup.name, "messages": str(len(messages))})
+        kept = copy_records(writer, schemas, channels, messages, metas)
+        writer.add_metadata("endo_ik.repair", {"from": backup.name, "messages": str(kept)})
         writer.finish()
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
     backup.unlink()
-    log.warning("repaired unfinished recording %s: %d messages kept", path, len(messages))
+    log.warning("repaired unfinished recording %s: %d messages kept", path, kept)
     return path

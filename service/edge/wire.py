@@ -2,7 +2,9 @@
 
 Decoding is the edge where bad input stops: :func:`decode_target` turns raw bytes into a frozen
 :class:`TargetRequest` or raises :class:`WireError` naming the field, what was received and what was
-expected. Nothing past this module re-checks what it let through.
+expected. Nothing past this module re-checks what it let through. Encoding, the other half: every map
+the service sends or records (IKResult, JointCommand, the records) is built by :mod:`service.edge.messages`
+on :func:`pack`.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import msgpack
 import numpy as np
 from jsonschema import Draft202012Validator
 
-from service.core.kinematics import Array, Instrument, check_finite_array, check_transform
+from service.core.kinematics import Array, FieldError, Instrument, check_finite_array, check_transform
 from service.core.rotations import matrix_from_quaternion
 
 ENCODING = "application/msgpack"
@@ -32,16 +34,12 @@ SCHEMA_NAMES = (
 )
 
 
-class WireError(ValueError):
-    """A payload that cannot be served.
+class WireError(FieldError):
+    """A payload that cannot be served; ``str()`` is ``"<field>: <problem>"``, the text results and records carry.
 
-    :param field: the offending field (``payload`` for the whole message).
+    :param field: the offending field (``payload`` for the whole message, ``seed[2]`` for one element).
     :param problem: what is wrong, with what was received and what was expected.
     """
-
-    def __init__(self, field: str, problem: str) -> None:
-        super().__init__(f"{field}: {problem}")
-        self.field, self.problem = field, problem
 
 
 @cache
@@ -117,12 +115,11 @@ def _finite(values: Any, field: str) -> Array:
 
 @contextmanager
 def _as_wire_error() -> Iterator[None]:
-    """The kinematics' ``ValueError("field: problem")`` as a :class:`WireError` naming the same field."""
+    """A kinematics check's :class:`FieldError` as a :class:`WireError` with the same field and problem."""
     try:
         yield
-    except ValueError as err:
-        field, _, problem = str(err).partition(": ")
-        raise WireError(field, problem) from None
+    except FieldError as err:
+        raise WireError(err.field, err.problem) from None
 
 
 @dataclass(frozen=True)

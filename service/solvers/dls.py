@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.core.kinematics import Array, Instrument, pose_error
-from service.solvers.result import SolveResult, Tolerance, finish
+from service.solvers.result import SolveResult, Tolerance, error_norms, finish
 
 
 @dataclass(frozen=True)
@@ -68,10 +68,13 @@ class DLSSolver:
         q = inst.clamp(np.asarray(q_start, dtype=np.float64))
         path = [q]
         best_index, best_cost, since_progress = 0, np.inf, 0
+        start_errors = (np.nan, np.nan)
         for iteration in range(cfg.max_iterations + 1):
             tips, jacs = inst.fk_and_jacobian(q[None])
             e = pose_error(tips[0], base2target)
             pos, rot = np.linalg.norm(e[:3]), np.linalg.norm(e[3:])
+            if iteration == 0:
+                start_errors = error_norms(e)
             cost = float(np.linalg.norm(e * weights))
             if cost < best_cost * (1.0 - cfg.stall_relative):
                 since_progress = 0
@@ -88,4 +91,4 @@ class DLSSolver:
             q = inst.clamp(q + dq)
             path.append(q)
         best = np.array(path[: best_index + 1])
-        return finish(inst, self.name, best, base2target, tolerance, steps=len(path) - 1)
+        return finish(inst, self.name, best, base2target, tolerance, len(path) - 1, start_errors)

@@ -3,7 +3,7 @@
 The plain loop (:meth:`service.solvers.policy.PolicySolver.solve_reference`) spends most of its time in
 numpy's per-call overhead on 4×4 matrices: a forward kinematics, a pose error, an observation and a step
 are some sixty small numpy calls per policy step. Here the same arithmetic, in the same order, runs in
-:func:`service.core.kernels._advance` (step → clamp → measure → reach check → best-effort bookkeeping →
+:func:`service.core.kernels.advance` (step → clamp → measure → reach check → best-effort bookkeeping →
 next observation, written straight into the buffer onnxruntime reads), and the actor runs through a
 pre-bound ``IOBinding`` (no allocation per call). The results are the plain loop's bit for bit
 (``tests/test_policy_solver.py``, 1,000 targets).
@@ -13,27 +13,38 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.core.formulation import Formulation, step_sizes
-from service.core.kernels import S_BEST_INDEX, S_BEST_POS, S_BEST_ROT, _advance, _errors_of, _start, chain_constants
+from service.core.formulation import Formulation, step_params
+from service.core.kernels import (
+    S_BEST_INDEX,
+    S_BEST_POS,
+    S_BEST_ROT,
+    S_SIZE,
+    S_START_POS,
+    S_START_ROT,
+    advance,
+    chain_array,
+    start,
+)
 from service.core.kinematics import Array, Instrument
+
+Errors = tuple[float, float]  # position error mm, orientation error deg
 
 
 class FusedLoop:
-    """The policy loop for one instrument and one formulation, with buffers bound to an onnxruntime session."""
+    """The policy loop for one instrument and one formulation, with buffers bound to an onnxruntime session.
+
+    Not for concurrent use: the buffers are shared by every :meth:`run`.
+
+    :ivar chain: the instrument for the kernels (:func:`service.core.kernels.chain_array`).
+    :ivar params: the formulation's step and observation (:func:`service.core.formulation.step_params`).
+    """
 
     def __init__(self, instrument: Instrument, formulation: Formulation, session: object) -> None:
         self.instrument, self.formulation = instrument, formulation
-        k = chain_constants(instrument)
-        self._chain = (k["constant"], k["theta"], k["d"], k["two_r"], k["theta_off"], k["prismatic"],
-                       float(k["tool_length"][0]))
-        self._lower, self._upper = k["lower"], k["upper"]
-        self._eps = step_sizes(formulation, instrument)
-        f = formulation
-        self._params = np.array([f.step_scale_position_mm, f.step_scale_orientation_deg, float(f.adaptive_step),
-                                 float(f.gain_action), f.gain_min, float(f.on_goal_num), f.best_effort_norm,
-                                 f.cancellation_scale or 0.0])
-        self.obs = np.zeros((1, f.observation_size), dtype=np.float32)
-        self.action = np.zeros((1, f.action_size(instrument)), dtype=np.float32)
+        self.chain = chain_array(instrument)
+        self.params = step_params(formulation, instrument)
+        self.obs = np.zeros((1, formulation.observation_width(instrument)), dtype=np.float32)
+        self.action = np.zeros((1, formulation.action_size(instrument)), dtype=np.float32)
         import onnxruntime as ort
 
         assert isinstance(session, ort.InferenceSession)
@@ -43,32 +54,27 @@ class FusedLoop:
         self._binding.bind_cpu_input(inp, self.obs)
         self._binding.bind_output(out, "cpu", 0, np.float32, list(self.action.shape), self.action.ctypes.data)
         self._e = np.zeros(6)
-        self._state = np.zeros(9)
-        self.path = np.empty((f.max_steps + 1, instrument.dof))
+        self._state = np.zeros(S_SIZE)
+        self.path = np.empty((formulation.max_steps + 1, instrument.dof))
 
-    def errors(self, q: Array, base2target: Array) -> tuple[float, float]:
-        """Position error (mm) and orientation error (deg) of ``q`` against the target, compiled."""
-        return _errors_of(np.asarray(q, dtype=np.float64), np.ascontiguousarray(base2target, dtype=np.float64),
-                          *self._chain)
+    def run(self, base2target: Array, q_start: Array, tols: Array) -> tuple[Array, int, Errors, Errors]:
+        """Solve from ``q_start`` ``(J,)`` (inside the limits) toward ``base2target`` ``(4, 4)`` with the
+        tolerances ``tols`` (:func:`service.core.formulation.tolerance_array`).
 
-    def run(self, base2target: Array, q_start: Array, tols: Array) -> tuple[Array, int, tuple[float, float]]:
-        """The path (best-effort or reached configuration last), steps taken, its errors (mm, deg).
-
-        :param tols: reach tolerance (mm, deg), observed tolerance (mm, deg), the scales of the relative
-            error (mm, deg; :func:`service.core.formulation.error_scales`) at the reach tolerance (the
-            best-effort pick), then at the observed one (the ``descent`` observation).
+        :returns: the path ``(n, J)`` (start first, the best-effort or reached configuration last), the
+            steps taken, the last row's errors and the start's (mm, deg).
         """
         target = np.ascontiguousarray(base2target, dtype=np.float64)
         q = np.array(q_start, dtype=np.float64)
-        self.path[0] = q
-        _start(q, target, *self._chain, self._lower, self._upper, self._eps, tols, self.formulation.best_effort_norm,
-               self._e, self.obs, self._state)
+        chain, params, e, obs, path, state = self.chain, self.params, self._e, self.obs, self.path, self._state
+        path[0] = q
+        start(q, target, chain, params, tols, e, obs, state)
         steps = 0
-        run = self._session.run_with_iobinding
+        run, binding, action = self._session.run_with_iobinding, self._binding, self.action
         for steps in range(1, self.formulation.max_steps + 1):
-            run(self._binding)
-            if _advance(steps, q, self.action, target, *self._chain, self._lower, self._upper, self._eps,
-                        self._params, tols, self._e, self.obs, self.path, self._state):
+            run(binding)
+            if advance(steps, q, action, target, chain, params, tols, e, obs, path, state):
                 break
-        best = int(self._state[S_BEST_INDEX])
-        return self.path[: best + 1].copy(), steps, (float(self._state[S_BEST_POS]), float(self._state[S_BEST_ROT]))
+        best = int(state[S_BEST_INDEX])
+        return (path[: best + 1].copy(), steps, (float(state[S_BEST_POS]), float(state[S_BEST_ROT])),
+                (float(state[S_START_POS]), float(state[S_START_ROT])))

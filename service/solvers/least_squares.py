@@ -6,7 +6,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from service.core.kinematics import Array, Instrument, pose_error
-from service.solvers.result import SolveResult, Tolerance, finish
+from service.solvers.result import SolveResult, Tolerance, finish, pose_errors
 
 
 class LeastSquaresSolver:
@@ -37,4 +37,5 @@ class LeastSquaresSolver:
         sol = least_squares(residual, x0, bounds=(lower, upper), method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12,
                             max_nfev=self.max_nfev)
         path = np.stack([x0, np.clip(sol.x, lower, upper)])
-        return finish(inst, self.name, path, base2target, tolerance or self.tolerance, steps=int(sol.nfev))
+        return finish(inst, self.name, path, base2target, tolerance or self.tolerance, int(sol.nfev),
+                      pose_errors(inst, x0, base2target))

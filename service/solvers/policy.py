@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,12 +16,14 @@ from service.core.formulation import (
     relative_error,
     step,
     step_sizes,
+    tolerance_array,
     update_on_goal,
 )
+from service.core.kernels import T_REACH_DEG, T_REACH_MM, T_SHOWN_DEG, T_SHOWN_MM
 from service.core.kinematics import Array, Instrument
 from service.solvers.fused import FusedLoop
 from service.solvers.polish import PolishConfig, Polisher
-from service.solvers.result import SolveResult, Tolerance, finish, pose_errors
+from service.solvers.result import SolveResult, Tolerance, error_norms, finish
 
 
 class PolicySolver:
@@ -30,7 +33,7 @@ class PolicySolver:
     reached when on goal for ``on_goal_num`` consecutive steps, else after ``max_steps`` the best
     configuration of the path (lowest tolerance-relative error) is the best effort.
 
-    :param policy: ``obs (1, D) float32 -> action (1, 5)``, deterministic.
+    :param policy: ``obs (N, D) float32 -> action (N, J or J + 1)``, deterministic.
     :param formulation: the observation and step the policy was trained with.
     :param model_id: names the model in results.
 
@@ -69,29 +72,15 @@ class PolicySolver:
         polisher = Polisher(instrument, polish) if polish is not None else None
         return cls(model, model.formulation, instrument, model.info.model_id, loop, polisher)
 
-    def errors(self, q: Array, base2target: Array) -> tuple[float, float]:
-        """Position (mm) and orientation (deg) error of ``q`` (5,): the compiled kernels when fused."""
-        if self.fused is not None:
-            return self.fused.errors(q, base2target)
-        return pose_errors(self.instrument, np.asarray(q, dtype=np.float64), base2target)
-
-    def _tolerances(self, tolerance: Tolerance) -> tuple[float, ...]:
-        """The reach tolerance (mm, deg), the one the policy is shown (its own), then the relative error's
-        scales (mm, deg) at each: the best effort is ranked at the first, the policy observes the second."""
-        form = self.formulation
-        s_p, s_r = error_scales(form, tolerance.position_mm, tolerance.orientation_deg)
-        o_p, o_r = error_scales(form, form.goal_size_mm, form.goal_rot_deg)
-        return (tolerance.position_mm, tolerance.orientation_deg, form.goal_size_mm, form.goal_rot_deg,
-                float(s_p), float(s_r), float(o_p), float(o_r))
-
     def solve(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
         tolerance = tolerance or self.tolerance
         if self.fused is None:
             result = self.solve_reference(base2target, q_start, tolerance)
         else:
             q0 = self.instrument.clamp(np.asarray(q_start, dtype=np.float64))
-            path, steps, errors = self.fused.run(base2target, q0, np.array(self._tolerances(tolerance)))
-            result = finish(self.instrument, "policy", path, base2target, tolerance, steps=steps, errors=errors)
+            tols = tolerance_array(self.formulation, tolerance.position_mm, tolerance.orientation_deg)
+            path, steps, errors, start_errors = self.fused.run(base2target, q0, tols)
+            result = finish(self.instrument, "policy", path, base2target, tolerance, steps, start_errors, errors)
         if self.polisher is None or result.status == "failed":
             return result
         cap = self.polisher.config.max_iterations if result.status == "reached" else \
@@ -111,11 +100,11 @@ class PolicySolver:
         moves = int(np.ceil(np.max(np.abs(q - r.q) / step_sizes(self.formulation, self.instrument))))
         segment = self.instrument.clamp(r.q + np.linspace(0.0, 1.0, max(moves, 1) + 1)[1:, None] * (q - r.q))
         segment[-1] = q
-        polished = finish(self.instrument, self.name, np.vstack([r.path, segment]), base2target, tolerance, r.steps)
+        polished = finish(self.instrument, self.name, np.vstack([r.path, segment]), base2target, tolerance, r.steps,
+                          (r.start_position_error_mm, r.start_orientation_error_deg))
         info = {"policy_position_error_mm": r.position_error_mm,
                 "policy_orientation_error_deg": r.orientation_error_deg, "polish_iterations": float(iterations)}
-        return SolveResult(polished.status, polished.q, polished.path, r.steps, polished.position_error_mm,
-                           polished.orientation_error_deg, self.name, info)
+        return replace(polished, info=info)
 
     def solve_reference(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
         """The plain loop (numpy and onnxruntime per stage): the definition the fused loop keeps."""
@@ -124,16 +113,19 @@ class PolicySolver:
     def solve_batch(
         self, base2targets: Array, q_starts: Array, tolerance: Tolerance | None = None
     ) -> list[SolveResult]:
-        """Solve ``N`` targets ``(N, 4, 4)`` from ``q_starts`` ``(N, 5)`` in lockstep: one policy call per step.
+        """Solve ``N`` targets ``(N, 4, 4)`` from ``q_starts`` ``(N, J)`` in lockstep: one policy call per step.
 
         Each row follows the single loop exactly; a row that has reached stops moving and is not counted on.
         """
         form, inst = self.formulation, self.instrument
         tolerance = tolerance or self.tolerance
-        tol_p, tol_r, seen_p, seen_r = self._tolerances(tolerance)[:4]
+        tols = tolerance_array(self.formulation, tolerance.position_mm, tolerance.orientation_deg)
+        tol_p, tol_r = float(tols[T_REACH_MM]), float(tols[T_REACH_DEG])
+        seen_p, seen_r = float(tols[T_SHOWN_MM]), float(tols[T_SHOWN_DEG])
         n = len(base2targets)
         q = inst.clamp(np.asarray(q_starts, dtype=np.float64))
         m = measure(inst, q, base2targets)
+        start_errors = [error_norms(m.error[i]) for i in range(n)]
         paths = np.empty((form.max_steps + 1, n, inst.dof))
         paths[0] = q
         count = np.zeros(n, dtype=np.int64)
@@ -156,5 +148,5 @@ class PolicySolver:
             active &= ~reached
             if not active.any():
                 break
-        return [finish(inst, "policy", paths[: best_index[i] + 1, i], base2targets[i], tolerance, steps=int(steps[i]))
-                for i in range(n)]
+        return [finish(inst, "policy", paths[: best_index[i] + 1, i], base2targets[i], tolerance, int(steps[i]),
+                       start_errors[i]) for i in range(n)]

@@ -1,4 +1,4 @@
-"""The opt-in polish: bounded damped Gauss-Newton from the policy's answer (:func:`service.core.kernels._polish`).
+"""The opt-in polish: bounded damped Gauss-Newton from the policy's answer (:func:`service.core.kernels.polish`).
 
 After a reach it takes the answer to ~1e-9 mm; of a best effort, to the bounded optimum of the policy's
 own measure (joints held at an active limit, steps halved until it falls).
@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.core.kernels import _polish, chain_constants
+from service.core.kernels import chain_array, polish
 from service.core.kinematics import Array, Instrument
 
 
@@ -43,14 +43,12 @@ class Polisher:
 
     def __init__(self, instrument: Instrument, config: PolishConfig | None = None) -> None:
         self.config = config or PolishConfig()
-        k = chain_constants(instrument)
-        self._args = (k["constant"], k["theta"], k["d"], k["two_r"], k["theta_off"], k["prismatic"],
-                      float(k["tool_length"][0]), k["lower"], k["upper"])
+        self.chain = chain_array(instrument)
 
     def __call__(self, base2target: Array, q: Array, max_iterations: int | None = None,
                  measure: tuple[float, float] | None = None) -> tuple[Array, int]:
-        """The polished configuration ``(5,)`` and the iterations it took (at most ``max_iterations``,
-        default the config's cap after a reach).
+        """The configuration ``q`` ``(J,)`` polished toward ``base2target`` ``(4, 4)``, and the iterations it
+        took (at most ``max_iterations``, default the config's cap after a reach).
 
         :param measure: ``(mm per rad, k)`` of the cost ``‖e_p‖^k + (w·‖e_r‖)^k`` to lower; default
             the config's weighting with ``k = 2`` (weighted least squares, DLS's measure).
@@ -59,6 +57,6 @@ class Polisher:
         out = np.array(q, dtype=np.float64)
         cap = c.max_iterations if max_iterations is None else max_iterations
         weight, norm = (c.weight_mm_per_rad, 2.0) if measure is None else measure
-        n = _polish(out, np.ascontiguousarray(base2target, dtype=np.float64), *self._args, float(weight), float(norm),
-                    c.damping, cap, c.stop_mm, math.radians(c.stop_deg))
+        n = polish(out, np.ascontiguousarray(base2target, dtype=np.float64), self.chain, float(weight), float(norm),
+                   c.damping, cap, c.stop_mm, math.radians(c.stop_deg))
         return out, int(n)

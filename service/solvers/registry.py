@@ -12,12 +12,22 @@ SOLVER_NAMES = ("policy", "policy+polish", "dls", "lsq")
 
 def build_solvers(names: str, instrument: Instrument, model: Path | None = None) -> list[Solver]:
     """Solvers by comma-separated name: ``policy`` (the shipped model, or ``model``), ``policy+polish``,
-    ``dls`` (the paper's baseline), ``lsq`` (scipy bounded least squares)."""
+    ``dls`` (the paper's baseline), ``lsq`` (scipy bounded least squares).
+
+    :raises ValueError: for an unknown name, or none.
+    """
     from service.solvers.dls import DLSSolver
     from service.solvers.polish import PolishConfig
 
+    wanted = [n.strip() for n in names.split(",") if n.strip()]
+    unknown = [n for n in wanted if n not in SOLVER_NAMES]
+    if unknown:
+        raise ValueError(f"--solvers: unknown solver {unknown[0]!r}; expected a comma-separated list of "
+                         f"{', '.join(SOLVER_NAMES)}")
+    if not wanted:
+        raise ValueError("--solvers: expected at least one solver name")
     solvers: list[Solver] = []
-    for name in (n.strip() for n in names.split(",") if n.strip()):
+    for name in wanted:
         if name == "dls":
             solvers.append(DLSSolver(instrument))
         elif name in ("policy", "policy+polish"):
@@ -25,13 +35,8 @@ def build_solvers(names: str, instrument: Instrument, model: Path | None = None)
 
             polish = PolishConfig() if name == "policy+polish" else None
             solvers.append(PolicySolver.load(model, instrument=instrument, polish=polish))
-        elif name == "lsq":
+        else:  # lsq
             from service.solvers.least_squares import LeastSquaresSolver  # scipy: the eval extra
 
             solvers.append(LeastSquaresSolver(instrument))
-        else:
-            raise SystemExit(f"--solvers: unknown solver {name!r}; expected a comma-separated list of "
-                             f"{', '.join(SOLVER_NAMES)}")
-    if not solvers:
-        raise SystemExit("--solvers: expected at least one solver name")
     return solvers

@@ -46,12 +46,17 @@ class SolveResult:
     """What a solver returns.
 
     :param status: ``reached``, ``unreachable`` or ``failed`` (see the module docstring).
-    :param q: final joint vector ``(5,)``: mm, then rad.
-    :param path: every configuration visited, start first, ``(steps + 1, 5)``.
+    :param q: final joint vector ``(J,)``: mm, then rad.
+    :param path: every configuration visited, start first, ``(steps + 1, J)`` (a best effort: up to its
+        best configuration).
     :param steps: iterations (policy steps or DLS iterations) taken.
     :param position_error_mm: final tip position error, mm.
     :param orientation_error_deg: final tip orientation error, degrees.
     :param solver: the solver's name (``dls``, ``policy``…).
+    :param start_position_error_mm: tip position error at the start the solver began from (the
+        requested start clamped to the limits, ``path[0]``), mm.
+    :param start_orientation_error_deg: tip orientation error there, degrees.
+    :param info: solver-specific numbers (the polish's: the policy's own errors, its iterations).
     """
 
     status: Status
@@ -61,6 +66,8 @@ class SolveResult:
     position_error_mm: float
     orientation_error_deg: float
     solver: str
+    start_position_error_mm: float
+    start_orientation_error_deg: float
     info: dict[str, float] = field(default_factory=dict)
 
 
@@ -71,7 +78,7 @@ class Solver(Protocol):
     instrument: Instrument
 
     def solve(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
-        """Solve for the tip pose ``base2target`` ``(4, 4)`` from ``q_start`` ``(5,)`` inside the limits.
+        """Solve for the tip pose ``base2target`` ``(4, 4)`` from ``q_start`` ``(J,)`` inside the limits.
 
         ``tolerance`` (default: the solver's own) decides when to stop and whether the result is ``reached``.
         """
@@ -80,26 +87,37 @@ class Solver(Protocol):
 
 def finish(
     instrument: Instrument, name: str, path: Array, base2target: Array, tolerance: Tolerance, steps: int,
-    errors: tuple[float, float] | None = None,
+    start_errors: tuple[float, float], errors: tuple[float, float] | None = None,
 ) -> SolveResult:
-    """The :class:`SolveResult` for a path whose last row is the answer: errors measured, status decided.
+    """The :class:`SolveResult` for a path ``(n, J)`` whose first row is the (clamped) start and last row the
+    answer: errors measured, status decided.
 
-    Shared by every solver, so that "reached" means the same thing whichever produced it. ``errors``
-    (mm, deg) of the last row, when the caller measured them with the same kinematics, spare a repeat.
+    Shared by every solver, so that "reached" means the same thing whichever produced it.
+    ``start_errors`` (mm, deg) of the first row are measured by the solver as it begins (each does
+    anyway); ``errors`` of the last row, when the caller measured them with the same kinematics, spare
+    a repeat. A path with a non-finite value fails: the result is its start, with the start's errors.
     """
+    start_pos, start_ori = float(start_errors[0]), float(start_errors[1])
     if not np.all(np.isfinite(path)):
         start = path[:1].copy()
-        pos, ori = pose_errors(instrument, start[0], base2target)
-        return SolveResult("failed", start[0].copy(), start, steps, pos, ori, name)
+        return SolveResult("failed", start[0].copy(), start, steps, start_pos, start_ori, name, start_pos, start_ori)
     q = path[-1]
     pos, ori = errors if errors is not None else pose_errors(instrument, q, base2target)
     status: Status = "reached" if tolerance.holds(pos, ori) else "unreachable"
-    return SolveResult(status, q.copy(), path, steps, pos, ori, name)
+    return SolveResult(status, q.copy(), path, steps, pos, ori, name, start_pos, start_ori)
 
 
 def pose_errors(instrument: Instrument, q: Array, base2target: Array) -> tuple[float, float]:
-    """Position error (mm) and orientation error (deg) of ``q`` (5,), one forward kinematics."""
-    e = pose_error(instrument.fk_batch(q[None])[0], base2target)
+    """Position error (mm) and orientation error (deg) of ``q`` ``(J,)`` against ``base2target`` ``(4, 4)``,
+    one forward kinematics: the numpy definition (the compiled one, :func:`service.core.kernels.errors_of`,
+    gives the same numbers)."""
+    return error_norms(pose_error(instrument.fk_batch(q[None])[0], base2target))
+
+
+def error_norms(error: Array) -> tuple[float, float]:
+    """Position error (mm) and orientation error (deg) of one pose error ``(6,)``
+    (:func:`service.core.kinematics.pose_error`: mm, then a rotation vector in rad)."""
+    e = error
     # products, not ``** 2``: numpy's float64 power is not the correctly rounded square on every CPU
     position = float(np.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]))
     return position, float(np.degrees(np.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])))

@@ -23,7 +23,9 @@ import zenoh
 
 from service.core.kinematics import Instrument
 from service.core.rotations import quaternion_from_matrix
+from service.edge.config import DEFAULT_INSTRUMENT, DEFAULT_PREFIX
 from service.edge.wire import ENCODING, pack
+from service.edge.zenoh_config import client_config
 from service.tools import spawn as harness
 
 
@@ -78,8 +80,8 @@ def _target(inst: Instrument, q: np.ndarray, rid: str) -> bytes:
     return pack({"id": rid, "position": T[:3, 3].tolist(), "orientation": quaternion_from_matrix(T[:3, :3]).tolist()})
 
 
-def bench_service(n: int = 300, connect: str | None = None, seed: int = 1, instrument_name: str = "left",
-                  prefix: str = "endo/ik", serve_args: tuple[str, ...] = ()) -> dict[str, Any]:
+def bench_service(n: int = 300, connect: str | None = None, seed: int = 1, instrument_name: str = DEFAULT_INSTRUMENT,
+                  prefix: str = DEFAULT_PREFIX, serve_args: tuple[str, ...] = ()) -> dict[str, Any]:
     """Measure; returns the numbers (µs) that :func:`service_table` prints."""
     inst = Instrument.default()
     service = None
@@ -87,16 +89,12 @@ def bench_service(n: int = 300, connect: str | None = None, seed: int = 1, instr
     if connect is None:
         service = harness.start(Path(tmp.name) / "recordings", "--log-level", "warning", *serve_args,
                                 flush_seconds=1.0)
-        connect = f"tcp/127.0.0.1:{service.port}"
+        connect = harness.loopback(service.port)
     key = f"{prefix}/{instrument_name}"
     rng = np.random.default_rng(seed)
     out: dict[str, Any] = {}
     try:
-        config = zenoh.Config()
-        config.insert_json5("mode", '"client"')
-        config.insert_json5("connect/endpoints", json.dumps([connect]))
-        config.insert_json5("scouting/multicast/enabled", "false")
-        with zenoh.open(config) as session:
+        with zenoh.open(client_config(connect)) as session:
             results = _Results(session, f"{key}/result")
             targets = session.declare_publisher(f"{key}/target", encoding=ENCODING)
             querier = session.declare_querier(f"{key}/ping", timeout=5.0)
@@ -192,6 +190,7 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
     throughput (many targets solved at once), and the polish's precision and added time.
     """
     from service.solvers.registry import build_solvers
+    from service.solvers.result import pose_errors
     from service.tools.evaluate import make_targets, run_solver
 
     inst = Instrument.default()
@@ -224,7 +223,7 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
     q_now = inst.random_q(rng, teleop_n)
     q_next = inst.clamp(q_now + rng.normal(0.0, [0.5, 0.02, 0.02, 0.02, 0.02], size=q_now.shape))
     goals = inst.fk(q_next)
-    moves = np.array([position_error(inst.fk(a), g) for a, g in zip(q_now, goals, strict=True)])
+    moves = np.array([pose_errors(inst, a, g) for a, g in zip(q_now, goals, strict=True)])
     out["teleoperation"] = {"move_mm_median": float(np.median(moves[:, 0])),
                             "move_deg_median": float(np.median(moves[:, 1])), "solvers": {}}
     for solver in solvers:
@@ -257,12 +256,6 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
     out["machine"] = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                       "cpus": os.cpu_count()}
     return out
-
-
-def position_error(base2tip: np.ndarray, base2target: np.ndarray) -> tuple[float, float]:
-    from service.core.kinematics import orientation_error_deg, position_error_mm
-
-    return float(position_error_mm(base2tip, base2target)), float(orientation_error_deg(base2tip, base2target))
 
 
 def solvers_table(r: dict[str, Any]) -> str:

@@ -11,7 +11,7 @@ from mcap.writer import CompressionType, Writer
 from service.core.description import parse_description
 from service.core.kinematics import Instrument
 from service.edge.foxglove import SCHEMAS, TOPICS, derive
-from service.edge.recorder import read_complete_records
+from service.edge.recorder import copy_records, read_complete_records
 from service.edge.wire import WireError, Workspace, decode_target
 from service.tools.replay import read_recording
 
@@ -46,15 +46,7 @@ def export_foxglove(src: Path, dst: Path) -> int:
     with dst.open("wb") as f:
         w = Writer(f, compression=CompressionType.ZSTD)
         w.start(profile="", library="endo-ik export-foxglove")
-        for meta in metas:
-            w.add_metadata(meta.name, meta.metadata)
-        sid = {s.id: w.register_schema(s.name, s.encoding, s.data) for s in schemas if s.name not in SCHEMAS}
-        keep = {c.id: c for c in channels if "/viz/" not in c.topic}
-        cid = {c.id: w.register_channel(c.topic, c.message_encoding, sid.get(c.schema_id, 0), c.metadata)
-               for c in keep.values()}
-        for m in messages:
-            if m.channel_id in cid:
-                w.add_message(cid[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
+        copy_records(w, schemas, channels, messages, metas, keep=lambda c: "/viz/" not in c.topic)  # derived anew
         viz_sid = {name: w.register_schema(name, "jsonschema", json.dumps(body).encode())
                    for name, body in SCHEMAS.items()}
         viz_cid: dict[str, int] = {}

@@ -6,7 +6,6 @@ waits. Clients open with :func:`client_config` (client mode, multicast scouting 
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket
@@ -17,6 +16,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
+
+from service.edge import zenoh_config
+from service.edge.config import DEFAULT_INSTRUMENT, DEFAULT_PREFIX
 
 
 def free_port() -> int:
@@ -34,12 +36,14 @@ def accepts(port: int) -> bool:
         return False
 
 
+def loopback(port: int) -> str:
+    """The TCP endpoint ``127.0.0.1:port``."""
+    return f"tcp/127.0.0.1:{port}"
+
+
 def client_config(port: int) -> zenoh.Config:
-    config = zenoh.Config()
-    config.insert_json5("mode", '"client"')
-    config.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    return config
+    """A client of the service on ``127.0.0.1:port``."""
+    return zenoh_config.client_config(loopback(port))
 
 
 @dataclass
@@ -54,17 +58,21 @@ class ServiceProcess:
 
 
 def start(recordings: Path, *extra: str, port: int | None = None, log_path: Path | None = None,
-          flush_seconds: float = 0.2, timeout_s: float = 30.0) -> ServiceProcess:
-    """``endo-ik serve`` on ``127.0.0.1:port`` (a free one by default), ready when it returns."""
+          flush_seconds: float = 0.2, timeout_s: float = 30.0, prefix: str | None = None,
+          instrument: str | None = None) -> ServiceProcess:
+    """``endo-ik serve`` on ``127.0.0.1:port`` (a free one by default), ready when it returns: when the
+    status of ``prefix``/``instrument`` answers (by default those of ``--prefix`` and the first
+    ``--instrument`` among ``extra``, else the defaults; name them when a ``--settings`` file says)."""
     port = port or free_port()
     log_path = log_path or recordings.parent / f"service-{port}-{time.monotonic_ns()}.log"
     log_path.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "service.cli", "serve", "--listen", f"tcp/127.0.0.1:{port}",
+    cmd = [sys.executable, "-m", "service.cli", "serve", "--listen", loopback(port),
            "--recordings", str(recordings), "--flush-seconds", str(flush_seconds), *extra]
     with log_path.open("w") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     service = ServiceProcess(proc, port, recordings, log_path)
-    instrument = extra[extra.index("--instrument") + 1].split("=")[0] if "--instrument" in extra else "left"
+    instrument = instrument or _option(extra, "--instrument", DEFAULT_INSTRUMENT).split("=")[0]
+    prefix = prefix or _option(extra, "--prefix", DEFAULT_PREFIX)
     deadline = time.monotonic() + timeout_s
     while not accepts(port):
         if proc.poll() is not None or time.monotonic() > deadline:
@@ -75,11 +83,16 @@ def start(recordings: Path, *extra: str, port: int | None = None, log_path: Path
         while time.monotonic() < deadline:
             if proc.poll() is not None:
                 raise RuntimeError(f"service exited with {proc.returncode}:\n{service.log()}")
-            if any(r.ok is not None for r in session.get(f"endo/ik/{instrument}/status", timeout=1.0)):
+            if any(r.ok is not None for r in session.get(f"{prefix}/{instrument}/status", timeout=1.0)):
                 return service
             time.sleep(0.1)
     stop(service)
     raise RuntimeError(f"service did not answer within {timeout_s} s:\n{service.log()}")
+
+
+def _option(args: tuple[str, ...], name: str, default: str) -> str:
+    """The value of the first ``name`` option among ``args`` (``--name VALUE``), else ``default``."""
+    return args[args.index(name) + 1] if name in args[:-1] else default
 
 
 def stop(service: ServiceProcess, sig: int = signal.SIGTERM, timeout: float = 10.0) -> float:

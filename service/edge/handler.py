@@ -1,0 +1,295 @@
+"""The request handler: a request in, everything the node must send and record out, as one value.
+
+Pure: no Zenoh, no threads, no I/O, no sleeps. Time comes from a :class:`Clock` (tests pass their own),
+the instrument's state comes in as an :class:`InstrumentState` and what changes it goes out in the
+:class:`Outcome`, which the node (:mod:`service.edge.node`) applies, sends and records. The rules are
+the README's "One request": start state, tolerance, verdict, what is commanded, and the records.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+from typing import Protocol
+
+import numpy as np
+
+from service.core.kinematics import Array, Instrument
+from service.edge.config import InstrumentSettings
+from service.edge.counters import Count
+from service.edge.messages import (
+    Answerer,
+    Message,
+    Record,
+    dropped_record,
+    ik_result,
+    joint_commands,
+    rejected_record,
+    rejected_result,
+    start_record,
+)
+from service.edge.wire import (
+    RequestedTolerance,
+    TargetRequest,
+    WireError,
+    Workspace,
+    decode_target,
+    floats,
+    request_id_of,
+    unpack,
+)
+from service.solvers.result import SolveResult, Tolerance
+
+
+class ServedSolver(Protocol):
+    """What the handler needs of a solver (:class:`~service.solvers.policy.PolicySolver` is one)."""
+
+    name: str
+    model_id: str
+    instrument: Instrument
+    tolerance: Tolerance
+
+    def solve(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult: ...
+
+
+@dataclass(frozen=True)
+class Clock:
+    """Where the handler's time comes from. :param wall_ns: stamps, ns since the Unix epoch.
+    :param perf_ns: a monotonic counter, ns, for the solve time."""
+
+    wall_ns: Callable[[], int] = time.time_ns
+    perf_ns: Callable[[], int] = time.perf_counter_ns
+
+
+@dataclass(frozen=True)
+class InstrumentState:
+    """What the next solve may start from. :param last_commanded: ``(5,)`` the last q commanded (at start: home),
+    mm then rad. :param measured: ``(5,)`` the latest joint state the robot reported, or ``None``."""
+
+    last_commanded: Array
+    measured: Array | None = None
+
+    @classmethod
+    def home(cls, settings: InstrumentSettings) -> InstrumentState:
+        return cls(np.array(settings.home_q, dtype=np.float64))
+
+    def with_measured(self, q: Array) -> InstrumentState:
+        return replace(self, measured=np.array(q, dtype=np.float64))
+
+    def with_command(self, q: Array) -> InstrumentState:
+        return replace(self, last_commanded=np.array(q, dtype=np.float64))
+
+
+Sent = tuple[int, Array, int]  # a joint command sent: path index, q (5,), stamp_ns
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """Everything one request leads to, in the order the node acts on it.
+
+    :param result: the IKResult to publish (and reply with); ``None`` for inputs answered to nobody (joint states).
+    :param commands: the JointCommands to publish, in order, before the result.
+    :param head: the records before the commands' and the result's: ``start`` for a solve, ``rejected`` for
+        a refusal (see :attr:`records`).
+    :param count: what it adds to the counters.
+    :param commanded_q: ``(5,)`` the new last commanded q, or ``None`` when nothing moved.
+    :param path: ``(n, 5)`` the path the commands were taken from (``None`` when nothing moved).
+    :param base2target: ``(4, 4)`` the target, mm, when there was one.
+    :param alarm: why a solution was withheld by the last line of defence (to log), else ``None``.
+    :param result_recorded: whether the result is recorded too (not for a busy query: it was never a request).
+    """
+
+    result: Message | None
+    commands: tuple[Message, ...] = ()
+    head: tuple[Record, ...] = ()
+    count: Count = field(default_factory=Count)
+    commanded_q: Array | None = None
+    path: Array | None = None
+    base2target: Array | None = None
+    alarm: str | None = None
+    result_recorded: bool = True
+
+    @property
+    def records(self) -> tuple[Record, ...]:
+        """What to write once everything is sent, in order, under the request's sequence: the head (``start``
+        or ``rejected``), each command's bytes (``joints``), the result's (``result``).
+
+        Built on demand: the node asks after sending, so none of it delays the commands."""
+        joints = tuple(Record("joints", c.data) for c in self.commands)
+        result = (Record("result", self.result.data),) if self.result is not None and self.result_recorded else ()
+        return self.head + joints + result
+
+    @property
+    def sent(self) -> list[Sent]:
+        """Each command's path index, q ``(5,)`` and stamp (for the viewer channels); built on demand."""
+        if self.path is None:
+            return []
+        path = self.path
+        return [(c.body["step"], path[c.body["step"]], c.body["stamp_ns"]) for c in self.commands]
+
+    @property
+    def request_id(self) -> str | int | None:
+        """The id the result echoes (``None``: no result, or no usable id)."""
+        return self.result.body["id"] if self.result is not None else None
+
+    @property
+    def ok(self) -> bool:
+        """Whether a query is answered ``reply`` (else ``reply_err``: the request was rejected)."""
+        return self.result is not None and self.result.body["status"] != "rejected"
+
+
+def start_of(request: TargetRequest, state: InstrumentState) -> tuple[Array, str]:
+    """The start q ``(5,)`` and its source: the request's seed, else the measured joint state, else the last command."""
+    if request.seed is not None:
+        return request.seed, "seed"
+    if state.measured is not None:
+        return state.measured, "joint_state"
+    return state.last_commanded.copy(), "last_command"
+
+
+def merged_tolerance(model: Tolerance, asked: RequestedTolerance | None) -> Tolerance:
+    """The reach tolerance of a request: a bound the request leaves out stays the model's."""
+    if asked is None:
+        return model
+    return Tolerance(model.position_mm if asked.position_mm is None else asked.position_mm,
+                     model.orientation_deg if asked.orientation_deg is None else asked.orientation_deg)
+
+
+def may_move(status: str, allow_approximate: bool) -> bool:
+    """The verdict's rule: ``reached`` moves; ``unreachable`` only with ``allow_approximate``; ``failed`` never."""
+    return status == "reached" or (status == "unreachable" and allow_approximate)
+
+
+def is_near(r: SolveResult, settings: InstrumentSettings) -> bool:
+    """Whether the target was within the near bounds of the start tip (the errors the solver measured there)."""
+    return bool(r.start_position_error_mm <= settings.near_position_mm
+                and r.start_orientation_error_deg <= settings.near_orientation_deg)
+
+
+def commanded_steps(path_length: int, near: bool) -> Sequence[int]:
+    """Path indices to command: near (or a path of the start alone) → the final one only; else 1 … last."""
+    last = path_length - 1
+    return [last] if near or path_length == 1 else range(1, path_length)
+
+
+def verdict_message(r: SolveResult, commanded: bool) -> str:
+    """The IKResult's ``message`` for a solved request."""
+    if r.status == "reached":
+        return f"reached in {r.steps} steps"
+    if r.status == "unreachable":
+        return (f"best effort after {r.steps} steps: {r.position_error_mm:.3g} mm, "
+                f"{r.orientation_error_deg:.3g}° from the target; "
+                + ("commanded (allow_approximate)" if commanded else "not commanded"))
+    return "no usable solution; the instrument does not move"
+
+
+def payload_id(payload: bytes) -> str | int | None:
+    """The id of a payload that may not decode, for its rejection to echo (``None``: none usable)."""
+    try:
+        return request_id_of(unpack(payload))
+    except WireError:
+        return None
+
+
+@dataclass(frozen=True)
+class Conflation:
+    """A batch of targets taken at once: the newest is solved, each older one is dropped.
+
+    :param newest: the sequence number of the target to solve.
+    :param dropped: ``(sequence, dropped record)`` of each older target, oldest first.
+    :param count: the drops, to count before the newest is answered (status then sees them).
+    """
+
+    newest: int
+    dropped: tuple[tuple[int, Record], ...]
+    count: Count
+
+
+def conflate(sequences: Sequence[int], dropped_before: int) -> Conflation:
+    """The accounting of a batch (sequence numbers, oldest first), after ``dropped_before`` drops on this instrument."""
+    newest, older = sequences[-1], sequences[:-1]
+    dropped = tuple((s, dropped_record(newest, dropped_before + k + 1)) for k, s in enumerate(older))
+    return Conflation(newest, dropped, Count(dropped=len(older)))
+
+
+@dataclass(frozen=True)
+class RequestHandler:
+    """One instrument's rules. :param solver: solves targets. :param settings: near bounds, home.
+    :param workspace: where targets are accepted. :param clock: time (the system's unless a test gives its own)."""
+
+    solver: ServedSolver
+    settings: InstrumentSettings
+    workspace: Workspace
+    clock: Clock = Clock()
+
+    @cached_property
+    def answerer(self) -> Answerer:
+        """Who the results name (the solver, its model, the instrument: fixed for the handler's life)."""
+        return Answerer(self.solver.name, self.solver.model_id, self.settings.name)
+
+    def answer(self, payload: bytes, source: str, key: str, received_ns: int, state: InstrumentState) -> Outcome:
+        """A request's bytes (``source`` target|solve, received on ``key``) decoded, then solved or rejected."""
+        try:
+            request = decode_target(payload, self.solver.instrument, self.workspace)
+        except WireError as err:
+            return self.reject(payload, err, key)
+        return self.handle(request, source, received_ns, state)
+
+    def handle(self, request: TargetRequest, source: str, received_ns: int, state: InstrumentState) -> Outcome:
+        """Solve a valid request from its start state and decide what is commanded."""
+        q_start, start_source = start_of(request, state)
+        tol = merged_tolerance(self.solver.tolerance, request.tolerance)
+        t0 = self.clock.perf_ns()
+        r = self.solver.solve(request.base2target, q_start, tolerance=tol)
+        solve_us = (self.clock.perf_ns() - t0) / 1e3
+        start = start_record(request.id, floats(q_start), start_source, tol.position_mm, tol.orientation_deg,
+                             request.allow_approximate, source, received_ns)
+        steps, alarm = self._steps(request, r)
+        # Python floats, one conversion for the whole path
+        commands = joint_commands(request.id, r.path.tolist(), steps, self.clock.wall_ns) if steps else ()
+        commanded = bool(commands)
+        result = ik_result(
+            self.answerer, rid=request.id, status=r.status, q=floats(r.q), q_start=floats(q_start),
+            start_source=start_source, position_error_mm=r.position_error_mm,
+            orientation_error_deg=r.orientation_error_deg, steps=r.steps, commanded=commanded, solve_time_us=solve_us,
+            solver=r.solver, message=verdict_message(r, commanded), stamp_ns=self.clock.wall_ns(),
+        )
+        return Outcome(
+            result, commands, (start,), Count(requests=1, verdict=r.status, commands=len(commands), solve_us=solve_us),
+            commanded_q=r.path[-1].copy() if commanded else None, path=r.path if commanded else None,
+            base2target=request.base2target, alarm=alarm,
+        )
+
+    def _steps(self, request: TargetRequest, r: SolveResult) -> tuple[Sequence[int], str | None]:
+        """The path indices to command (none when nothing may move) and, when a path is withheld, why."""
+        if not may_move(r.status, request.allow_approximate):
+            return (), None
+        path = np.asarray(r.path)
+        # The last line of defence: nothing non-finite or outside the limits leaves this process, whatever
+        # the solver returned (within_limits is False for NaN and inf).
+        inst = self.solver.instrument
+        if path.ndim != 2 or len(path) == 0 or path.shape[1] != inst.dof or not np.all(inst.within_limits(path)):
+            return (), "produced a path outside the limits (or not finite); not commanded"
+        return commanded_steps(len(path), is_near(r, self.settings)), None
+
+    def reject(self, payload: bytes, err: WireError, key: str) -> Outcome:
+        """A request refused by the decoder: the IKResult ``rejected`` (to publish and reply) and its records."""
+        rid = payload_id(payload)
+        result = rejected_result(self.answerer, rid, str(err), self.clock.wall_ns())
+        return Outcome(result, head=(rejected_record(rid, key, err),), count=Count(requests=1, rejected=1))
+
+    def busy(self, key: str, message: str) -> Outcome:
+        """A query refused because too many wait: replied ``rejected``, recorded as refused, never solved."""
+        result = rejected_result(self.answerer, None, message, self.clock.wall_ns())
+        return Outcome(result, head=(rejected_record(None, key, WireError("payload", message)),),
+                       count=Count(rejected=1), result_recorded=False)
+
+    def refuse_joint_state(self, payload: bytes, err: WireError, key: str) -> Outcome:
+        """A joint state refused: answered to nobody; recorded with its bytes (the request channel holds none)."""
+        return Outcome(None, head=(rejected_record(None, key, err, payload),), count=Count(rejected=1))
+
+    def rejection(self, message: str) -> Message:
+        """An IKResult ``rejected`` with no id (an internal error, the service stopping)."""
+        return rejected_result(self.answerer, None, message, self.clock.wall_ns())
