@@ -31,10 +31,10 @@ from service.tools.evaluate import make_targets
 from training.best_effort import best_effort_optimum
 
 
-def optimum(inst: Instrument, base2target: Array, q0: Array, measure: Formulation) -> tuple[float, float]:
+def optimum(inst: Instrument, target2base: Array, q0: Array, measure: Formulation) -> tuple[float, float]:
     """Position (mm) and orientation (°) error of the bounded optimum of ``measure``'s relative error from ``q0``."""
-    q, _ = best_effort_optimum(inst, base2target, q0[None], measure, 1.0, 1.0)
-    e = pose_error(inst.fk(q), base2target)
+    q, _ = best_effort_optimum(inst, target2base, q0[None], measure, 1.0, 1.0)
+    e = pose_error(inst.fk(q), target2base)
     return float(np.linalg.norm(e[:3])), float(np.degrees(np.linalg.norm(e[3:])))
 
 
@@ -61,7 +61,7 @@ def main() -> None:
     measures[f"the policy's own (k = {shipped.best_effort_norm:g}, {shipped.best_effort_mm_per_deg} mm/°)"] = shipped
     runs: dict[str, list[tuple[float, float]]] = {"policy": [], "policy+polish": [], "dls": []}
     for i in tqdm(rows, desc="targets"):
-        T, q0 = protocol.base2targets[i], protocol.q_starts[i]
+        T, q0 = protocol.targets2base[i], protocol.q_starts[i]
         p, d = policy.solve(T, q0), dls.solve(T, q0)
         runs["policy"].append((p.position_error_mm, p.orientation_error_deg))
         runs["dls"].append((d.position_error_mm, d.orientation_error_deg))

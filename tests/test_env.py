@@ -72,8 +72,8 @@ def test_episode_ends_when_on_goal_for_on_goal_num_steps(config):
     env = IKEnv(config)
     env.reset(seed=5)
     batch = env.batch
-    batch.base2target[0] = batch.instrument.fk(batch.q[0])  # put the target where the tip is
-    batch.m = measure(batch.instrument, batch.q, batch.base2target)
+    batch.target2base[0] = batch.instrument.fk(batch.q[0])  # put the target where the tip is
+    batch.m = measure(batch.instrument, batch.q, batch.target2base)
     for k in range(1, config.formulation.on_goal_num + 1):
         _, _, terminated, truncated, _ = env.step(np.zeros(env.action_space.shape[0]))
         assert terminated == (k == config.formulation.on_goal_num)
@@ -84,7 +84,7 @@ def test_episode_is_truncated_at_max_steps():
     config = load_config("shipped")
     env = IKEnv(config)
     env.reset(seed=6)
-    env.batch.base2target[0][:3, 3] += 500.0  # unreachable: never on goal
+    env.batch.target2base[0][:3, 3] += 500.0  # unreachable: never on goal
     for k in range(1, config.formulation.max_steps + 1):
         _, _, terminated, truncated, _ = env.step(np.zeros(env.action_space.shape[0]))
         assert not terminated

@@ -15,10 +15,10 @@ def test_targets_follow_the_protocol(instrument):
     assert np.all(instrument.within_limits(t.q_targets[reach]))
     assert not np.all(instrument.within_limits(t.q_targets[scaled]))
     assert np.all(instrument.within_limits(t.q_starts))
-    np.testing.assert_allclose(instrument.fk(t.q_targets), t.base2targets)
+    np.testing.assert_allclose(instrument.fk(t.q_targets), t.targets2base)
     # Same seed, same targets; another seed, other targets.
-    np.testing.assert_array_equal(make_targets(instrument, 200, seed=5).base2targets, t.base2targets)
-    assert not np.allclose(make_targets(instrument, 200, seed=6).base2targets, t.base2targets)
+    np.testing.assert_array_equal(make_targets(instrument, 200, seed=5).targets2base, t.targets2base)
+    assert not np.allclose(make_targets(instrument, 200, seed=6).targets2base, t.targets2base)
     # The scaled half is the reachable half's distribution times 1.2.
     rng = np.random.default_rng(5)
     q = instrument.random_q(rng, 200)

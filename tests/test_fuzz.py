@@ -53,7 +53,7 @@ def check_outcome(payload: bytes) -> str:
         assert err.field and err.problem and str(err).startswith(err.field)
         return str(err)
     assert isinstance(r, TargetRequest)
-    T = r.base2target
+    T = r.target2base
     assert np.all(np.isfinite(T)) and abs(np.linalg.det(T[:3, :3]) - 1) < 1e-5
     if r.seed is not None:
         assert INST.within_limits(r.seed)

@@ -254,14 +254,14 @@ def test_a_target_near_the_tip_is_commanded_as_its_final_q_only(handler):
 def test_the_near_rule_reads_the_start_errors_the_solver_measured(solver, workspace):
     q_start = np.array([10.0, 0.1, 0.1, 0.1, 0.1])
     target = request("n-4", q_start + np.array([0.5, 0.0, 0.0, 0.0, 0.0]))
-    r = solver.solve(target.base2target, q_start)
+    r = solver.solve(target.target2base, q_start)
     assert 0.0 < r.start_position_error_mm < 1.0
     wide = RequestHandler(solver, InstrumentSettings("left", near_position_mm=1.0, near_orientation_deg=1.0),
                           workspace, fake_clock())
     narrow = RequestHandler(solver, InstrumentSettings("left", near_position_mm=r.start_position_error_mm / 2),
                             workspace, fake_clock())
     # the solver's start errors are the tip's errors at the start, by the numpy definition
-    expected = pose_errors(INST, q_start, target.base2target)
+    expected = pose_errors(INST, q_start, target.target2base)
     assert (r.start_position_error_mm, r.start_orientation_error_deg) == pytest.approx(expected, abs=1e-9)
     state = home().with_command(q_start)
     assert [c["step"] for c in commands(wide.handle(target, "target", 1, state))] == [len(r.path) - 1]
@@ -287,7 +287,7 @@ class CraftedSolver:
     instrument: Instrument = INST
     tolerance: Tolerance = field(default_factory=Tolerance)
 
-    def solve(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
         return self.result
 
 

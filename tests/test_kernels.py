@@ -33,10 +33,10 @@ from service.core.kernels import (
     T_SCALE_DEG,
     T_SHOWN_MM,
     T_SIZE,
-    _jacobian,
-    _measure,
     chain_array,
     errors_of,
+    jacobian,
+    measure_pose,
 )
 from service.core.kinematics import Instrument
 from service.solvers.fused import FusedLoop
@@ -90,10 +90,10 @@ def test_the_kernels_kinematics_are_the_numpy_ones_for_any_number_of_joints(chai
     m = measure(inst, q, targets)
     tip, frames, e = np.empty((4, 4)), np.empty((inst.dof, 4, 4)), np.empty(6)
     for i in range(len(q)):
-        pos, rot = _measure(q[i], targets[i], chain, e, tip, frames)
+        pos, rot = measure_pose(q[i], targets[i], chain, e, tip, frames)
         assert np.array_equal(tip, tips[i]) and np.array_equal(e, m.error[i])
         assert errors_of(q[i], targets[i], chain) == (pos, rot) == pose_errors(inst, q[i], targets[i])
-        np.testing.assert_allclose(_jacobian(q[i], tip, frames, chain), jacobians[i], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(jacobian(q[i], tip, frames, chain), jacobians[i], rtol=1e-12, atol=1e-12)
 
 
 def test_the_descent_features_follow_the_numpy_jacobian_for_any_number_of_joints(chain_instrument, rng):
@@ -209,11 +209,11 @@ def test_the_fused_loop_equals_the_plain_loop_for_any_number_of_joints(chain_ins
         assert "reached" in statuses
 
 
-def test_the_observation_width_at_five_joints_is_the_observation_size():
+def test_the_observation_width_at_five_joints_is_the_papers_and_the_shipped_models():
     inst = Instrument.default()
-    for kind in ("paper", "scaled", "descent"):
+    for kind, width in (("paper", 13), ("scaled", 16), ("descent", 22)):
         form = Formulation(observation=kind)
-        assert form.observation_width(inst) == form.observation_size
+        assert form.observation_width(inst) == width
         assert step_params(form, inst)[P_OBSERVATION] == {"paper": 0, "scaled": 1, "descent": 2}[kind]
 
 

@@ -53,11 +53,11 @@ def test_jacobian_matches_central_differences_on_1000_configurations(instrument,
 def test_jacobian_of_insertion_is_the_insertion_axis(instrument, rng):
     q = instrument.random_q(rng)
     J = instrument.jacobian(q)
-    base2tip = instrument.fk(q)
+    tip2base = instrument.fk(q)
     # The prismatic joint comes first: it moves the whole instrument along base z, turning nothing.
     np.testing.assert_allclose(J[:, 0], [0, 0, 1, 0, 0, 0], atol=1e-12)
     # The distal roll turns about the tool's own axis, which passes through the tip.
-    np.testing.assert_allclose(J[3:, 4], base2tip[:3, 2], atol=1e-12)
+    np.testing.assert_allclose(J[3:, 4], tip2base[:3, 2], atol=1e-12)
     np.testing.assert_allclose(J[:3, 4], 0.0, atol=1e-12)
 
 
@@ -82,15 +82,15 @@ def test_bad_joint_vectors_are_refused_with_what_was_received(instrument, value,
 
 
 def test_pose_error_of_a_known_offset(instrument):
-    base2tip = np.eye(4)
+    tip2base = np.eye(4)
     angle = np.radians(30.0)
-    base2target = np.eye(4)
-    base2target[:3, :3] = matrix_from_rotvec(np.array([0.0, 0.0, angle]))
-    base2target[:3, 3] = [3.0, 4.0, 0.0]
-    e = pose_error(base2tip, base2target)
+    target2base = np.eye(4)
+    target2base[:3, :3] = matrix_from_rotvec(np.array([0.0, 0.0, angle]))
+    target2base[:3, 3] = [3.0, 4.0, 0.0]
+    e = pose_error(tip2base, target2base)
     np.testing.assert_allclose(e, [3.0, 4.0, 0.0, 0.0, 0.0, angle], atol=1e-12)
-    assert position_error_mm(base2tip, base2target) == pytest.approx(5.0)
-    assert orientation_error_deg(base2tip, base2target) == pytest.approx(30.0)
+    assert position_error_mm(tip2base, target2base) == pytest.approx(5.0)
+    assert orientation_error_deg(tip2base, target2base) == pytest.approx(30.0)
 
 
 def test_pose_error_is_zero_at_the_target_and_batched(instrument, rng):

@@ -32,7 +32,7 @@ def test_the_fused_loop_equals_the_plain_loop_on_1000_targets(instrument, fused,
     """
     targets = make_targets(instrument, 1000, seed=11)  # 500 reachable, 500 mostly unreachable
     statuses = []
-    for T, q0 in zip(targets.base2targets, targets.q_starts, strict=True):
+    for T, q0 in zip(targets.targets2base, targets.q_starts, strict=True):
         a, b = fused.solve(T, q0), plain.solve(T, q0)
         assert (a.status, a.steps) == (b.status, b.steps)
         assert np.array_equal(a.path, b.path)
@@ -45,8 +45,10 @@ def test_the_fused_loop_equals_the_plain_loop_on_1000_targets(instrument, fused,
 
 def test_the_kernels_measure_and_observe_as_the_numpy_definitions_do_bit_for_bit(instrument, fused, rng):
     """Stage by stage, on 5,000 random configurations and targets: tip pose, pose error, errors, observation."""
+    from service.core import kernels
     from service.core.formulation import error_scales, measure, observe
-    from service.core.kernels import _descent, _jacobian, _measure, _observe, errors_of
+    from service.core.kernels import errors_of
+    from service.core.loop_kernels import _descent, _observe
     from service.solvers.result import pose_errors
 
     loop = fused.fused
@@ -61,7 +63,7 @@ def test_the_kernels_measure_and_observe_as_the_numpy_definitions_do_bit_for_bit
     kind = int(loop.params[P_OBSERVATION])
     for i in range(len(q)):
         target = np.ascontiguousarray(targets[i])
-        pos, rot = _measure(q[i], target, loop.chain, e, tip, frames)
+        pos, rot = kernels.measure_pose(q[i], target, loop.chain, e, tip, frames)
         assert np.array_equal(tip, tips[i])
         assert np.array_equal(e, m.error[i])
         assert (pos, rot) == (m.position_mm[i], m.orientation_deg[i])
@@ -70,7 +72,7 @@ def test_the_kernels_measure_and_observe_as_the_numpy_definitions_do_bit_for_bit
         desc = np.zeros(instrument.dof + 2)
         if form.observation == "descent":
             s_p, s_r = error_scales(form, form.goal_size_mm, form.goal_rot_deg)
-            jac = _jacobian(q[i], tip, frames, loop.chain)
+            jac = kernels.jacobian(q[i], tip, frames, loop.chain)
             _descent(q[i], e, jac, loop.chain, loop.params, s_p, s_r, desc)
         _observe(q[i], e, pos, rot, on_goal, form.goal_size_mm, form.goal_rot_deg, loop.chain, kind, desc, obs)
         assert np.array_equal(obs[0], obs_np[i])
@@ -135,7 +137,7 @@ def test_polish_takes_a_best_effort_to_the_bounded_optimum_within_the_step_size(
     eps = step_sizes(form, instrument)
     targets = make_targets(instrument, 80, seed=5)
     checked = 0
-    for T, q0 in zip(targets.base2targets[40:], targets.q_starts[40:], strict=True):
+    for T, q0 in zip(targets.targets2base[40:], targets.q_starts[40:], strict=True):
         a, b = plain.solve(T, q0), polished.solve(T, q0)
         if a.status == "reached":
             continue

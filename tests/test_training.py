@@ -56,7 +56,7 @@ def test_export_matches_the_sb3_policy_on_10000_observations(run):
     onnx_path = run.parent / "tiny.onnx"
     config = load_config(run / "config.json")
     observations = parity_observations(config, 10_000, seed=7)
-    assert observations.shape == (10_000, config.formulation.observation_size)
+    assert observations.shape == (10_000, config.formulation.observation_width(Instrument.default()))
     assert parity_check(model, onnx_path.read_bytes(), observations) <= 1e-5
 
 
@@ -69,7 +69,8 @@ def test_exported_model_has_dynamic_batch_and_metadata(run):
     form = json.loads(meta["endo_ik.formulation"])
     assert form["goal_size_mm"] > 0 and form["step_size_rad"] > 0
     policy = OnnxPolicy.load(run.parent / "tiny.onnx", Instrument.default())
-    width, size = policy.formulation.action_size(Instrument.default()), policy.formulation.observation_size
+    inst = Instrument.default()
+    width, size = policy.formulation.action_size(inst), policy.formulation.observation_width(inst)
     assert policy(np.zeros((7, size), dtype=np.float32)).shape == (7, width)
     assert np.all(np.abs(policy(np.random.default_rng(0).normal(size=(100, size)).astype(np.float32))) <= 1.0)
 

@@ -59,11 +59,11 @@ def test_a_valid_target_decodes_to_its_pose(instrument, workspace):
                 seed=[1.0, 0, 0, 0, 0], tolerance={"position_mm": 0.05, "orientation_deg": 0.1},
                 allow_approximate=True, stamp_ns=5)
     r = decode_target(pack(msg), instrument, workspace)
-    np.testing.assert_allclose(r.base2target, T, atol=1e-12)
+    np.testing.assert_allclose(r.target2base, T, atol=1e-12)
     assert r.id == "t1" and r.allow_approximate and r.stamp_ns == 5
     assert r.tolerance is not None and r.tolerance.position_mm == 0.05
     by_matrix = decode_target(pack({"id": 7, "matrix": T.tolist()}), instrument, workspace)
-    np.testing.assert_array_equal(by_matrix.base2target, T)
+    np.testing.assert_array_equal(by_matrix.target2base, T)
 
 
 @pytest.mark.parametrize(("case", "payload", "field", "fragment"), BAD, ids=[b[0] for b in BAD])
@@ -92,7 +92,7 @@ def test_improper_and_skewed_matrices_are_refused(instrument, workspace):
 def test_slightly_outside_the_workspace_is_served_as_best_effort(instrument, workspace):
     top = float(workspace.upper_mm[2])
     r = decode_target(pack(valid(position=[0.0, 0.0, top + 5.0])), instrument, workspace)
-    assert r.base2target[2, 3] == pytest.approx(top + 5.0)
+    assert r.target2base[2, 3] == pytest.approx(top + 5.0)
 
 
 def test_joint_states_are_checked(instrument):

@@ -20,7 +20,7 @@ _TINY = 1e-12  # keeps the residual's scale factor finite at a zero error
 
 
 def best_effort_optimum(
-    instrument: Instrument, base2target: Array, starts: Array, formulation: Formulation,
+    instrument: Instrument, target2base: Array, starts: Array, formulation: Formulation,
     goal_size_mm: float, goal_rot_deg: float,
 ) -> tuple[Array, float]:
     """The configuration inside the limits with the lowest :func:`~service.formulation.relative_error`
@@ -36,7 +36,7 @@ def best_effort_optimum(
     half_power = (formulation.best_effort_norm - 2.0) / 2.0
 
     def residual(q: Array) -> Array:
-        u = pose_error(instrument.fk_batch(q[None]), base2target)[0] * scale
+        u = pose_error(instrument.fk_batch(q[None]), target2base)[0] * scale
         if half_power == 0.0:
             return u
         x, y = np.linalg.norm(u[:3]) + _TINY, np.linalg.norm(u[3:]) + _TINY
@@ -54,8 +54,8 @@ def best_effort_optimum(
 
 
 def best_relative_error(
-    instrument: Instrument, base2target: Array, starts: Array, formulation: Formulation,
+    instrument: Instrument, target2base: Array, starts: Array, formulation: Formulation,
     goal_size_mm: float, goal_rot_deg: float,
 ) -> float:
     """Lowest :func:`~service.formulation.relative_error` over q inside the limits (see :func:`best_effort_optimum`)."""
-    return best_effort_optimum(instrument, base2target, starts, formulation, goal_size_mm, goal_rot_deg)[1]
+    return best_effort_optimum(instrument, target2base, starts, formulation, goal_size_mm, goal_rot_deg)[1]

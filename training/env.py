@@ -54,11 +54,11 @@ class EnvBatch:
         self.rngs = [np.random.default_rng(i) for i in range(n)]
         dof = self.instrument.dof
         self.q = np.zeros((n, dof))
-        self.base2target = np.tile(np.eye(4), (n, 1, 1))
+        self.target2base = np.tile(np.eye(4), (n, 1, 1))
         self.reachable = np.ones(n, dtype=bool)
         self.on_goal_count = np.zeros(n, dtype=np.int64)
         self.steps = np.zeros(n, dtype=np.int64)
-        self.m: Measurement = measure(self.instrument, self.q, self.base2target)
+        self.m: Measurement = measure(self.instrument, self.q, self.target2base)
         self.rho = np.ones(n)
         self.rho_best = np.zeros(n)  # best achievable relative error, 0 for a reachable target
         self._rotational = np.array([t != "prismatic" for t in self.instrument.joint_types])
@@ -83,18 +83,18 @@ class EnvBatch:
             unreachable = rng.random() < tc.unreachable_fraction
             if unreachable:
                 q_target = q_target * rng.uniform(1.0, tc.unreachable_scale_max)
-            self.base2target[i] = inst.fk(q_target)
+            self.target2base[i] = inst.fk(q_target)
             self.reachable[i] = not unreachable
             self.q[i] = inst.random_q(rng)
             self.rho_best[i] = 0.0
             if unreachable and self.config.reward.best_effort_reference:
                 starts = inst.clamp(q_target)[None]  # the clamped target: as good as more starts, 4x cheaper
                 self.rho_best[i] = best_relative_error(
-                    inst, self.base2target[i], starts, self.form, self.goal_size_mm, self.goal_rot_deg
+                    inst, self.target2base[i], starts, self.form, self.goal_size_mm, self.goal_rot_deg
                 )
         self.on_goal_count[idx] = 0
         self.steps[idx] = 0
-        self.m = measure(inst, self.q, self.base2target)
+        self.m = measure(inst, self.q, self.target2base)
         self.rho = self._rho(self.m)
 
     def observations(self) -> Array:
@@ -104,7 +104,7 @@ class EnvBatch:
         """Advance every environment one step: rewards, terminated, truncated ``(n,)`` and reward terms."""
         inst, rc = self.instrument, self.config.reward
         q_new = step(self.form, inst, self.q, actions, self.m)
-        m = measure(inst, q_new, self.base2target)
+        m = measure(inst, q_new, self.target2base)
         self.on_goal_count = update_on_goal(self.on_goal_count, m.on_goal(self.goal_size_mm, self.goal_rot_deg))
         self.steps += 1
         terminated = self.on_goal_count >= self.form.on_goal_num
@@ -125,7 +125,7 @@ class EnvBatch:
 
 
 def _spaces(config: TrainConfig, instrument: Instrument) -> tuple[gym.spaces.Box, gym.spaces.Box]:
-    obs = gym.spaces.Box(-np.inf, np.inf, shape=(config.formulation.observation_size,), dtype=np.float32)
+    obs = gym.spaces.Box(-np.inf, np.inf, shape=(config.formulation.observation_width(instrument),), dtype=np.float32)
     act = gym.spaces.Box(-1.0, 1.0, shape=(config.formulation.action_size(instrument),), dtype=np.float32)
     return obs, act
 

@@ -83,7 +83,7 @@ def export(model_zip: Path, out: Path, run_dir: Path | None = None, parity_n: in
     formulation: Formulation = config.formulation.with_tolerance(float(level[0]), float(level[1]))
     instrument = Instrument.default()
     actor = DeterministicActor(model).eval()
-    dim = config.formulation.observation_size
+    dim = config.formulation.observation_width(instrument)
     with tempfile.TemporaryDirectory() as tmp, torch.no_grad():
         raw_path = Path(tmp) / "actor.onnx"
         torch.onnx.export(

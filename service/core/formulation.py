@@ -95,9 +95,9 @@ from service.core.kernels import (
     T_SHOWN_SCALE_MM,
     T_SIZE,
     chain_array,
-    descent_batch,
 )
 from service.core.kinematics import Array, Instrument, pose_error
+from service.core.loop_kernels import descent_batch
 
 FORMULATION_VERSION = "endo-ik-formulation/1"
 ObservationKind = Literal["paper", "scaled", "descent"]
@@ -108,7 +108,7 @@ def _observation_width(kind: str, dof: int) -> int:
     return {"paper": dof + 8, "scaled": dof + 11, "descent": 2 * dof + 12}[kind]
 
 
-OBSERVATION_SIZE = {kind: _observation_width(kind, 5) for kind in ("paper", "scaled", "descent")}  # 5 joints
+OBSERVATION_KINDS = ("paper", "scaled", "descent")
 OBSERVATION_CODE = {"paper": OBS_PAPER, "scaled": OBS_SCALED, "descent": OBS_DESCENT}  # the kernels' kind
 _LOG_FLOOR = 1e-9  # below any error the float64 kinematics resolves, keeps log10 finite
 
@@ -157,8 +157,8 @@ class Formulation:
     cancellation_scale: float | None = None
 
     def __post_init__(self) -> None:
-        if self.observation not in OBSERVATION_SIZE:
-            raise ValueError(f"observation: expected one of {tuple(OBSERVATION_SIZE)}, got {self.observation!r}")
+        if self.observation not in OBSERVATION_KINDS:
+            raise ValueError(f"observation: expected one of {OBSERVATION_KINDS}, got {self.observation!r}")
         for name in ("step_size_rad", "trans_step_size_mm", "step_scale_position_mm", "step_scale_orientation_deg",
                      "goal_size_mm", "goal_rot_deg"):
             value = getattr(self, name)
@@ -177,12 +177,6 @@ class Formulation:
                 raise ValueError(f"cancellation_scale: expected a positive finite number or null, got {c!r}")
             if self.observation != "descent" or w is None:
                 raise ValueError("cancellation_scale: needs observation 'descent' and best_effort_mm_per_deg")
-
-    @property
-    def observation_size(self) -> int:
-        """The observation's width for the 5-joint instrument (the shipped one); :meth:`observation_width`
-        for any."""
-        return OBSERVATION_SIZE[self.observation]
 
     def observation_width(self, instrument: Instrument) -> int:
         """The observation's width for ``instrument``'s ``J`` joints (13, 16, 22 at ``J = 5``)."""
@@ -276,9 +270,9 @@ class Measurement:
         return (self.position_mm <= goal_size_mm) & (self.orientation_deg <= goal_rot_deg)
 
 
-def measure(instrument: Instrument, q: Array, base2target: Array) -> Measurement:
-    """Pose errors of ``q`` ``(N, J)`` against ``base2target`` ``(N, 4, 4)`` (or one ``(4, 4)`` for all)."""
-    error = pose_error(instrument.fk_batch(q), base2target)
+def measure(instrument: Instrument, q: Array, target2base: Array) -> Measurement:
+    """Pose errors of ``q`` ``(N, J)`` against ``target2base`` ``(N, 4, 4)`` (or one ``(4, 4)`` for all)."""
+    error = pose_error(instrument.fk_batch(q), target2base)
     return Measurement(error, np.linalg.norm(error[:, :3], axis=1), np.degrees(np.linalg.norm(error[:, 3:], axis=1)))
 
 

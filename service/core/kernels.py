@@ -1,4 +1,5 @@
-"""The compiled kernels: the kinematics, the observation, one policy step and the polish, in numba.
+"""The compiled kernels' data layouts and the kinematics in numba; the policy step and the polish build on them
+(:mod:`service.core.loop_kernels`, :mod:`service.core.polish_kernel`).
 
 They take numbers and a few arrays and import nothing above :mod:`service.core.kinematics`: the solvers
 (:mod:`service.solvers.fused`, :mod:`service.solvers.polish`) and the formulation's descent features
@@ -112,7 +113,7 @@ _fma: Any = _fma_intrinsic
 
 
 @njit(cache=True, fastmath=False)
-def _matmul(a: Array, b: Array, out: Array) -> None:
+def matmul(a: Array, b: Array, out: Array) -> None:
     """``out = a @ b`` for small matrices, as numpy's ``@`` computes it: fused multiply-adds in index order."""
     for r in range(a.shape[0]):
         for col in range(b.shape[1]):
@@ -124,7 +125,7 @@ def _matmul(a: Array, b: Array, out: Array) -> None:
 
 @njit(cache=True, fastmath=False)
 def _matmul_constant(a: Array, chain: Array, j: int, out: Array) -> None:
-    """``out = a @ C_j`` (4, 4), ``C_j`` joint ``j``'s constant part read from the chain's rows, as :func:`_matmul`."""
+    """``out = a @ C_j`` (4, 4), ``C_j`` joint ``j``'s constant part read from the chain's rows, as :func:`matmul`."""
     for r in range(4):
         for col in range(4):
             s = 0.0
@@ -134,7 +135,7 @@ def _matmul_constant(a: Array, chain: Array, j: int, out: Array) -> None:
 
 
 @njit(cache=True, fastmath=False)
-def _tip(q: Array, chain: Array, out: Array, frames: Array) -> None:
+def fk_frames(q: Array, chain: Array, out: Array, frames: Array) -> None:
     """Tip pose into ``out`` (4, 4); the frame before each joint part into ``frames`` (J, 4, 4)."""
     cur = np.eye(4)
     tmp = np.empty((4, 4))
@@ -157,7 +158,7 @@ def _tip(q: Array, chain: Array, out: Array, frames: Array) -> None:
         part[1, 3] = chain[C_TWO_R, j] * math.sin(half)
         part[2, 3] = chain[C_D, j] + (q[j] if is_p else 0.0)
         part[3, 3] = 1.0
-        _matmul(tmp, part, cur)
+        matmul(tmp, part, cur)
     # tip = cur @ Tz(tool)
     tool_length = chain[C_TOOL, 0]
     for r in range(4):
@@ -167,12 +168,12 @@ def _tip(q: Array, chain: Array, out: Array, frames: Array) -> None:
 
 
 @njit(cache=True, fastmath=False)
-def _pose_error(tip: Array, target: Array, e: Array) -> None:
+def pose_error(tip: Array, target: Array, e: Array) -> None:
     """``e`` (6,) = position error mm, rotation vector rad of ``R_t·R_tipᵀ`` (as kinematics.pose_error)."""
     for i in range(3):
         e[i] = target[i, 3] - tip[i, 3]
     R = np.empty((3, 3))
-    _matmul(target[:3, :3], tip[:3, :3].T, R)
+    matmul(target[:3, :3], tip[:3, :3].T, R)
     m00, m01, m02 = R[0, 0], R[0, 1], R[0, 2]
     m10, m11, m12 = R[1, 0], R[1, 1], R[1, 2]
     m20, m21, m22 = R[2, 0], R[2, 1], R[2, 2]
@@ -200,297 +201,8 @@ def _pose_error(tip: Array, target: Array, e: Array) -> None:
 
 
 @njit(cache=True, fastmath=False)
-def _observe(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: bool, tol_p: float, tol_r: float,
-             chain: Array, kind: int, desc: Array, obs: F32) -> None:
-    """The observation of ``kind`` (``OBS_*``, layouts in service.core.formulation) into ``obs`` (1, width)
-    float32; ``desc`` (J + 2,) is :func:`_descent`'s, read for ``OBS_DESCENT`` only."""
-    dof = q.shape[0]
-    if kind == OBS_PAPER:  # q, position error, its norm, rotation vector, on goal
-        for j in range(dof):
-            obs[0, j] = q[j]
-        for i in range(3):
-            obs[0, dof + i] = e[i]
-            obs[0, dof + 4 + i] = e[3 + i]
-        obs[0, dof + 3] = pos_mm
-        obs[0, dof + 7] = 1.0 if on_goal else 0.0
-        return
-    floor = 1e-9
-    for j in range(dof):
-        lower = chain[C_LOWER, j]
-        obs[0, j] = 2.0 * (q[j] - lower) / (chain[C_UPPER, j] - lower) - 1.0
-    pn = max(pos_mm, floor)
-    rn = max(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]), floor)
-    for i in range(3):
-        obs[0, dof + i] = e[i] / pn
-        obs[0, dof + 4 + i] = e[3 + i] / rn
-    obs[0, dof + 3] = math.log10(pn) / 3.0
-    obs[0, dof + 7] = math.log10(max(rot_deg, floor)) / 3.0
-    obs[0, dof + 8] = 1.0 if on_goal else 0.0
-    obs[0, dof + 9] = math.log10(tol_p) / 3.0
-    obs[0, dof + 10] = math.log10(tol_r) / 3.0
-    if kind == OBS_DESCENT:
-        for i in range(dof + 1):
-            obs[0, dof + 11 + i] = desc[i]
-
-
-@njit(cache=True, fastmath=False)
-def _descent(q: Array, e: Array, J: Array, chain: Array, params: Array, s_p: float, s_r: float, out: Array) -> None:
-    """The ``descent`` observation's J + 1 floats into ``out[:J + 1]``, the cancellation σ into ``out[J + 1]``
-    (see :mod:`service.core.formulation`).
-
-    ``ρ^k = x^k + y^k`` with ``x = ‖e_p‖/s_p``, ``y = ‖e_r‖/s_r`` (degrees); with ``e`` linearized as
-    ``-J·Δq``, ``-∇(ρ^k) = k·x^(k-1)/s_p·J_pᵀu_p + k·y^(k-1)/s_r·J_ωᵀu_r``; times the step sizes
-    (action space), a joint at a limit that it would push out held at 0; its direction, then
-    ``log10(‖·‖ / (k·ρ^k)) / 3``, the relative fall of ρ per unit action; ``σ = ‖g‖ / (‖g_p‖ + ‖g_r‖)``
-    of the position and orientation parts before the sum (and before the limits hold a joint).
-    """
-    floor = 1e-9
-    norm = params[P_NORM]
-    pn = max(math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]), floor)
-    rn = max(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]), floor)
-    x = pn / s_p
-    y = math.degrees(rn) / s_r
-    cx = norm * math.pow(x, norm - 1.0) / (s_p * pn)
-    cy = norm * math.pow(y, norm - 1.0) * math.degrees(1.0) / (s_r * rn)
-    total = 0.0
-    part_p = 0.0
-    part_r = 0.0
-    dof = q.shape[0]
-    for j in range(dof):
-        eps = params[P_STEP + j]
-        gp = J[0, j] * e[0] + J[1, j] * e[1] + J[2, j] * e[2]
-        gr = J[3, j] * e[3] + J[4, j] * e[4] + J[5, j] * e[5]
-        part_p += (cx * gp * eps) * (cx * gp * eps)
-        part_r += (cy * gr * eps) * (cy * gr * eps)
-        g = (cx * gp + cy * gr) * eps
-        if (q[j] <= chain[C_LOWER, j] and g < 0.0) or (q[j] >= chain[C_UPPER, j] and g > 0.0):
-            g = 0.0
-        out[j] = g
-        total += g * g
-    size = math.sqrt(total)
-    for j in range(dof):
-        out[j] = out[j] / size if size > 0.0 else 0.0
-    f = math.pow(x, norm) + math.pow(y, norm)
-    out[dof] = math.log10(max(size / (norm * f), floor)) / 3.0
-    parts = math.sqrt(part_p) + math.sqrt(part_r)
-    out[dof + 1] = min(size / parts, 1.0) if parts > 0.0 else 1.0
-
-
-@njit(cache=True, fastmath=False)
-def descent_batch(Q: Array, E: Array, chain: Array, params: Array, s_p: Array, s_r: Array) -> Array:
-    """:func:`_descent` of each row of ``Q`` ``(N, J)`` with its pose error ``E`` ``(N, 6)`` and the error
-    scales ``s_p``, ``s_r`` ``(N,)`` (mm, deg): ``(N, J + 2)``."""
-    n, dof = Q.shape
-    out = np.empty((n, dof + 2))
-    tip = np.empty((4, 4))
-    frames = np.empty((dof, 4, 4))
-    for r in range(n):
-        q = Q[r].copy()
-        _tip(q, chain, tip, frames)
-        J = _jacobian(q, tip, frames, chain)
-        _descent(q, E[r], J, chain, params, s_p[r], s_r[r], out[r])
-    return out
-
-
-@njit(cache=True, fastmath=False)
-def _measure(q: Array, target: Array, chain: Array, e: Array, tip: Array, frames: Array) -> tuple[float, float]:
-    """Pose error of ``q`` into ``e`` (6,), tip and frames as :func:`_tip`; returns its norms (mm, deg)."""
-    _tip(q, chain, tip, frames)
-    _pose_error(tip, target, e)
-    pos = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
-    rot = math.degrees(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]))
-    return pos, rot
-
-
-@njit(cache=True, fastmath=False)
-def errors_of(q: Array, target: Array, chain: Array) -> tuple[float, float]:
-    """Position error (mm) and orientation error (deg) of ``q`` (J,) against ``target`` (4, 4), compiled
-    (the numpy definition: :func:`service.solvers.result.pose_errors`, the same numbers)."""
-    return _measure(q, target, chain, np.empty(6), np.empty((4, 4)), np.empty((q.shape[0], 4, 4)))
-
-
-@njit(cache=True, fastmath=False)
-def _descent_of(q: Array, e: Array, tip: Array, frames: Array, chain: Array, params: Array, tols: Array,
-                state: Array) -> Array:
-    """:func:`_descent` at ``q`` (the frames of its measure) for a ``descent`` observation, else zeros and
-    σ = 1; σ is kept in the state for the next step's scale."""
-    dof = q.shape[0]
-    desc = np.zeros(dof + 2)
-    desc[dof + 1] = 1.0
-    if params[P_OBSERVATION] == OBS_DESCENT:
-        _descent(q, e, _jacobian(q, tip, frames, chain), chain, params, tols[T_SHOWN_SCALE_MM],
-                 tols[T_SHOWN_SCALE_DEG], desc)
-    state[S_SIGMA] = desc[dof + 1]
-    return desc
-
-
-@njit(cache=True, fastmath=False)
-def _relative(pos: float, rot: float, tols: Array, norm: float) -> float:
-    """:func:`service.core.formulation.relative_error` of one configuration, the same operations."""
-    x, y = pos / tols[T_SCALE_MM], rot / tols[T_SCALE_DEG]
-    if norm == 2.0:
-        return math.hypot(x, y)
-    return math.pow(math.pow(x, norm) + math.pow(y, norm), 1.0 / norm)
-
-
-@njit(cache=True, fastmath=False)
-def _next_observation(q: Array, e: Array, pos: float, rot: float, tip: Array, frames: Array, chain: Array,
-                      params: Array, tols: Array, obs: F32, state: Array) -> None:
-    """The observation at ``q`` (just measured) into ``obs``, σ into the state."""
-    desc = _descent_of(q, e, tip, frames, chain, params, tols, state)
-    # the on-goal flag is against the tolerance the policy is shown (service.solvers.policy)
-    shown_p, shown_r = tols[T_SHOWN_MM], tols[T_SHOWN_DEG]
-    _observe(q, e, pos, rot, pos <= shown_p and rot <= shown_r, shown_p, shown_r, chain,
-             int(params[P_OBSERVATION]), desc, obs)
-
-
-@njit(cache=True, fastmath=False)
-def start(q: Array, target: Array, chain: Array, params: Array, tols: Array, e: Array, obs: F32,
-          state: Array) -> None:
-    """Measure the start ``q`` (J,) against ``target`` (4, 4), write the first observation into ``obs``,
-    reset ``state`` (S_SIZE,); ``e`` (6,) is the pose error buffer :func:`advance` goes on with."""
-    tip = np.empty((4, 4))
-    frames = np.empty((q.shape[0], 4, 4))
-    pos, rot = _measure(q, target, chain, e, tip, frames)
-    _next_observation(q, e, pos, rot, tip, frames, chain, params, tols, obs, state)
-    state[S_COUNT] = 0.0
-    state[S_BEST_RHO] = _relative(pos, rot, tols, params[P_NORM])
-    state[S_BEST_INDEX] = 0.0
-    state[S_POS], state[S_ROT] = pos, rot
-    state[S_REACHED] = 0.0
-    state[S_BEST_POS], state[S_BEST_ROT] = pos, rot
-    state[S_START_POS], state[S_START_ROT] = pos, rot
-
-
-@njit(cache=True, fastmath=False)
-def advance(k: int, q: Array, action: F32, target: Array, chain: Array, params: Array, tols: Array, e: Array,
-            obs: F32, path: Array, state: Array) -> bool:
-    """Policy step ``k`` (from 1) from ``action`` (1, J or J + 1) float32: ``q`` (J,) moved in place and
-    stored in ``path[k]``, measured, the state updated and, unless reached, the next observation
-    written; returns True when reached (on goal ``on_goal_num`` times in a row)."""
-    dof = q.shape[0]
-    scale = 1.0
-    if params[P_ADAPTIVE] > 0.5:
-        ratio = max(state[S_POS] / params[P_SCALE_MM], state[S_ROT] / params[P_SCALE_DEG])
-        scale = min(ratio, 1.0)
-    if params[P_CANCELLATION] > 0.0:  # the step shrinks where the two errors pull apart
-        scale = scale * min(state[S_SIGMA] / params[P_CANCELLATION], 1.0)
-    a = np.empty(action.shape[1])
-    for i in range(action.shape[1]):
-        v = float(action[0, i])
-        if not math.isfinite(v):
-            v = 0.0
-        a[i] = min(max(v, -1.0), 1.0)
-    if params[P_GAIN] > 0.5:
-        scale = scale * params[P_GAIN_MIN] ** (0.5 * (1.0 - a[dof]))
-    for j in range(dof):
-        qj = q[j] + a[j] * params[P_STEP + j] * scale
-        q[j] = min(max(qj, chain[C_LOWER, j]), chain[C_UPPER, j])
-    tip = np.empty((4, 4))
-    frames = np.empty((dof, 4, 4))
-    pos, rot = _measure(q, target, chain, e, tip, frames)
-    state[S_POS], state[S_ROT] = pos, rot
-    for j in range(dof):
-        path[k, j] = q[j]
-    on_goal = pos <= tols[T_REACH_MM] and rot <= tols[T_REACH_DEG]
-    state[S_COUNT] = state[S_COUNT] + 1.0 if on_goal else 0.0
-    rho = _relative(pos, rot, tols, params[P_NORM])
-    reached = state[S_COUNT] >= params[P_ON_GOAL_NUM]
-    if rho < state[S_BEST_RHO] or reached:
-        state[S_BEST_RHO] = rho
-        state[S_BEST_INDEX] = k
-        state[S_BEST_POS], state[S_BEST_ROT] = pos, rot
-    if reached:
-        state[S_REACHED] = 1.0
-        return True
-    _next_observation(q, e, pos, rot, tip, frames, chain, params, tols, obs, state)
-    return False
-
-
-@njit(cache=True, fastmath=False)
-def polish(q: Array, target: Array, chain: Array, weight: float, norm: float, damping: float, max_iterations: int,
-           stop_mm: float, stop_rad: float) -> int:
-    """Bounded damped Gauss-Newton on ``x^k + y^k`` from ``q`` (J,) (in place) toward ``target`` (4, 4);
-    returns the iterations taken (at most ``max_iterations``).
-
-    ``x = ‖e_p‖`` (mm), ``y = weight·‖e_r‖`` (``weight`` mm per rad), ``k = norm``; ``damping`` λ (mm);
-    it stops once ``‖e_p‖ <= stop_mm`` and ``‖e_r‖ <= stop_rad``. Each iteration is a Gauss-Newton
-    step ``Δq = (JᵀWJ + λ²I)⁻¹JᵀWe`` with row weights that make ``eᵀWe = x^k + y^k`` at the current
-    error (iteratively reweighted least squares; plain weighted least squares at ``k = 2``). A joint at
-    a limit that the step would push further out is held there (an active bound), the step is clamped
-    to the limits and halved up to eleven times until it lowers the cost (a best effort against the
-    limits can need that many); when none does, it ends. So the cost never rises, and a best effort
-    against the limits converges to the bounded optimum as a reach does to ~1e-9 mm.
-    """
-    dof = q.shape[0]
-    e = np.empty(6)
-    tip = np.empty((4, 4))
-    frames = np.empty((dof, 4, 4))
-    trial = q.copy()
-    _measure(q, target, chain, e, tip, frames)
-    cost = _k_cost(e, weight, norm)
-    done = 0
-    for _ in range(max_iterations):
-        pos = math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2)
-        rot = math.sqrt(e[3] ** 2 + e[4] ** 2 + e[5] ** 2)
-        if pos <= stop_mm and rot <= stop_rad:
-            break
-        J = _jacobian(q, tip, frames, chain)
-        A = np.zeros((dof, dof))
-        b = np.zeros(dof)
-        w_pos, w_rot = 1.0, weight
-        if norm != 2.0:  # x^k = x^(k-2)·x²: the factor goes into the rows' weights
-            w_pos = math.pow(pos + 1e-300, 0.5 * (norm - 2.0))
-            w_rot = weight * math.pow(weight * rot + 1e-300, 0.5 * (norm - 2.0))
-        for r in range(6):
-            w = w_pos if r < 3 else w_rot
-            for i in range(dof):
-                b[i] += J[r, i] * w * e[r] * w
-                for k in range(dof):
-                    A[i, k] += J[r, i] * w * J[r, k] * w
-        for i in range(dof):
-            A[i, i] += damping * damping
-        for i in range(dof):  # active bounds: this joint stays where it is
-            if (q[i] <= chain[C_LOWER, i] and b[i] < 0.0) or (q[i] >= chain[C_UPPER, i] and b[i] > 0.0):
-                for k in range(dof):
-                    A[i, k] = 0.0
-                    A[k, i] = 0.0
-                A[i, i] = 1.0
-                b[i] = 0.0
-        dq = np.linalg.solve(A, b)
-        scale = 1.0
-        improved = False
-        new_cost = cost
-        for _try in range(12):
-            for j in range(dof):
-                trial[j] = min(max(q[j] + scale * dq[j], chain[C_LOWER, j]), chain[C_UPPER, j])
-            _measure(trial, target, chain, e, tip, frames)
-            new_cost = _k_cost(e, weight, norm)
-            if new_cost < cost:
-                improved = True
-                break
-            scale *= 0.5
-        if not improved:
-            break
-        done += 1
-        q[:] = trial
-        cost = new_cost
-    return done
-
-
-@njit(cache=True, fastmath=False)
-def _k_cost(e: Array, weight: float, norm: float) -> float:
-    """``x^k + y^k``, ``x = ‖e_p‖``, ``y = weight·‖e_r‖``: what :func:`polish` lowers."""
-    x2 = e[0] ** 2 + e[1] ** 2 + e[2] ** 2
-    y2 = weight * weight * (e[3] ** 2 + e[4] ** 2 + e[5] ** 2)
-    if norm == 2.0:
-        return x2 + y2
-    return math.pow(x2, 0.5 * norm) + math.pow(y2, 0.5 * norm)
-
-
-@njit(cache=True, fastmath=False)
-def _jacobian(q: Array, tip: Array, frames: Array, chain: Array) -> Array:
-    """Geometric Jacobian (6, J) from the frames of :func:`_tip` (as Instrument.fk_and_jacobian)."""
+def jacobian(q: Array, tip: Array, frames: Array, chain: Array) -> Array:
+    """Geometric Jacobian (6, J) from the frames of :func:`fk_frames` (as Instrument.fk_and_jacobian)."""
     dof = q.shape[0]
     J = np.zeros((6, dof))
     for j in range(dof):
@@ -517,3 +229,20 @@ def _jacobian(q: Array, tip: Array, frames: Array, chain: Array) -> Array:
         for i in range(3):
             J[3 + i, j] = z[i]
     return J
+
+
+@njit(cache=True, fastmath=False)
+def measure_pose(q: Array, target: Array, chain: Array, e: Array, tip: Array, frames: Array) -> tuple[float, float]:
+    """Pose error of ``q`` into ``e`` (6,), tip and frames as :func:`fk_frames`; returns its norms (mm, deg)."""
+    fk_frames(q, chain, tip, frames)
+    pose_error(tip, target, e)
+    pos = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+    rot = math.degrees(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]))
+    return pos, rot
+
+
+@njit(cache=True, fastmath=False)
+def errors_of(q: Array, target: Array, chain: Array) -> tuple[float, float]:
+    """Position error (mm) and orientation error (deg) of ``q`` (J,) against ``target`` (4, 4), compiled
+    (the numpy definition: :func:`service.solvers.result.pose_errors`, the same numbers)."""
+    return measure_pose(q, target, chain, np.empty(6), np.empty((4, 4)), np.empty((q.shape[0], 4, 4)))

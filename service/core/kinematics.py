@@ -1,7 +1,9 @@
 """Forward kinematics, geometric Jacobian, pose error and joint limits of the instrument.
 
 Pure numpy, no I/O (the description is read by :mod:`service.description`). Units: mm and rad.
-Frames: ``base2tip`` is the 4×4 homogeneous pose of the tool tip in the instrument's base frame.
+Frames: a transform ``A2B`` maps coordinates in frame A into frame B (pytransform3d's convention), so
+``tip2base`` is the 4×4 homogeneous pose of the tool tip in the instrument's base frame and ``target2base``
+a requested pose; the model and its reference data are stated in ``docs/kinematics.md``.
 
 Each joint is ``Rx(α)·Tx(a)`` (constant) followed by a joint part that is always of the form
 ``[Rz(φ) | t]``:
@@ -14,7 +16,7 @@ revolute    θ + q            (0, 0, d)
 rolling     θ + q + θ_off    (2r·cos(θ + q/2), 2r·sin(θ + q/2), d)
 =========== ================ ==========================================
 
-The rolling row is ``Rz(θ + q/2)·Tx(2r)·Rz(q/2 + θ_off)·Tz(d)`` multiplied out (KINEMATICS.md).
+The rolling row is ``Rz(θ + q/2)·Tx(2r)·Rz(q/2 + θ_off)·Tz(d)`` multiplied out (``docs/kinematics.md``).
 """
 
 from __future__ import annotations
@@ -165,7 +167,7 @@ class Instrument:
         return before, current @ c.tool
 
     def fk(self, q: Array) -> Array:
-        """Tip pose ``base2tip``: ``(5,) -> (4, 4)``, batched ``(N, 5) -> (N, 4, 4)``.
+        """Tip pose ``tip2base``: ``(5,) -> (4, 4)``, batched ``(N, 5) -> (N, 4, 4)``.
 
         :raises ValueError: on a wrong shape or a non-finite value.
         """
@@ -174,7 +176,7 @@ class Instrument:
         return tips[0] if q.ndim == 1 else tips
 
     def link_frames(self, q: Array) -> Array:
-        """Frame of every link after its joint, then the tip: ``(5,) -> (6, 4, 4)``, ``base2link_j``.
+        """Frame of every link after its joint, then the tip: ``(5,) -> (6, 4, 4)``, ``link_j2base``.
 
         For viewers (Foxglove's 3D panel draws the chain from these).
         """
@@ -239,25 +241,25 @@ class Instrument:
 # -- pose error --------------------------------------------------------------------------------------
 
 
-def pose_error(base2tip: Array, base2target: Array) -> Array:
+def pose_error(tip2base: Array, target2base: Array) -> Array:
     """Error from the current pose to the target, ``(..., 4, 4) -> (..., 6)``.
 
     Elements 0-2: ``p_target - p_tip`` in mm (base frame); elements 3-5: rotation vector of
     ``R_target·R_tipᵀ`` in rad (base frame), the rotation that takes the tip onto the target.
     """
-    dp = base2target[..., :3, 3] - base2tip[..., :3, 3]
-    dR = base2target[..., :3, :3] @ np.swapaxes(base2tip[..., :3, :3], -1, -2)
+    dp = target2base[..., :3, 3] - tip2base[..., :3, 3]
+    dR = target2base[..., :3, :3] @ np.swapaxes(tip2base[..., :3, :3], -1, -2)
     return np.concatenate([dp, rotvec_from_matrix(dR)], axis=-1)
 
 
-def position_error_mm(base2tip: Array, base2target: Array) -> Array:
+def position_error_mm(tip2base: Array, target2base: Array) -> Array:
     """Euclidean distance between tip and target positions, mm, ``(..., 4, 4) -> (...)``."""
-    return np.asarray(np.linalg.norm(base2target[..., :3, 3] - base2tip[..., :3, 3], axis=-1))
+    return np.asarray(np.linalg.norm(target2base[..., :3, 3] - tip2base[..., :3, 3], axis=-1))
 
 
-def orientation_error_deg(base2tip: Array, base2target: Array) -> Array:
+def orientation_error_deg(tip2base: Array, target2base: Array) -> Array:
     """Angle of ``R_target·R_tipᵀ`` in degrees, ``(..., 4, 4) -> (...)``."""
-    dR = base2target[..., :3, :3] @ np.swapaxes(base2tip[..., :3, :3], -1, -2)
+    dR = target2base[..., :3, :3] @ np.swapaxes(tip2base[..., :3, :3], -1, -2)
     return np.degrees(np.linalg.norm(rotvec_from_matrix(dR), axis=-1))
 
 

@@ -82,15 +82,15 @@ def frame_transforms(instrument: Instrument, name: str, q: Array, stamp_ns: int)
     return {"transforms": transforms}
 
 
-def derive(instrument: Instrument, name: str, base2target: Array | None, rid: Any,
+def derive(instrument: Instrument, name: str, target2base: Array | None, rid: Any,
            steps: list[tuple[int, Array, int]]) -> list[tuple[str, int, bytes]]:
     """Viewer messages of one request: ``(topic, log_time_ns, json bytes)``.
 
     :param steps: ``(step index, q (5,), stamp_ns)`` of every joint command (or the result's q).
     """
     out: list[tuple[str, int, bytes]] = []
-    if base2target is not None and steps:
-        msg = {"timestamp": _stamp(steps[0][2]), "frame_id": f"{name}/base", "pose": _pose(base2target)}
+    if target2base is not None and steps:
+        msg = {"timestamp": _stamp(steps[0][2]), "frame_id": f"{name}/base", "pose": _pose(target2base)}
         out.append((viz_topic(name, "target"), steps[0][2], json.dumps(msg).encode()))
     for k, q, stamp in steps:
         tip = instrument.fk(q)
@@ -99,9 +99,9 @@ def derive(instrument: Instrument, name: str, base2target: Array | None, rid: An
             {"timestamp": _stamp(stamp), "frame_id": f"{name}/base", "pose": _pose(tip)}).encode()))
         row: dict[str, Any] = {"id": rid, "step": int(k)}
         row.update({f: float(v) for f, v in zip(JOINT_FIELDS, q, strict=True)})
-        if base2target is not None:
-            row["position_error_mm"] = float(position_error_mm(tip, base2target))
-            row["orientation_error_deg"] = float(orientation_error_deg(tip, base2target))
+        if target2base is not None:
+            row["position_error_mm"] = float(position_error_mm(tip, target2base))
+            row["orientation_error_deg"] = float(orientation_error_deg(tip, target2base))
         out.append((viz_topic(name, "plot"), stamp, json.dumps(row).encode()))
     return out
 
@@ -110,7 +110,7 @@ def derive(instrument: Instrument, name: str, base2target: Array | None, rid: An
 class VizJob:
     instrument: str
     sequence: int
-    base2target: Array | None
+    target2base: Array | None
     rid: Any
     steps: list[tuple[int, Array, int]]
 
@@ -143,7 +143,7 @@ class LiveViz:
     def _run(self) -> None:
         while (job := self._queue.get()) is not None:
             try:
-                for topic, stamp, data in derive(self.instruments[job.instrument], job.instrument, job.base2target,
+                for topic, stamp, data in derive(self.instruments[job.instrument], job.instrument, job.target2base,
                                                  job.rid, job.steps):
                     name = TOPICS[topic.rsplit("/", 1)[1]]
                     self.recorder.write_json(topic, name, SCHEMAS[name], data, job.sequence, stamp)

@@ -51,7 +51,7 @@ class ServedSolver(Protocol):
     instrument: Instrument
     tolerance: Tolerance
 
-    def solve(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult: ...
+    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult: ...
 
 
 @dataclass(frozen=True)
@@ -96,7 +96,7 @@ class Outcome:
     :param count: what it adds to the counters.
     :param commanded_q: ``(5,)`` the new last commanded q, or ``None`` when nothing moved.
     :param path: ``(n, 5)`` the path the commands were taken from (``None`` when nothing moved).
-    :param base2target: ``(4, 4)`` the target, mm, when there was one.
+    :param target2base: ``(4, 4)`` the target, mm, when there was one.
     :param alarm: why a solution was withheld by the last line of defence (to log), else ``None``.
     :param result_recorded: whether the result is recorded too (not for a busy query: it was never a request).
     """
@@ -107,7 +107,7 @@ class Outcome:
     count: Count = field(default_factory=Count)
     commanded_q: Array | None = None
     path: Array | None = None
-    base2target: Array | None = None
+    target2base: Array | None = None
     alarm: str | None = None
     result_recorded: bool = True
 
@@ -242,7 +242,7 @@ class RequestHandler:
         q_start, start_source = start_of(request, state)
         tol = merged_tolerance(self.solver.tolerance, request.tolerance)
         t0 = self.clock.perf_ns()
-        r = self.solver.solve(request.base2target, q_start, tolerance=tol)
+        r = self.solver.solve(request.target2base, q_start, tolerance=tol)
         solve_us = (self.clock.perf_ns() - t0) / 1e3
         start = start_record(request.id, floats(q_start), start_source, tol.position_mm, tol.orientation_deg,
                              request.allow_approximate, source, received_ns)
@@ -259,7 +259,7 @@ class RequestHandler:
         return Outcome(
             result, commands, (start,), Count(requests=1, verdict=r.status, commands=len(commands), solve_us=solve_us),
             commanded_q=r.path[-1].copy() if commanded else None, path=r.path if commanded else None,
-            base2target=request.base2target, alarm=alarm,
+            target2base=request.target2base, alarm=alarm,
         )
 
     def _steps(self, request: TargetRequest, r: SolveResult) -> tuple[Sequence[int], str | None]:

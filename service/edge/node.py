@@ -246,7 +246,7 @@ class InstrumentNode:
         if outcome.alarm is not None:
             log.error("%s: request %d %s", self.name, item.sequence, outcome.alarm)
         if self.viz is not None and outcome.commands:
-            self.viz.submit(VizJob(self.name, item.sequence, outcome.base2target, outcome.request_id, outcome.sent))
+            self.viz.submit(VizJob(self.name, item.sequence, outcome.target2base, outcome.request_id, outcome.sent))
         # Recorded once everything is sent, off the path to the robot; all in this request's sequence.
         self._record(item, outcome)
 

@@ -135,7 +135,7 @@ class TargetRequest:
     """A validated TargetPose.
 
     :param id: echoed back.
-    :param base2target: ``(4, 4)`` target tip pose, mm.
+    :param target2base: ``(4, 4)`` target tip pose, mm.
     :param seed: ``(5,)`` start configuration, or ``None``.
     :param tolerance: requested tolerance (either bound may be left out), or ``None`` (the model's).
     :param allow_approximate: command the best effort of an unreachable target.
@@ -143,7 +143,7 @@ class TargetRequest:
     """
 
     id: str | int
-    base2target: Array
+    target2base: Array
     seed: Array | None
     tolerance: RequestedTolerance | None
     allow_approximate: bool
@@ -214,7 +214,7 @@ def _target_request(message: dict[str, Any], instrument: Instrument, workspace: 
         )
     stamp = message.get("stamp_ns")
     return TargetRequest(
-        id=message["id"], base2target=T, seed=seed, tolerance=tolerance,
+        id=message["id"], target2base=T, seed=seed, tolerance=tolerance,
         allow_approximate=bool(message.get("allow_approximate", False)), stamp_ns=stamp,
     )
 

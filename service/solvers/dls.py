@@ -59,7 +59,7 @@ class DLSSolver:
     def tolerance(self) -> Tolerance:
         return self.config.tolerance
 
-    def solve(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
         inst, cfg = self.instrument, self.config
         tolerance = tolerance or cfg.tolerance
         weights = np.array([1.0, 1.0, 1.0, cfg.orientation_weight, cfg.orientation_weight, cfg.orientation_weight])
@@ -71,7 +71,7 @@ class DLSSolver:
         start_errors = (np.nan, np.nan)
         for iteration in range(cfg.max_iterations + 1):
             tips, jacs = inst.fk_and_jacobian(q[None])
-            e = pose_error(tips[0], base2target)
+            e = pose_error(tips[0], target2base)
             pos, rot = np.linalg.norm(e[:3]), np.linalg.norm(e[3:])
             if iteration == 0:
                 start_errors = error_norms(e)
@@ -91,4 +91,4 @@ class DLSSolver:
             q = inst.clamp(q + dq)
             path.append(q)
         best = np.array(path[: best_index + 1])
-        return finish(inst, self.name, best, base2target, tolerance, len(path) - 1, start_errors)
+        return finish(inst, self.name, best, target2base, tolerance, len(path) - 1, start_errors)

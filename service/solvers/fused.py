@@ -21,11 +21,10 @@ from service.core.kernels import (
     S_SIZE,
     S_START_POS,
     S_START_ROT,
-    advance,
     chain_array,
-    start,
 )
 from service.core.kinematics import Array, Instrument
+from service.core.loop_kernels import advance, start
 
 Errors = tuple[float, float]  # position error mm, orientation error deg
 
@@ -57,14 +56,14 @@ class FusedLoop:
         self._state = np.zeros(S_SIZE)
         self.path = np.empty((formulation.max_steps + 1, instrument.dof))
 
-    def run(self, base2target: Array, q_start: Array, tols: Array) -> tuple[Array, int, Errors, Errors]:
-        """Solve from ``q_start`` ``(J,)`` (inside the limits) toward ``base2target`` ``(4, 4)`` with the
+    def run(self, target2base: Array, q_start: Array, tols: Array) -> tuple[Array, int, Errors, Errors]:
+        """Solve from ``q_start`` ``(J,)`` (inside the limits) toward ``target2base`` ``(4, 4)`` with the
         tolerances ``tols`` (:func:`service.core.formulation.tolerance_array`).
 
         :returns: the path ``(n, J)`` (start first, the best-effort or reached configuration last), the
             steps taken, the last row's errors and the start's (mm, deg).
         """
-        target = np.ascontiguousarray(base2target, dtype=np.float64)
+        target = np.ascontiguousarray(target2base, dtype=np.float64)
         q = np.array(q_start, dtype=np.float64)
         chain, params, e, obs, path, state = self.chain, self.params, self._e, self.obs, self.path, self._state
         path[0] = q

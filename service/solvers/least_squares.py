@@ -26,16 +26,16 @@ class LeastSquaresSolver:
         self.weights = np.array([1.0, 1.0, 1.0] + [orientation_weight] * 3)
         self.max_nfev = max_nfev
 
-    def solve(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
         inst = self.instrument
         lower, upper = inst.lower, inst.upper
         x0 = np.clip(np.asarray(q_start, dtype=np.float64), lower, upper)
 
         def residual(q: Array) -> Array:
-            return pose_error(inst.fk_batch(q[None]), base2target)[0] * self.weights
+            return pose_error(inst.fk_batch(q[None]), target2base)[0] * self.weights
 
         sol = least_squares(residual, x0, bounds=(lower, upper), method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12,
                             max_nfev=self.max_nfev)
         path = np.stack([x0, np.clip(sol.x, lower, upper)])
-        return finish(inst, self.name, path, base2target, tolerance or self.tolerance, int(sol.nfev),
-                      pose_errors(inst, x0, base2target))
+        return finish(inst, self.name, path, target2base, tolerance or self.tolerance, int(sol.nfev),
+                      pose_errors(inst, x0, target2base))

@@ -94,8 +94,9 @@ class OnnxPolicy:
             )
         formulation = Formulation.from_json(metadata["endo_ik.formulation"])
         dim = session.get_inputs()[0].shape[-1]
-        if dim != formulation.observation_size:
-            raise ModelMismatchError(f"{where}: input width {dim}, formulation needs {formulation.observation_size}")
+        if dim != formulation.observation_width(instrument):
+            raise ModelMismatchError(
+                f"{where}: input width {dim}, formulation needs {formulation.observation_width(instrument)}")
         width = session.get_outputs()[0].shape[-1]
         if width != formulation.action_size(instrument):
             raise ModelMismatchError(f"{where}: output width {width}, formulation needs "

@@ -72,46 +72,46 @@ class PolicySolver:
         polisher = Polisher(instrument, polish) if polish is not None else None
         return cls(model, model.formulation, instrument, model.info.model_id, loop, polisher)
 
-    def solve(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
         tolerance = tolerance or self.tolerance
         if self.fused is None:
-            result = self.solve_reference(base2target, q_start, tolerance)
+            result = self.solve_reference(target2base, q_start, tolerance)
         else:
             q0 = self.instrument.clamp(np.asarray(q_start, dtype=np.float64))
             tols = tolerance_array(self.formulation, tolerance.position_mm, tolerance.orientation_deg)
-            path, steps, errors, start_errors = self.fused.run(base2target, q0, tols)
-            result = finish(self.instrument, "policy", path, base2target, tolerance, steps, start_errors, errors)
+            path, steps, errors, start_errors = self.fused.run(target2base, q0, tols)
+            result = finish(self.instrument, "policy", path, target2base, tolerance, steps, start_errors, errors)
         if self.polisher is None or result.status == "failed":
             return result
         cap = self.polisher.config.max_iterations if result.status == "reached" else \
             self.polisher.config.best_effort_iterations
         if cap <= 0:
             return result
-        return self._polished(result, base2target, tolerance, cap)
+        return self._polished(result, target2base, tolerance, cap)
 
-    def _polished(self, r: SolveResult, base2target: Array, tolerance: Tolerance, cap: int) -> SolveResult:
+    def _polished(self, r: SolveResult, target2base: Array, tolerance: Tolerance, cap: int) -> SolveResult:
         """``r`` polished; the path goes on from the policy's answer in steps no larger than the policy's."""
         assert self.polisher is not None
         measure = None
         if r.status != "reached":  # a best effort: toward the optimum of the measure the policy ranks by
             s_p, s_r = error_scales(self.formulation, self.formulation.goal_size_mm, self.formulation.goal_rot_deg)
             measure = (float(s_p) / float(s_r) * float(np.degrees(1.0)), self.formulation.best_effort_norm)
-        q, iterations = self.polisher(base2target, r.q, cap, measure)
+        q, iterations = self.polisher(target2base, r.q, cap, measure)
         moves = int(np.ceil(np.max(np.abs(q - r.q) / step_sizes(self.formulation, self.instrument))))
         segment = self.instrument.clamp(r.q + np.linspace(0.0, 1.0, max(moves, 1) + 1)[1:, None] * (q - r.q))
         segment[-1] = q
-        polished = finish(self.instrument, self.name, np.vstack([r.path, segment]), base2target, tolerance, r.steps,
+        polished = finish(self.instrument, self.name, np.vstack([r.path, segment]), target2base, tolerance, r.steps,
                           (r.start_position_error_mm, r.start_orientation_error_deg))
         info = {"policy_position_error_mm": r.position_error_mm,
                 "policy_orientation_error_deg": r.orientation_error_deg, "polish_iterations": float(iterations)}
         return replace(polished, info=info)
 
-    def solve_reference(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+    def solve_reference(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
         """The plain loop (numpy and onnxruntime per stage): the definition the fused loop keeps."""
-        return self.solve_batch(np.asarray(base2target)[None], np.asarray(q_start)[None], tolerance)[0]
+        return self.solve_batch(np.asarray(target2base)[None], np.asarray(q_start)[None], tolerance)[0]
 
     def solve_batch(
-        self, base2targets: Array, q_starts: Array, tolerance: Tolerance | None = None
+        self, targets2base: Array, q_starts: Array, tolerance: Tolerance | None = None
     ) -> list[SolveResult]:
         """Solve ``N`` targets ``(N, 4, 4)`` from ``q_starts`` ``(N, J)`` in lockstep: one policy call per step.
 
@@ -122,9 +122,9 @@ class PolicySolver:
         tols = tolerance_array(self.formulation, tolerance.position_mm, tolerance.orientation_deg)
         tol_p, tol_r = float(tols[T_REACH_MM]), float(tols[T_REACH_DEG])
         seen_p, seen_r = float(tols[T_SHOWN_MM]), float(tols[T_SHOWN_DEG])
-        n = len(base2targets)
+        n = len(targets2base)
         q = inst.clamp(np.asarray(q_starts, dtype=np.float64))
-        m = measure(inst, q, base2targets)
+        m = measure(inst, q, targets2base)
         start_errors = [error_norms(m.error[i]) for i in range(n)]
         paths = np.empty((form.max_steps + 1, n, inst.dof))
         paths[0] = q
@@ -136,7 +136,7 @@ class PolicySolver:
         for k in range(1, form.max_steps + 1):
             action = self.policy(observe(form, inst, q, m, seen_p, seen_r))
             q = np.where(active[:, None], step(form, inst, q, action, m), q)
-            m = measure(inst, q, base2targets)
+            m = measure(inst, q, targets2base)
             paths[k] = q
             count = np.where(active, update_on_goal(count, m.on_goal(tol_p, tol_r)), count)
             rho = relative_error(form, m, tol_p, tol_r)
@@ -148,5 +148,5 @@ class PolicySolver:
             active &= ~reached
             if not active.any():
                 break
-        return [finish(inst, "policy", paths[: best_index[i] + 1, i], base2targets[i], tolerance, int(steps[i]),
+        return [finish(inst, "policy", paths[: best_index[i] + 1, i], targets2base[i], tolerance, int(steps[i]),
                        start_errors[i]) for i in range(n)]

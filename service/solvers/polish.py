@@ -11,8 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.core.kernels import chain_array, polish
+from service.core.kernels import chain_array
 from service.core.kinematics import Array, Instrument
+from service.core.polish_kernel import polish
 
 
 @dataclass(frozen=True)
@@ -45,9 +46,9 @@ class Polisher:
         self.config = config or PolishConfig()
         self.chain = chain_array(instrument)
 
-    def __call__(self, base2target: Array, q: Array, max_iterations: int | None = None,
+    def __call__(self, target2base: Array, q: Array, max_iterations: int | None = None,
                  measure: tuple[float, float] | None = None) -> tuple[Array, int]:
-        """The configuration ``q`` ``(J,)`` polished toward ``base2target`` ``(4, 4)``, and the iterations it
+        """The configuration ``q`` ``(J,)`` polished toward ``target2base`` ``(4, 4)``, and the iterations it
         took (at most ``max_iterations``, default the config's cap after a reach).
 
         :param measure: ``(mm per rad, k)`` of the cost ``‖e_p‖^k + (w·‖e_r‖)^k`` to lower; default
@@ -57,6 +58,6 @@ class Polisher:
         out = np.array(q, dtype=np.float64)
         cap = c.max_iterations if max_iterations is None else max_iterations
         weight, norm = (c.weight_mm_per_rad, 2.0) if measure is None else measure
-        n = polish(out, np.ascontiguousarray(base2target, dtype=np.float64), self.chain, float(weight), float(norm),
+        n = polish(out, np.ascontiguousarray(target2base, dtype=np.float64), self.chain, float(weight), float(norm),
                    c.damping, cap, c.stop_mm, math.radians(c.stop_deg))
         return out, int(n)

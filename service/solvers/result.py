@@ -1,6 +1,6 @@
 """What every IK solver shares: the status, the tolerance, the result, the interface and :func:`finish`.
 
-Every solver answers ``solve(base2target, q_start) -> SolveResult`` and keeps every configuration
+Every solver answers ``solve(target2base, q_start) -> SolveResult`` and keeps every configuration
 it visits inside the joint limits. Status values:
 
 - ``reached``: position and orientation errors within the solver's tolerance;
@@ -77,8 +77,8 @@ class Solver(Protocol):
     name: str
     instrument: Instrument
 
-    def solve(self, base2target: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
-        """Solve for the tip pose ``base2target`` ``(4, 4)`` from ``q_start`` ``(J,)`` inside the limits.
+    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+        """Solve for the tip pose ``target2base`` ``(4, 4)`` from ``q_start`` ``(J,)`` inside the limits.
 
         ``tolerance`` (default: the solver's own) decides when to stop and whether the result is ``reached``.
         """
@@ -86,7 +86,7 @@ class Solver(Protocol):
 
 
 def finish(
-    instrument: Instrument, name: str, path: Array, base2target: Array, tolerance: Tolerance, steps: int,
+    instrument: Instrument, name: str, path: Array, target2base: Array, tolerance: Tolerance, steps: int,
     start_errors: tuple[float, float], errors: tuple[float, float] | None = None,
 ) -> SolveResult:
     """The :class:`SolveResult` for a path ``(n, J)`` whose first row is the (clamped) start and last row the
@@ -102,16 +102,16 @@ def finish(
         start = path[:1].copy()
         return SolveResult("failed", start[0].copy(), start, steps, start_pos, start_ori, name, start_pos, start_ori)
     q = path[-1]
-    pos, ori = errors if errors is not None else pose_errors(instrument, q, base2target)
+    pos, ori = errors if errors is not None else pose_errors(instrument, q, target2base)
     status: Status = "reached" if tolerance.holds(pos, ori) else "unreachable"
     return SolveResult(status, q.copy(), path, steps, pos, ori, name, start_pos, start_ori)
 
 
-def pose_errors(instrument: Instrument, q: Array, base2target: Array) -> tuple[float, float]:
-    """Position error (mm) and orientation error (deg) of ``q`` ``(J,)`` against ``base2target`` ``(4, 4)``,
+def pose_errors(instrument: Instrument, q: Array, target2base: Array) -> tuple[float, float]:
+    """Position error (mm) and orientation error (deg) of ``q`` ``(J,)`` against ``target2base`` ``(4, 4)``,
     one forward kinematics: the numpy definition (the compiled one, :func:`service.core.kernels.errors_of`,
     gives the same numbers)."""
-    return error_norms(pose_error(instrument.fk_batch(q[None])[0], base2target))
+    return error_norms(pose_error(instrument.fk_batch(q[None])[0], target2base))
 
 
 def error_norms(error: Array) -> tuple[float, float]:

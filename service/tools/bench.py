@@ -167,13 +167,13 @@ def write(results: dict[str, Any], table: str, out: Path | None) -> None:
         (out / "bench_service.md").write_text(table)
 
 
-def machine_jitter(solver: Any, base2target: np.ndarray, q_start: np.ndarray, n: int = 1000) -> dict[str, float]:
+def machine_jitter(solver: Any, target2base: np.ndarray, q_start: np.ndarray, n: int = 1000) -> dict[str, float]:
     """One target solved ``n`` times: the same work each time, so its p99 / p50 is the machine's, not the solver's."""
-    solver.solve(base2target, q_start)
+    solver.solve(target2base, q_start)
     times = []
     for _ in range(n):
         t0 = time.perf_counter_ns()
-        solver.solve(base2target, q_start)
+        solver.solve(target2base, q_start)
         times.append((time.perf_counter_ns() - t0) / 1e3)
     return _percentiles(times)
 
@@ -217,7 +217,7 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
             }
         out["solvers"][solver.name] = per
     first = np.flatnonzero(reach)[0]
-    out["machine_jitter"] = machine_jitter(solvers[0], targets.base2targets[first], targets.q_starts[first])
+    out["machine_jitter"] = machine_jitter(solvers[0], targets.targets2base[first], targets.q_starts[first])
     # teleoperation: the instrument is at q, the target a few mm and degrees away
     rng = np.random.default_rng(seed + 1)
     q_now = inst.random_q(rng, teleop_n)
@@ -244,13 +244,13 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
         candidates = np.flatnonzero(mask)
         idx = candidates[np.linspace(0, len(candidates) - 1, b).astype(int)]  # spread over both halves
         began = time.perf_counter()
-        policy.solve_batch(targets.base2targets[idx], targets.q_starts[idx])
+        policy.solve_batch(targets.targets2base[idx], targets.q_starts[idx])
         batch[f"policy_batched_{label}_per_s"] = b / (time.perf_counter() - began)
         for solver in solvers:
             began = time.perf_counter()
             sample = idx[np.linspace(0, len(idx) - 1, min(200, len(idx))).astype(int)]
             for i in sample:
-                solver.solve(targets.base2targets[i], targets.q_starts[i])
+                solver.solve(targets.targets2base[i], targets.q_starts[i])
             batch[f"{solver.name}_one_at_a_time_{label}_per_s"] = len(sample) / (time.perf_counter() - began)
     out["batch"] = batch
     out["machine"] = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),

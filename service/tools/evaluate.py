@@ -36,13 +36,13 @@ SUCCESS_LEVELS = ((0.1, 0.1), (0.01, 0.01))
 class TargetSet:
     """The protocol's targets.
 
-    :param base2targets: target tip poses ``(n, 4, 4)``.
+    :param targets2base: target tip poses ``(n, 4, 4)``.
     :param q_targets: the joint vectors they were made from ``(n, 5)`` (the second half scaled).
     :param q_starts: start configurations ``(n, 5)``, inside the limits.
     :param half: ``"reachable"`` or ``"scaled"`` per target ``(n,)``.
     """
 
-    base2targets: Array
+    targets2base: Array
     q_targets: Array
     q_starts: Array
     half: np.ndarray
@@ -81,10 +81,10 @@ def run_solver(solver: Solver, targets: TargetSet, progress: tqdm | None = None)
     steps, violations = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
     status = np.empty(n, dtype=object)
     inst = solver.instrument
-    solver.solve(targets.base2targets[0], targets.q_starts[0])  # untimed: loads compiled kernels, warms caches
+    solver.solve(targets.targets2base[0], targets.q_starts[0])  # untimed: loads compiled kernels, warms caches
     for i in range(n):
         t0 = time.perf_counter_ns()
-        result = solver.solve(targets.base2targets[i], targets.q_starts[i])
+        result = solver.solve(targets.targets2base[i], targets.q_starts[i])
         t_us[i] = (time.perf_counter_ns() - t0) / 1e3
         pos[i], ori[i] = result.position_error_mm, result.orientation_error_deg
         steps[i], status[i] = result.steps, result.status

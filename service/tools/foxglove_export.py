@@ -31,7 +31,7 @@ def export_foxglove(src: Path, dst: Path) -> int:
         if req.result is None or req.payload is None:
             continue
         try:
-            target = decode_target(req.payload, instrument, workspace).base2target
+            target = decode_target(req.payload, instrument, workspace).target2base
         except WireError:
             continue
         if req.commands:

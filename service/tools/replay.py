@@ -162,7 +162,7 @@ def replay_request(req: Request, solver: PolicySolver, workspace: Workspace, tol
         return base
     q_start = np.array(req.start["q_start"], dtype=np.float64)
     t = req.start["tolerance"]
-    r = solver.solve(request.base2target, q_start, tolerance=Tolerance(t["position_mm"], t["orientation_deg"]))
+    r = solver.solve(request.target2base, q_start, tolerance=Tolerance(t["position_mm"], t["orientation_deg"]))
     old_q = np.array(old["q"], dtype=np.float64)
     dq = float(np.max(np.abs(r.q - old_q)))
     dpos = abs(r.position_error_mm - _num(old["position_error_mm"]))
@@ -212,8 +212,8 @@ def check_request(req: Request, instrument: Instrument, workspace: Workspace,
         problems.append(f"result q {q.tolist()} non-finite or outside the limits")
         return problems
     T = instrument.fk(q)
-    pos = float(position_error_mm(T, request.base2target))
-    rot = float(orientation_error_deg(T, request.base2target))
+    pos = float(position_error_mm(T, request.target2base))
+    rot = float(orientation_error_deg(T, request.target2base))
     if abs(pos - res["position_error_mm"]) > 1e-9 or abs(rot - res["orientation_error_deg"]) > 1e-9:
         problems.append(f"reported errors {res['position_error_mm']:.6g} mm, {res['orientation_error_deg']:.6g}° "
                         f"but q gives {pos:.6g} mm, {rot:.6g}°")

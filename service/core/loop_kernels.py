@@ -1,0 +1,246 @@
+"""The policy loop's kernels: the observation, the descent features, the start of a solve and one step.
+
+``start`` measures the start and writes the first observation; ``advance`` takes one policy step from
+the action (step → clamp → measure → reach check → best-effort bookkeeping → next observation, written
+straight into the buffer onnxruntime reads). Layouts (``chain``, ``params``, ``tols``, ``state``) are
+:mod:`service.core.kernels`'.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from service.core.kernels import (
+    C_LOWER,
+    C_UPPER,
+    F32,
+    OBS_DESCENT,
+    OBS_PAPER,
+    P_ADAPTIVE,
+    P_CANCELLATION,
+    P_GAIN,
+    P_GAIN_MIN,
+    P_NORM,
+    P_OBSERVATION,
+    P_ON_GOAL_NUM,
+    P_SCALE_DEG,
+    P_SCALE_MM,
+    P_STEP,
+    S_BEST_INDEX,
+    S_BEST_POS,
+    S_BEST_RHO,
+    S_BEST_ROT,
+    S_COUNT,
+    S_POS,
+    S_REACHED,
+    S_ROT,
+    S_SIGMA,
+    S_START_POS,
+    S_START_ROT,
+    T_REACH_DEG,
+    T_REACH_MM,
+    T_SCALE_DEG,
+    T_SCALE_MM,
+    T_SHOWN_DEG,
+    T_SHOWN_MM,
+    T_SHOWN_SCALE_DEG,
+    T_SHOWN_SCALE_MM,
+    fk_frames,
+    jacobian,
+    measure_pose,
+)
+from service.core.kinematics import Array
+
+
+@njit(cache=True, fastmath=False)
+def _observe(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: bool, tol_p: float, tol_r: float,
+             chain: Array, kind: int, desc: Array, obs: F32) -> None:
+    """The observation of ``kind`` (``OBS_*``, layouts in service.core.formulation) into ``obs`` (1, width)
+    float32; ``desc`` (J + 2,) is :func:`_descent`'s, read for ``OBS_DESCENT`` only."""
+    dof = q.shape[0]
+    if kind == OBS_PAPER:  # q, position error, its norm, rotation vector, on goal
+        for j in range(dof):
+            obs[0, j] = q[j]
+        for i in range(3):
+            obs[0, dof + i] = e[i]
+            obs[0, dof + 4 + i] = e[3 + i]
+        obs[0, dof + 3] = pos_mm
+        obs[0, dof + 7] = 1.0 if on_goal else 0.0
+        return
+    floor = 1e-9
+    for j in range(dof):
+        lower = chain[C_LOWER, j]
+        obs[0, j] = 2.0 * (q[j] - lower) / (chain[C_UPPER, j] - lower) - 1.0
+    pn = max(pos_mm, floor)
+    rn = max(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]), floor)
+    for i in range(3):
+        obs[0, dof + i] = e[i] / pn
+        obs[0, dof + 4 + i] = e[3 + i] / rn
+    obs[0, dof + 3] = math.log10(pn) / 3.0
+    obs[0, dof + 7] = math.log10(max(rot_deg, floor)) / 3.0
+    obs[0, dof + 8] = 1.0 if on_goal else 0.0
+    obs[0, dof + 9] = math.log10(tol_p) / 3.0
+    obs[0, dof + 10] = math.log10(tol_r) / 3.0
+    if kind == OBS_DESCENT:
+        for i in range(dof + 1):
+            obs[0, dof + 11 + i] = desc[i]
+
+
+@njit(cache=True, fastmath=False)
+def _descent(q: Array, e: Array, J: Array, chain: Array, params: Array, s_p: float, s_r: float, out: Array) -> None:
+    """The ``descent`` observation's J + 1 floats into ``out[:J + 1]``, the cancellation σ into ``out[J + 1]``
+    (see :mod:`service.core.formulation`).
+
+    ``ρ^k = x^k + y^k`` with ``x = ‖e_p‖/s_p``, ``y = ‖e_r‖/s_r`` (degrees); with ``e`` linearized as
+    ``-J·Δq``, ``-∇(ρ^k) = k·x^(k-1)/s_p·J_pᵀu_p + k·y^(k-1)/s_r·J_ωᵀu_r``; times the step sizes
+    (action space), a joint at a limit that it would push out held at 0; its direction, then
+    ``log10(‖·‖ / (k·ρ^k)) / 3``, the relative fall of ρ per unit action; ``σ = ‖g‖ / (‖g_p‖ + ‖g_r‖)``
+    of the position and orientation parts before the sum (and before the limits hold a joint).
+    """
+    floor = 1e-9
+    norm = params[P_NORM]
+    pn = max(math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]), floor)
+    rn = max(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]), floor)
+    x = pn / s_p
+    y = math.degrees(rn) / s_r
+    cx = norm * math.pow(x, norm - 1.0) / (s_p * pn)
+    cy = norm * math.pow(y, norm - 1.0) * math.degrees(1.0) / (s_r * rn)
+    total = 0.0
+    part_p = 0.0
+    part_r = 0.0
+    dof = q.shape[0]
+    for j in range(dof):
+        eps = params[P_STEP + j]
+        gp = J[0, j] * e[0] + J[1, j] * e[1] + J[2, j] * e[2]
+        gr = J[3, j] * e[3] + J[4, j] * e[4] + J[5, j] * e[5]
+        part_p += (cx * gp * eps) * (cx * gp * eps)
+        part_r += (cy * gr * eps) * (cy * gr * eps)
+        g = (cx * gp + cy * gr) * eps
+        if (q[j] <= chain[C_LOWER, j] and g < 0.0) or (q[j] >= chain[C_UPPER, j] and g > 0.0):
+            g = 0.0
+        out[j] = g
+        total += g * g
+    size = math.sqrt(total)
+    for j in range(dof):
+        out[j] = out[j] / size if size > 0.0 else 0.0
+    f = math.pow(x, norm) + math.pow(y, norm)
+    out[dof] = math.log10(max(size / (norm * f), floor)) / 3.0
+    parts = math.sqrt(part_p) + math.sqrt(part_r)
+    out[dof + 1] = min(size / parts, 1.0) if parts > 0.0 else 1.0
+
+
+@njit(cache=True, fastmath=False)
+def descent_batch(Q: Array, E: Array, chain: Array, params: Array, s_p: Array, s_r: Array) -> Array:
+    """:func:`_descent` of each row of ``Q`` ``(N, J)`` with its pose error ``E`` ``(N, 6)`` and the error
+    scales ``s_p``, ``s_r`` ``(N,)`` (mm, deg): ``(N, J + 2)``."""
+    n, dof = Q.shape
+    out = np.empty((n, dof + 2))
+    tip = np.empty((4, 4))
+    frames = np.empty((dof, 4, 4))
+    for r in range(n):
+        q = Q[r].copy()
+        fk_frames(q, chain, tip, frames)
+        J = jacobian(q, tip, frames, chain)
+        _descent(q, E[r], J, chain, params, s_p[r], s_r[r], out[r])
+    return out
+
+
+@njit(cache=True, fastmath=False)
+def _descent_of(q: Array, e: Array, tip: Array, frames: Array, chain: Array, params: Array, tols: Array,
+                state: Array) -> Array:
+    """:func:`_descent` at ``q`` (the frames of its measure) for a ``descent`` observation, else zeros and
+    σ = 1; σ is kept in the state for the next step's scale."""
+    dof = q.shape[0]
+    desc = np.zeros(dof + 2)
+    desc[dof + 1] = 1.0
+    if params[P_OBSERVATION] == OBS_DESCENT:
+        _descent(q, e, jacobian(q, tip, frames, chain), chain, params, tols[T_SHOWN_SCALE_MM],
+                 tols[T_SHOWN_SCALE_DEG], desc)
+    state[S_SIGMA] = desc[dof + 1]
+    return desc
+
+
+@njit(cache=True, fastmath=False)
+def _relative(pos: float, rot: float, tols: Array, norm: float) -> float:
+    """:func:`service.core.formulation.relative_error` of one configuration, the same operations."""
+    x, y = pos / tols[T_SCALE_MM], rot / tols[T_SCALE_DEG]
+    if norm == 2.0:
+        return math.hypot(x, y)
+    return math.pow(math.pow(x, norm) + math.pow(y, norm), 1.0 / norm)
+
+
+@njit(cache=True, fastmath=False)
+def _next_observation(q: Array, e: Array, pos: float, rot: float, tip: Array, frames: Array, chain: Array,
+                      params: Array, tols: Array, obs: F32, state: Array) -> None:
+    """The observation at ``q`` (just measured) into ``obs``, σ into the state."""
+    desc = _descent_of(q, e, tip, frames, chain, params, tols, state)
+    # the on-goal flag is against the tolerance the policy is shown (service.solvers.policy)
+    shown_p, shown_r = tols[T_SHOWN_MM], tols[T_SHOWN_DEG]
+    _observe(q, e, pos, rot, pos <= shown_p and rot <= shown_r, shown_p, shown_r, chain,
+             int(params[P_OBSERVATION]), desc, obs)
+
+
+@njit(cache=True, fastmath=False)
+def start(q: Array, target: Array, chain: Array, params: Array, tols: Array, e: Array, obs: F32,
+          state: Array) -> None:
+    """Measure the start ``q`` (J,) against ``target`` (4, 4), write the first observation into ``obs``,
+    reset ``state`` (S_SIZE,); ``e`` (6,) is the pose error buffer :func:`advance` goes on with."""
+    tip = np.empty((4, 4))
+    frames = np.empty((q.shape[0], 4, 4))
+    pos, rot = measure_pose(q, target, chain, e, tip, frames)
+    _next_observation(q, e, pos, rot, tip, frames, chain, params, tols, obs, state)
+    state[S_COUNT] = 0.0
+    state[S_BEST_RHO] = _relative(pos, rot, tols, params[P_NORM])
+    state[S_BEST_INDEX] = 0.0
+    state[S_POS], state[S_ROT] = pos, rot
+    state[S_REACHED] = 0.0
+    state[S_BEST_POS], state[S_BEST_ROT] = pos, rot
+    state[S_START_POS], state[S_START_ROT] = pos, rot
+
+
+@njit(cache=True, fastmath=False)
+def advance(k: int, q: Array, action: F32, target: Array, chain: Array, params: Array, tols: Array, e: Array,
+            obs: F32, path: Array, state: Array) -> bool:
+    """Policy step ``k`` (from 1) from ``action`` (1, J or J + 1) float32: ``q`` (J,) moved in place and
+    stored in ``path[k]``, measured, the state updated and, unless reached, the next observation
+    written; returns True when reached (on goal ``on_goal_num`` times in a row)."""
+    dof = q.shape[0]
+    scale = 1.0
+    if params[P_ADAPTIVE] > 0.5:
+        ratio = max(state[S_POS] / params[P_SCALE_MM], state[S_ROT] / params[P_SCALE_DEG])
+        scale = min(ratio, 1.0)
+    if params[P_CANCELLATION] > 0.0:  # the step shrinks where the two errors pull apart
+        scale = scale * min(state[S_SIGMA] / params[P_CANCELLATION], 1.0)
+    a = np.empty(action.shape[1])
+    for i in range(action.shape[1]):
+        v = float(action[0, i])
+        if not math.isfinite(v):
+            v = 0.0
+        a[i] = min(max(v, -1.0), 1.0)
+    if params[P_GAIN] > 0.5:
+        scale = scale * params[P_GAIN_MIN] ** (0.5 * (1.0 - a[dof]))
+    for j in range(dof):
+        qj = q[j] + a[j] * params[P_STEP + j] * scale
+        q[j] = min(max(qj, chain[C_LOWER, j]), chain[C_UPPER, j])
+    tip = np.empty((4, 4))
+    frames = np.empty((dof, 4, 4))
+    pos, rot = measure_pose(q, target, chain, e, tip, frames)
+    state[S_POS], state[S_ROT] = pos, rot
+    for j in range(dof):
+        path[k, j] = q[j]
+    on_goal = pos <= tols[T_REACH_MM] and rot <= tols[T_REACH_DEG]
+    state[S_COUNT] = state[S_COUNT] + 1.0 if on_goal else 0.0
+    rho = _relative(pos, rot, tols, params[P_NORM])
+    reached = state[S_COUNT] >= params[P_ON_GOAL_NUM]
+    if rho < state[S_BEST_RHO] or reached:
+        state[S_BEST_RHO] = rho
+        state[S_BEST_INDEX] = k
+        state[S_BEST_POS], state[S_BEST_ROT] = pos, rot
+    if reached:
+        state[S_REACHED] = 1.0
+        return True
+    _next_observation(q, e, pos, rot, tip, frames, chain, params, tols, obs, state)
+    return False
