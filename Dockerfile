@@ -1,30 +1,46 @@
 # endo-ik service image: the ONNX policy served over Zenoh. No torch: the service needs none.
-#   docker build -t endo-ik-service .
-#   docker run --net=host endo-ik-service                       # a peer on the host's network
-#   docker run -p 7447:7447 -v $PWD/recordings:/data/recordings endo-ik-service
-# The install, start and health commands below are the ones tests/test_install.py runs outside Docker.
-FROM python:3.11-slim
+#   docker build -t endo-ik-service .                                   # BASE_IMAGE: any Debian-like Python 3.11
+#   docker run --net=host endo-ik-service                               # a peer on the host's network
+#   docker run -p 7447:7447 --user "$(id -u):$(id -g)" -v "$PWD/recordings:/data/recordings" endo-ik-service
+# scripts/image_check.py builds and runs it exactly so (with podman); tests/test_install.py runs its install,
+# start and health commands in a clean virtual environment.
+ARG BASE_IMAGE=python:3.11-slim
+FROM ${BASE_IMAGE}
 
+# The service's own environment, apart from the base's Python (and its PEP 668 marker, if any). The kernels'
+# compiled cache is baked in at build time (ready in about two seconds instead of compiling at every start)
+# and world-writable, so that any uid can run the image (Kubernetes and OpenShift pick one).
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
-    ENDO_IK_RECORDINGS=/data/recordings
+    PATH=/opt/endo-ik/bin:$PATH \
+    NUMBA_CACHE_DIR=/opt/endo-ik-cache/numba \
+    ENDO_IK_RECORDINGS=/data/recordings \
+    ENDO_IK_RUNTIME_FILE=/tmp/endo-ik-serve.json
 
-RUN useradd --create-home --uid 10001 endo \
-    && mkdir -p /data/recordings \
-    && chown endo:endo /data/recordings
+RUN python3 -m venv /opt/endo-ik \
+    && useradd --no-create-home --home-dir /data --uid 10001 endo \
+    && mkdir -p /data/recordings "$NUMBA_CACHE_DIR" \
+    && chmod 1777 /data/recordings
 
-WORKDIR /app
+# Exact versions of every third-party package the service runs (requirements/service.txt, kept current with
+# pyproject.toml by tests/test_lock.py), then the project itself without resolving anything again.
+WORKDIR /src
+COPY requirements/service.txt requirements/service.txt
+RUN python -m pip install --no-cache-dir -r requirements/service.txt
 COPY pyproject.toml README.md ./
 COPY service ./service
 COPY training ./training
 COPY schemas ./schemas
-RUN python -m pip install --no-cache-dir .
+RUN python -m pip install --no-cache-dir --no-deps .
+WORKDIR /data
+RUN rm -rf /src && endo-ik warm-up && chmod -R a+rwX /opt/endo-ik-cache
 
-USER endo
+USER 10001
 VOLUME ["/data/recordings"]
 EXPOSE 7447/tcp
 STOPSIGNAL SIGTERM
-HEALTHCHECK --interval=15s --timeout=5s --start-period=30s --retries=3 \
-    CMD ["endo-ik", "health", "--connect", "tcp/127.0.0.1:7447", "--timeout", "3"]
+# Asks the service of this container, on whatever endpoint it listens (it writes ENDO_IK_RUNTIME_FILE).
+HEALTHCHECK --interval=15s --timeout=5s --start-period=20s --retries=3 \
+    CMD ["endo-ik", "health", "--self", "--timeout", "3"]
 ENTRYPOINT ["endo-ik", "serve"]
 CMD ["--listen", "tcp/0.0.0.0:7447", "--recordings", "/data/recordings"]

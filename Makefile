@@ -1,39 +1,49 @@
-# The habitual commands. `make test` and `make serve` work on a fresh clone: each sets up .venv first.
+# The habitual commands. `make serve` and `make test` work on a fresh clone: each sets up .venv first, for its own
+# use (scripts/setup_venv.py): the service's dependencies only (no torch), or those of the tests (torch, pytest,
+# Ajv). One venv, a stamp per use; two setups started at once wait for each other (a lock), they do not race.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= results
 
-.PHONY: setup test lint serve train train-paper eval bench clean
+.PHONY: setup setup-service setup-test test lint serve train train-paper eval bench image-check clean
 
-setup: $(VENV)/.installed
+setup: setup-test
+setup-service: $(VENV)/.installed-service
+setup-test: $(VENV)/.installed-test
 
-$(VENV)/.installed: pyproject.toml
-	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet -e '.[train,test]'
-	touch $@
+$(VENV)/.installed-service: pyproject.toml
+	$(PYTHON) scripts/setup_venv.py $(VENV) service
 
-test: setup
+$(VENV)/.installed-test: pyproject.toml scripts/ajv/package-lock.json
+	$(PYTHON) scripts/setup_venv.py $(VENV) test
+
+# The service in the foreground (blocks; Ctrl-C stops it): a peer on tcp/127.0.0.1:7447, the shipped model.
+serve: setup-service
+	$(BIN)/endo-ik serve
+
+test: setup-test
 	$(BIN)/python -m pytest
 
-lint: setup
+lint: setup-test
 	$(BIN)/ruff check service training tests scripts
 	$(BIN)/mypy
 
-serve: setup
-	$(BIN)/endo-ik serve
-
-bench: setup
+bench: setup-test
 	$(BIN)/endo-ik bench all --out $(OUT)/bench
 
-train: setup
+train: setup-test
 	$(BIN)/endo-ik train --config shipped --out runs --export service/data/policy.onnx
 
-train-paper: setup
+train-paper: setup-test
 	$(BIN)/endo-ik train --config paper --out runs --export runs/paper/policy.onnx
 
-eval: setup
-	$(BIN)/endo-ik eval --solvers policy,dls --targets 10000 --seed 1 --out $(OUT)/eval
+# Build the image with podman on an mmdebstrap base and check it from outside (root; apt-gets the tools if missing).
+image-check: setup-service
+	$(BIN)/python scripts/image_check.py --install
+
+eval: setup-test
+	$(BIN)/endo-ik eval --solvers policy,gn,dls --targets 10000 --seed 1 --out $(OUT)/eval
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) $(VENV).lock .pytest_cache .mypy_cache .ruff_cache scripts/ajv/node_modules

@@ -37,7 +37,7 @@ from service.edge.config import (
     SettingsError,
 )
 from service.edge.zenoh_config import MODES
-from service.solvers.registry import build_solvers
+from service.solvers.registry import SOLVER_NAMES, build_solvers
 
 COMMANDS_GROUP = "endo_ik.commands"
 MIB = 1024 * 1024
@@ -63,7 +63,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     instrument = Instrument.from_file(args.instrument) if args.instrument else Instrument.default()
     try:
         solvers = build_solvers(args.solvers, instrument, args.model)
-    except ValueError as err:
+    except (ValueError, OSError) as err:
         raise CommandError(str(err)) from None
     summary = evaluate(solvers, args.targets, args.seed, args.out, progress=not args.no_progress)
     print(markdown_table(summary))
@@ -104,9 +104,13 @@ def serve_config(args: argparse.Namespace) -> ServiceConfig:
                    connect=tuple(args.connect) if args.connect else None, config_file=args.config, scout=args.scout)
     recorder = _given(config.recorder, folder=args.recordings, flush_seconds=args.flush_seconds,
                       max_bytes=args.rotate_mb * MIB if args.rotate_mb is not None else None,
-                      max_seconds=args.rotate_minutes * 60.0 if args.rotate_minutes is not None else None)
+                      max_seconds=args.rotate_minutes * 60.0 if args.rotate_minutes is not None else None,
+                      require_recording=args.require_recording,
+                      keep_bytes=round(args.keep_mb * MIB) if args.keep_mb is not None else None,
+                      keep_seconds=args.keep_days * 86400.0 if args.keep_days is not None else None)
     return _given(config, prefix=args.prefix, instruments=instruments, zenoh=zenoh, recorder=recorder,
-                  summary_seconds=args.summary_seconds, instrument_description=args.description, viz=args.viz)
+                  summary_seconds=args.summary_seconds, instrument_description=args.description, viz=args.viz,
+                  runtime_file=args.runtime_file)
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -127,7 +131,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _client_settings(args: argparse.Namespace) -> ClientSettings:
-    return _given(ClientSettings(), connect=tuple(args.connect) if args.connect else None, prefix=args.prefix,
+    connect = tuple(args.connect) if args.connect else (() if args.config is not None else None)
+    return _given(ClientSettings(), connect=connect, config_file=args.config, prefix=args.prefix,
                   instrument=args.instrument, timeout_s=args.timeout)
 
 
@@ -157,23 +162,60 @@ def _cmd_client(args: argparse.Namespace) -> int:
     except ServiceUnreachable as err:
         raise CommandError(str(err)) from None
     for c in commands:
-        print("joints", json.dumps(c))
+        print("joints", json.dumps(c, ensure_ascii=False))
     if result is None:
         print(f"no result within {settings.timeout_s} s: is the service running and reachable at "
               f"{list(settings.connect)}?")
         return 2
-    print("result", json.dumps(result, indent=2))
+    print("result", json.dumps(result, indent=2, ensure_ascii=False))
     return 0 if result["status"] in ("reached", "unreachable") else 1
 
 
 def _cmd_health(args: argparse.Namespace) -> int:
     from service.edge.client import health
+    from service.edge.identity import Identity, default_runtime_file
     from service.edge.zenoh_config import init_log
 
     init_log()
-    ok, text = health(_client_settings(args))
-    print(("healthy: " if ok else "unhealthy: ") + text)
-    return 0 if ok else 1
+    if not args.self_:
+        ok, text = health(_client_settings(args))
+        print(("healthy: " if ok else "unhealthy: ") + text)
+        return 0 if ok else 1
+    path = args.runtime_file or default_runtime_file()
+    if path is None:
+        raise CommandError("health --self: give --runtime-file FILE (or set ENDO_IK_RUNTIME_FILE)")
+    try:
+        me = Identity.read(path)
+    except ValueError as err:
+        print(f"unhealthy: {err}")
+        return 1
+    connect = tuple(args.connect) if args.connect else me.loopback_endpoints()
+    for name in ([args.instrument] if args.instrument else me.instruments):
+        settings = _given(ClientSettings(), connect=connect, prefix=me.prefix, instrument=name, timeout_s=args.timeout,
+                          config_file=args.config)
+        ok, text = health(settings, zid=me.zid)
+        print(("healthy: " if ok else "unhealthy: ") + f"{name}: {text}")
+        if not ok:
+            return 1
+    return 0
+
+
+def _cmd_warm_up(args: argparse.Namespace) -> int:
+    import time
+
+    import numpy as np
+
+    from service.solvers.policy import PolicySolver
+    from service.solvers.polish import PolishConfig
+
+    began = time.perf_counter()
+    instrument = Instrument.from_file(args.description) if args.description else Instrument.default()
+    solver = PolicySolver.load(args.model, instrument=instrument, polish=PolishConfig())
+    q = np.zeros(instrument.dof)
+    result = solver.solve(instrument.fk(instrument.clamp(q + 0.1)), q)
+    print(f"warm-up: {solver.model_id} on {instrument.description.name}: {result.status} in {result.steps} steps; "
+          f"kernels compiled or loaded from their cache in {time.perf_counter() - began:.1f} s")
+    return 0
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -202,32 +244,68 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_replay(args: argparse.Namespace) -> int:
+def _recordings(given: Sequence[Path]) -> list[Path]:
+    """The files to replay: each file given, and each folder's ``*.mcap`` files except empty ones (nothing was
+    ever written in them), each skipped with a note on stderr.
+
+    :raises CommandError: for a path that does not exist, or when no recording is found.
+    """
+    paths = []
+    for p in given:
+        if p.is_dir():
+            for f in sorted(p.glob("*.mcap")):
+                if f.is_file() and f.stat().st_size == 0:
+                    print(f"endo-ik replay: skipped {f}: empty (0 bytes: nothing was recorded in it)", file=sys.stderr)
+                else:
+                    paths.append(f)
+        elif p.exists():
+            paths.append(p)
+        else:
+            raise CommandError(f"cannot read {p}: no such file or folder")
+    if not paths:
+        raise CommandError(f"no recordings (*.mcap) in {', '.join(str(p) for p in given)}")
+    return paths
+
+
+def _policy(model: Path | None) -> Any:
+    """The policy solver of ``model`` (``None``: the shipped one).
+
+    :raises CommandError: for a model that cannot be loaded (no such file, not ONNX, made for another instrument).
+    """
     from service.solvers.policy import PolicySolver
+
+    try:
+        return PolicySolver.load(model)
+    except (ValueError, OSError) as err:  # ModelMismatchError is a ValueError
+        raise CommandError(str(err)) from None
+    except Exception as err:  # onnxruntime's own errors (not an ONNX file, a broken graph) are bare Exceptions
+        raise CommandError(f"model {model}: onnxruntime cannot load it ({type(err).__name__}: {err})") from None
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
     from service.tools.replay import ReplayTolerance, UnreadableRecording, replay, write_json
 
-    paths = []
-    for p in args.recordings:
-        paths += sorted(p.glob("*.mcap")) if p.is_dir() else [p]
-    if not paths:
-        print("replay: no recordings given or found")
-        return 2
+    paths = _recordings(args.recordings)
     if args.export_foxglove is not None:
         from service.tools.foxglove_export import export_foxglove
 
         if len(paths) != 1:
             raise CommandError("--export-foxglove: give exactly one recording")
-        added = export_foxglove(paths[0], args.export_foxglove)
+        try:
+            added = export_foxglove(paths[0], args.export_foxglove)
+        except UnreadableRecording as err:
+            raise CommandError(f"cannot read {err}") from None
+        except OSError as err:
+            raise CommandError(f"cannot write {args.export_foxglove}: {err}") from None
         print(f"wrote {args.export_foxglove}: the recording and {added} viewer messages (open it in Foxglove)")
         return 0
-    solver = None if args.check else PolicySolver.load(args.model)
+    solver = None if args.check else _policy(args.model)
     tol = ReplayTolerance(q=args.tol_q, position_mm=args.tol_position_mm, orientation_deg=args.tol_orientation_deg,
                           steps=args.tol_steps)
     try:
         report = replay(paths, solver, tol, check=args.check, progress=not args.no_progress)
     except UnreadableRecording as err:
-        print(f"replay: cannot read {err}")
-        return 2
+        raise CommandError(f"cannot read {err}") from None
     print(report.text(), end="")
     if args.json is not None:
         write_json(report, args.json)
@@ -269,6 +347,17 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"start a new recording past this size (default {d.recorder.max_bytes // MIB} MiB)")
     sv.add_argument("--rotate-minutes", type=float, default=None,
                     help=f"start a new recording past this age (default {d.recorder.max_seconds / 60:g} minutes)")
+    sv.add_argument("--require-recording", action=argparse.BooleanOptionalAction, default=None,
+                    help="fail closed: while recording fails, reject targets and solves (default "
+                         f"{'on' if d.recorder.require_recording else 'off'}: serve, and report the failure)")
+    sv.add_argument("--keep-mb", type=float, default=None, metavar="MB",
+                    help="bound the recordings folder to this many MiB, oldest files removed first, never the open "
+                         "one (at least two rotations; default: no bound)")
+    sv.add_argument("--keep-days", type=float, default=None, metavar="DAYS",
+                    help="remove recordings older than this (default: kept)")
+    sv.add_argument("--runtime-file", type=Path, default=None, metavar="FILE",
+                    help="write who this service is here once ready, for `endo-ik health --self` "
+                         "(default $ENDO_IK_RUNTIME_FILE, else none)")
     sv.add_argument("--summary-seconds", type=float, default=None,
                     help=f"log a summary per instrument this often (default {d.summary_seconds:g} s)")
     sv.add_argument("--description", type=Path, default=None, help="instrument description JSON (default: shipped)")
@@ -297,6 +386,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--prefix", default=None, help=f"key prefix (default {client.prefix})")
         p.add_argument("--instrument", default=None, help=f"instrument id (default {client.instrument})")
         p.add_argument("--timeout", type=float, default=None, help=f"seconds to wait (default {client.timeout_s:g})")
+        p.add_argument("--config", type=Path, default=None, metavar="FILE",
+                       help="a Zenoh JSON5 file applied first: credentials or TLS for a secured service "
+                            "(its connect endpoints are used unless --connect is given)")
 
     cl = sub.add_parser("client", help="publish (or --query) one target, print its joint commands and result")
     cl.add_argument("--position", type=float, nargs=3, metavar=("X", "Y", "Z"), help="target position, mm")
@@ -312,7 +404,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     he = sub.add_parser("health", help="exit 0 when the service is alive and answering")
     zenoh_client_options(he)
+    he.add_argument("--self", dest="self_", action="store_true",
+                    help="ask the service that wrote --runtime-file (the container's own: its endpoints, and an "
+                         "answer from its Zenoh session only)")
+    he.add_argument("--runtime-file", type=Path, default=None, metavar="FILE",
+                    help="what serve wrote (default $ENDO_IK_RUNTIME_FILE)")
     he.set_defaults(func=_cmd_health)
+
+    wu = sub.add_parser("warm-up", help="compile the solver's kernels into their cache (the image does at build)")
+    wu.add_argument("--model", type=Path, default=None, help="ONNX policy (default: shipped)")
+    wu.add_argument("--description", type=Path, default=None, help="instrument description JSON (default: shipped)")
+    wu.set_defaults(func=_cmd_warm_up)
 
     be = sub.add_parser("bench", help="benchmarks that print tables: solvers side by side, latency over Zenoh")
     be.add_argument("what", choices=("solvers", "service", "all"),
@@ -342,7 +444,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.set_defaults(func=_cmd_replay)
 
     ev = sub.add_parser("eval", help="the paper's evaluation protocol: solvers side by side on seeded targets")
-    ev.add_argument("--solvers", default="dls", help="comma-separated solver names: dls, policy (default: dls)")
+    ev.add_argument("--solvers", default="dls",
+                    help=f"comma-separated solver names: {', '.join(SOLVER_NAMES)} (default: dls)")
     ev.add_argument("--targets", type=int, default=10_000, help="number of targets, half reachable (default 10000)")
     ev.add_argument("--seed", type=int, default=1, help="seed of targets and start configurations (default 1)")
     ev.add_argument("--out", type=Path, default=None, help="folder for eval.md, eval.json, eval_boxplot.png")

@@ -7,15 +7,17 @@ from service.tools.bench import bench_service, bench_solvers, service_table, sol
 
 def test_the_solver_bench_measures_every_solver_and_the_machines_jitter():
     r = bench_solvers(n=12, teleop_n=6, batch_n=6, passes=2)
-    assert set(r["solvers"]) == {"policy", "policy+polish", "dls", "lsq"}
+    assert set(r["solvers"]) == {"policy", "policy+polish", "gn", "dls", "lsq"}
     for per in r["solvers"].values():
         for half in ("reachable", "scaled"):
             assert per[half]["time_us"]["n"] == 6 and per[half]["time_us_single_pass"]["n"] == 6
             assert per[half]["limit_violations"] == 0
     assert r["solvers"]["policy"]["reachable"]["success_0.1mm_0.1deg"] == 1.0
+    assert r["solvers"]["gn"]["reachable"]["success_0.1mm_0.1deg"] == 1.0
     assert r["machine_jitter"]["n"] == 1000
     table = solvers_table(r)
     assert "fastest of 2 passes" in table and "| policy | reachable |" in table and "The machine's own jitter" in table
+    assert "p50 / GN p50" in table and "| gn | reachable |" in table
 
 
 def test_the_service_bench_compares_target_to_result_with_the_bare_round_trip():

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import itertools
+import json
+import re
 from dataclasses import dataclass, field
 
 import msgpack
@@ -23,6 +25,7 @@ from service.edge.handler import (
     merged_tolerance,
 )
 from service.edge.messages import status_reply
+from service.edge.recording_state import RecordingState
 from service.edge.wire import RequestedTolerance, TargetRequest, WireError, Workspace, check_schema, decode_target, pack
 from service.edge.wire_examples import BAD, valid
 from service.solvers.policy import PolicySolver
@@ -360,6 +363,121 @@ def test_a_refused_joint_state_is_recorded_with_its_bytes_and_answered_to_nobody
     assert kind == "rejected" and rec["payload"] == payload.hex() and rec["key"] == "endo/ik/left/joint_state"
 
 
+# -- joint states: no faster than the instrument moves -----------------------------------------------
+
+JOINT_STATE_KEY = "endo/ik/left/joint_state"
+MS = 1_000_000  # ns
+
+
+@dataclass
+class ManualClock:
+    """A clock the test sets: wall and monotonic time are both ``now_ns``."""
+
+    now_ns: int = 0
+
+    def clock(self) -> Clock:
+        return Clock(wall_ns=lambda: self.now_ns, perf_ns=lambda: self.now_ns)
+
+
+@pytest.fixture
+def timed(solver, workspace) -> tuple[RequestHandler, ManualClock]:
+    """A handler on a clock the test moves, with the default bound (50 mm/s, 6 rad/s, 20 ms margin)."""
+    manual = ManualClock()
+    return RequestHandler(solver, SETTINGS, workspace, manual.clock()), manual
+
+
+def test_the_default_speed_bound_is_per_joint_mm_then_rad_per_second():
+    assert SETTINGS.max_joint_speed == (50.0, 6.0, 6.0, 6.0, 6.0) and SETTINGS.joint_state_margin_s == 0.02
+
+
+def test_a_joint_state_the_instrument_can_reach_in_the_time_since_the_last_is_the_next_start(timed):
+    handler, manual = timed
+    state = InstrumentState.home(SETTINGS, started_ns=0)
+    manual.now_ns = 500 * MS  # 0.52 s with the margin: 26 mm and 3.12 rad
+    q = np.array([12.0, 0.5, -0.5, 0.3, 0.1])
+    state = handler.accept_joint_state(q, state)
+    assert state.measured is not None and state.measured.tolist() == q.tolist() and state.measured_ns == 500 * MS
+    manual.now_ns += 10 * MS  # 30 ms: 1.5 mm and 0.18 rad
+    q2 = q + np.array([1.4, 0.17, -0.17, 0.17, -0.17])
+    state = handler.accept_joint_state(q2, state)
+    out = handler.handle(request("js-1", Q_GOAL), "target", 1, state)
+    assert body(out)["start_source"] == "joint_state" and body(out)["q_start"] == q2.tolist()
+
+
+@pytest.mark.parametrize(("jump", "field"), [
+    ([1.6, 0, 0, 0, 0], "q[0]"),  # 1.6 mm in 10 ms (+20 ms margin): at most 1.5 mm
+    ([0, 0, -0.19, 0, 0], "q[2]"),  # 0.19 rad: at most 0.18 rad
+    ([0, 0, 0, 0, float("inf")], "q[4]"),  # not a number the bound can pass (decode refuses it before, too)
+])
+def test_a_joint_state_that_jumps_farther_than_the_instrument_moves_is_refused_recorded_and_not_the_start(
+        timed, jump, field):
+    handler, manual = timed
+    manual.now_ns = 1000 * MS
+    q = np.array([10.0, 0.1, 0.2, 0.3, 0.4])
+    state = handler.accept_joint_state(q, InstrumentState.home(SETTINGS))
+    manual.now_ns += 10 * MS
+    with pytest.raises(WireError) as err:
+        handler.accept_joint_state(q + np.array(jump), state)
+    assert err.value.field == field and "not used as a start" in err.value.problem
+    unit = "mm" if field == "q[0]" else "rad"
+    assert f"in 10 ms; the joint moves at most {0.03 * SETTINGS.max_joint_speed[int(field[2])]:.4g} {unit}" in str(
+        err.value)
+    payload = msgpack.packb({"q": (q + np.array(jump)).tolist()})
+    out = handler.refuse_joint_state(payload, err.value, JOINT_STATE_KEY)
+    assert out.result is None and out.count == Count(rejected=1)
+    (kind, rec), = records(out)
+    assert kind == "rejected" and rec["field"] == field and rec["message"] == str(err.value)
+    assert rec["payload"] == payload.hex() and rec["key"] == JOINT_STATE_KEY
+    # the state the node keeps is the one before: the next solve starts from the accepted joint state
+    solved = handler.handle(request("js-2", Q_GOAL), "target", 1, state)
+    assert body(solved)["start_source"] == "joint_state" and body(solved)["q_start"] == q.tolist()
+
+
+def test_the_first_joint_state_is_bounded_from_the_last_command_over_the_time_since_the_start(timed):
+    handler, manual = timed
+    state = InstrumentState.home(SETTINGS, started_ns=100 * MS)
+    manual.now_ns = 110 * MS  # 10 ms after the start: 1.5 mm from home at most
+    far = np.array([10.0, 0.0, 0.0, 0.0, 0.0])
+    with pytest.raises(WireError) as err:
+        handler.accept_joint_state(far, state)
+    assert err.value.field == "q[0]" and "from the last commanded q, since the start" in err.value.problem
+    moved = state.with_command(np.array([9.0, 0.0, 0.0, 0.0, 0.0]))  # commanded since: the robot is on its way
+    assert handler.accept_joint_state(far, moved).measured is not None
+    manual.now_ns = 300 * MS  # 0.22 s with the margin: 11 mm
+    assert handler.accept_joint_state(far, state).measured_ns == 300 * MS
+
+
+def test_the_bound_counts_from_the_last_accepted_joint_state_not_from_a_refused_one(timed):
+    handler, manual = timed
+    manual.now_ns = 1000 * MS
+    q = np.array([5.0, 0.0, 0.0, 0.0, 0.0])
+    state = handler.accept_joint_state(q, InstrumentState.home(SETTINGS))
+    for _ in range(4):  # a forger's jump, repeated every 10 ms: refused while the robot could not be there
+        manual.now_ns += 10 * MS
+        with pytest.raises(WireError):
+            handler.accept_joint_state(np.array([20.0, 0.0, 0.0, 0.0, 0.0]), state)
+    manual.now_ns += 10 * MS  # the robot's own report, 50 ms after its last: 0.5 mm on
+    state = handler.accept_joint_state(q + np.array([0.5, 0.0, 0.0, 0.0, 0.0]), state)
+    assert state.measured_ns == 1050 * MS and state.measured is not None and state.measured[0] == 5.5
+
+
+def test_the_speed_bound_is_a_setting_of_the_instrument_read_from_the_settings_file(tmp_path):
+    from service.edge.config import ServiceConfig, SettingsError
+
+    path = tmp_path / "settings.json"
+    path.write_text(json.dumps({"instruments": [
+        {"name": "left", "max_joint_speed": [10, 1.5, 1.5, 1.5, 2.0], "joint_state_margin_s": 0.0}]}))
+    (left,) = ServiceConfig.from_file(path).instruments
+    assert left.max_joint_speed == (10.0, 1.5, 1.5, 1.5, 2.0) and left.joint_state_margin_s == 0.0
+    assert ServiceConfig.from_dict(ServiceConfig(instruments=(left,)).to_dict()).instruments == (left,)
+    for bad, fragment in (({"max_joint_speed": [10, 1, 1, 1]}, "max_joint_speed: expected 5 finite numbers > 0"),
+                          ({"max_joint_speed": [10, 1, 0, 1, 1]}, "max_joint_speed"),
+                          ({"max_joint_speed": [10, 1, float("nan"), 1, 1]}, "max_joint_speed"),
+                          ({"joint_state_margin_s": -0.1}, "joint_state_margin_s: expected a finite number >= 0")):
+        with pytest.raises(SettingsError, match=re.escape(fragment)):
+            ServiceConfig.from_dict({"instruments": [{"name": "left", **bad}]})
+
+
 # -- conflation and counting -------------------------------------------------------------------------
 
 
@@ -404,3 +522,51 @@ def test_the_same_request_from_the_same_state_gives_the_same_bytes(solver, works
     one = RequestHandler(solver, SETTINGS, workspace, fake_clock()).handle(request("b", Q_GOAL), "solve", 1, home())
     two = RequestHandler(solver, SETTINGS, workspace, fake_clock()).handle(request("b", Q_GOAL), "solve", 1, home())
     assert [r.data for r in one.records] == [r.data for r in two.records]
+
+
+# -- --require-recording: the recorder's state is an input -----------------------------------------
+
+
+def failing_recording(since_ns: int = 0) -> RecordingState:
+    return RecordingState().failing("disk full (ENOSPC: No space left on device): recordings/x.mcap", since_ns)
+
+
+def test_with_require_recording_a_failing_recording_rejects_targets_and_solves_before_anything_is_solved(
+        solver, workspace):
+    strict = RequestHandler(solver, SETTINGS, workspace, fake_clock(), require_recording=True)
+    payload = pack(target_msg("r-1", Q_GOAL))
+    for source, key in (("target", TARGET_KEY), ("solve", SOLVE_KEY)):
+        out = strict.answer(payload, source, key, 3_000_000_000, home(), failing_recording(since_ns=1_000_000_000))
+        assert body(out)["status"] == "rejected" and body(out)["id"] == "r-1" and not out.ok
+        assert body(out)["message"] == ("recording: recording impossible for 2 s (disk full (ENOSPC: No space left "
+                                        "on device): recordings/x.mcap); refused until it recovers "
+                                        "(--require-recording)")
+        assert out.commands == () and out.commanded_q is None and out.count == Count(requests=1, rejected=1)
+        (kind, rec), = records(out)  # refused with its reason; no result recorded (replay: nothing to compare)
+        assert kind == "rejected" and rec["field"] == "recording" and rec["key"] == key
+    bad = strict.answer(b"\xc1", "target", TARGET_KEY, 1, home(), failing_recording())
+    assert body(bad)["message"].startswith("recording: ")  # the same rule for every input: nothing decoded first
+
+
+def test_with_require_recording_a_working_recording_serves_and_without_it_a_failing_one_serves_too(solver, workspace):
+    payload = pack(target_msg("r-2", Q_GOAL))
+    strict = RequestHandler(solver, SETTINGS, workspace, fake_clock(), require_recording=True)
+    default = RequestHandler(solver, SETTINGS, workspace, fake_clock())
+    for out in (strict.answer(payload, "target", TARGET_KEY, 1, home(), RecordingState(file="x.mcap")),
+                strict.answer(payload, "target", TARGET_KEY, 1, home()),  # no recorder state given: served
+                default.answer(payload, "target", TARGET_KEY, 1, home(), failing_recording())):
+        assert body(out)["status"] == "reached" and out.commands
+    recovered = failing_recording().recovered("y.mcap")
+    assert body(strict.answer(payload, "solve", SOLVE_KEY, 1, home(), recovered))["status"] == "reached"
+
+
+def test_the_recording_state_is_one_value_failing_keeps_its_start_and_recovery_clears_it():
+    s = RecordingState(file="a.mcap")
+    assert s.ok and s.describe(0) == "recording to a.mcap"
+    f = s.failing("I/O error", 5_000_000_000).failing("disk full", 9_000_000_000)
+    assert (f.ok, f.cause, f.since_ns, f.failures, f.file) == (False, "disk full", 5_000_000_000, 1, None)
+    assert f.describe(8_000_000_000).startswith("recording fails for 3 s: disk full")
+    r = f.recovered("b.mcap")
+    assert (r.ok, r.cause, r.since_ns, r.failures, r.file) == (True, None, None, 1, "b.mcap")
+    status = msgpack.unpackb(status_reply("left", "m", {}, f.as_dict()))
+    assert status["recording"]["ok"] is False and status["recording"]["cause"] == "disk full"

@@ -107,3 +107,15 @@ def test_copy_records_keeps_what_it_is_told_with_its_schemas_times_and_sequences
     assert got == expected and len(got) == 12
     # each channel once, though the source's summary repeats them
     assert sorted(c.topic for c in summary.channels.values()) == ["/endo_ik/left/request", "/endo_ik/left/result"]
+
+
+def test_the_state_names_the_open_file_through_rotations_and_a_normal_run_loses_nothing(tmp_path):
+    rec = Recorder(RecorderConfig(tmp_path, max_bytes=4000, flush_seconds=0.05), {}).start()
+    assert rec.state.ok and rec.state.file == rec.path.name and rec.state.failures == 0
+    for i in range(300):
+        rec.write("left", "request", bytes(50), i)
+        if i % 30 == 0:
+            time.sleep(0.06)
+    assert len(rec.files) > 1 and rec.state.file == rec.path.name == rec.files[-1].name
+    rec.close()
+    assert rec.state.ok and rec.state.records_lost == 0 and _count(rec.files) == 300

@@ -17,8 +17,15 @@ EARLY_MODEL = ROOT / "tests" / "data" / "early_policy.onnx"
 
 
 def run(capsys, *args: str) -> tuple[int, str]:
+    code, out, _ = run_err(capsys, *args)
+    return code, out
+
+
+def run_err(capsys, *args: str) -> tuple[int, str, str]:
+    """``endo-ik replay ARGS``: exit code, stdout, stderr."""
     code = main(["replay", *args, "--no-progress"])
-    return code, capsys.readouterr().out
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
 
 
 def test_the_committed_set_replays_identically_against_the_shipped_model_twice(capsys, tmp_path):
@@ -67,19 +74,19 @@ def test_a_recording_cut_at_any_byte_replays_what_it_holds(capsys, tmp_path, fra
     data = REGRESSION.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: int(len(data) * fraction)])
-    code, out = run(capsys, str(cut))
+    code, out, err = run_err(capsys, str(cut))
     assert code in (0, 2), out
     if code == 0:
         assert "cut short" in out and "OK" in out
     else:
-        assert "cannot read" in out
+        assert err.startswith("endo-ik replay: cannot read") and err.count("\n") == 1 and not out
 
 
 def test_a_file_that_is_not_mcap_exits_2(capsys, tmp_path):
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"this is not an mcap file at all")
-    code, out = run(capsys, str(junk))
-    assert code == 2 and "cannot read" in out
+    code, out, err = run_err(capsys, str(junk))
+    assert code == 2 and "cannot read" in err and "no MCAP records" in err and not out
 
 
 def _rewrite(src: Path, dst: Path, edit) -> None:
@@ -138,3 +145,52 @@ def test_check_finds_a_command_outside_the_limits(capsys, tmp_path):
     assert state["done"]
     code, out = run(capsys, "--check", str(edited))
     assert code == 1 and "outside the limits" in out
+
+
+def test_what_cannot_be_read_ends_in_one_line_and_exit_2(capsys, tmp_path):
+    """A missing recording, a missing model, a file that is no model: one line on stderr, exit 2 (1 is a regression)."""
+    cases = [
+        ((str(tmp_path / "missing.mcap"),), "cannot read", "no such file or folder"),
+        ((str(REGRESSION), "--model", str(tmp_path / "missing.onnx")), "model: no such file", "missing.onnx"),
+        ((str(REGRESSION), "--model", str(ROOT / "tests" / "data" / "fk_golden.json")), "onnxruntime cannot load it",
+         "fk_golden.json"),
+        ((str(tmp_path),), "no recordings (*.mcap) in", str(tmp_path)),
+        (("--export-foxglove", str(tmp_path / "v.mcap"), str(tmp_path / "missing.mcap")), "cannot read", "missing"),
+    ]
+    for args, fragment, name in cases:
+        code, out, err = run_err(capsys, *args)
+        assert code == 2, (args, out, err)
+        assert err.startswith("endo-ik replay: ") and err.count("\n") == 1, err
+        assert fragment in err and name in err and "Traceback" not in err and not out
+
+
+def test_an_empty_file_beside_good_ones_is_skipped_with_a_note(capsys, tmp_path):
+    """A 0-byte .mcap in a folder (nothing was ever written in it) does not make the folder unreadable."""
+    (tmp_path / "session.mcap").write_bytes(REGRESSION.read_bytes())
+    (tmp_path / "endo-ik_20260101T000000Z_1_001.mcap").write_bytes(b"")
+    code, out, err = run_err(capsys, "--check", str(tmp_path))
+    assert code == 0 and "0 problems" in out, out + err
+    assert "skipped" in err and "endo-ik_20260101T000000Z_1_001.mcap" in err and "0 bytes" in err
+    code, out, err = run_err(capsys, "--check", str(tmp_path / "endo-ik_20260101T000000Z_1_001.mcap"))
+    assert code == 2 and "cannot read" in err  # named on its own, it is what it is: unreadable
+
+
+def test_the_counts_agree_and_the_table_shows_real_differences_only(capsys):
+    """The header and the summary count the same requests; a refused joint state is named, not a request; a
+    difference within the tolerances (float noise) is summed up, not listed."""
+    from service.tools.replay import is_joint_state, read_recording
+
+    rec = read_recording(REGRESSION)
+    states = sum(is_joint_state(r) for r in rec.requests)
+    requests = len(rec.requests) - states
+    assert states >= 1
+    code, out = run(capsys, str(REGRESSION))
+    assert code == 0
+    header, summary = out.splitlines()[0], next(line for line in out.splitlines() if line.startswith("replay: "))
+    assert f"{requests} requests, {states} refused joint state" in header
+    assert summary.startswith(f"replay: {requests} requests: ") and f"{states} refused joint state" in summary
+    assert "| within |" not in out  # the table lists changed requests only
+    if "within tolerance (" in summary:  # the noise, summed up
+        assert "largest differences" in summary
+    code, out = run(capsys, str(REGRESSION), "--model", str(EARLY_MODEL))
+    assert code == 1 and "| changed |" in out and "| within |" not in out

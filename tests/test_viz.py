@@ -81,3 +81,47 @@ def test_the_service_writes_viewer_channels_as_it_records(instrument, tmp_path, 
     commands = [m for m in msgs if m[0].endswith("/joints")]
     assert len(commands) > 1
     assert check_viewer_channels(instrument, msgs) == (len(commands) if mode == "steps" else 1)
+
+
+def _schemas_and_channels(path: Path) -> tuple[list[str], dict[int, str]]:
+    """The schema records of the data section (names, in order) and the schema each channel uses."""
+    from mcap.records import Channel, Schema
+    from mcap.stream_reader import StreamReader
+
+    schemas, used, names = [], {}, {}
+    with path.open("rb") as f:
+        for record in StreamReader(f, emit_chunks=False).records:
+            if isinstance(record, Schema) and record.id not in names:
+                names[record.id] = record.name
+                schemas.append(record.name)
+            elif isinstance(record, Channel):
+                used[record.id] = names[record.schema_id]
+    return schemas, used
+
+
+def test_the_export_writes_each_schema_once_and_only_those_its_channels_use(tmp_path, capsys):
+    once = tmp_path / "once.mcap"
+    twice = tmp_path / "twice.mcap"  # an export of an export: its viewer channels derived anew, not repeated
+    assert main(["replay", "--export-foxglove", str(once), str(REGRESSION)]) == 0
+    assert main(["replay", "--export-foxglove", str(twice), str(once)]) == 0
+    for path in (once, twice):
+        schemas, used = _schemas_and_channels(path)
+        assert len(schemas) == len(set(schemas)), schemas
+        assert set(schemas) == set(used.values()), (schemas, used)
+    assert _messages(once) == _messages(twice)
+    # a recording with no result to draw: no viewer message, so no viewer schema
+    from mcap.writer import Writer
+
+    from service.edge.recorder import copy_records, read_complete_records
+
+    bare = tmp_path / "requests_only.mcap"
+    with bare.open("wb") as f:
+        w = Writer(f)
+        w.start()
+        copy_records(w, *read_complete_records(REGRESSION)[:4], keep=lambda c: c.topic.endswith("/request"))
+        w.finish()
+    exported = tmp_path / "bare_viz.mcap"
+    assert main(["replay", "--export-foxglove", str(exported), str(bare)]) == 0
+    assert "0 viewer messages" in capsys.readouterr().out
+    schemas, used = _schemas_and_channels(exported)
+    assert schemas == ["target_pose"] and set(used.values()) == {"target_pose"}

@@ -119,3 +119,114 @@ def test_a_kinematics_check_names_its_field_and_the_decoder_passes_the_same_fiel
     with pytest.raises(FieldError) as finite:
         check_finite_array([0.0, float("nan")], "position: x", (2,), batch=False)  # a name with ": " in it
     assert finite.value.field == "position: x" and finite.value.problem.startswith("expected finite values")
+
+
+# -- JSON beside msgpack: one contract, two encodings ------------------------------------------------------------
+
+
+def _as_json(payload: bytes) -> bytes | None:
+    """A msgpack payload's map as JSON text, when it is one JSON can carry (finite numbers, no bytes)."""
+    try:
+        message = msgpack.unpackb(payload)
+        return json.dumps(message, allow_nan=False).encode()
+    except (ValueError, TypeError, msgpack.UnpackException):
+        return None
+
+
+@pytest.mark.parametrize(("encoding", "expected"), [
+    ("application/msgpack", "msgpack"), ("application/x-msgpack", "msgpack"), ("application/json", "json"),
+    ("text/json", "json"), ("application/json;charset=utf-8", "json"),
+])
+def test_a_declared_encoding_decides(encoding, expected):
+    from service.edge.wire import wire_format
+
+    assert wire_format(b'{"id": 1}', encoding) == expected
+    assert wire_format(pack(valid()), encoding) == expected
+
+
+@pytest.mark.parametrize("encoding", [None, "", "zenoh/bytes", "zenoh/string", "text/plain", "application/cbor"])
+def test_otherwise_the_content_decides(encoding):
+    """UTF-8 text is JSON, anything else msgpack: no msgpack map is valid UTF-8 (its first byte is 0x80–0x8f or
+    0xde/0xdf), and `{` alone is a one-byte msgpack integer."""
+    from service.edge.wire import wire_format
+
+    assert wire_format(b'{"id": 1}', encoding) == "json"
+    assert wire_format(b'  \n{"id": 1}', encoding) == "json"
+    assert wire_format(b"hello", encoding) == "json"  # text: answered in JSON, refused as not JSON
+    assert wire_format(pack(valid()), encoding) == "msgpack"
+    assert wire_format(b"\x00\x01", encoding) == "msgpack"
+    for _, payload, _, _ in BAD:
+        if payload[:1] in (b"\x80", b"\x83", b"\x84", b"\x85", b"\x86"):
+            assert wire_format(payload, encoding) == "msgpack"
+
+
+def test_a_json_target_decodes_as_its_msgpack_twin(instrument, workspace):
+    for message in (valid(), valid(seed=[1.0, 0, 0, 0, 0], tolerance={"position_mm": 0.05}, stamp_ns=2**62),
+                    {"id": 7, "matrix": instrument.fk(np.zeros(5)).tolist()}):
+        by_msgpack = decode_target(pack(message), instrument, workspace, "application/msgpack")
+        for encoding in ("application/json", "text/plain", None):
+            by_json = decode_target(json.dumps(message).encode(), instrument, workspace, encoding)
+            assert by_json.id == by_msgpack.id and by_json.stamp_ns == by_msgpack.stamp_ns
+            np.testing.assert_array_equal(by_json.target2base, by_msgpack.target2base)
+            assert by_json.tolerance == by_msgpack.tolerance
+
+
+# The catalogue's cases JSON can carry: not the msgpack reader's own (random bytes, truncated or trailing msgpack,
+# its size bounds), not NaN or infinities (no JSON number; JSON's own refusal is tested below).
+MSGPACK_ONLY = {"random bytes", "truncated msgpack", "trailing bytes", "huge array", "huge string", "oversized payload",
+                "NaN position", "infinite quaternion", "NaN seed", "non-finite matrix"}
+JSON_CASES = [b for b in BAD if b[0] not in MSGPACK_ONLY]
+
+
+def test_the_json_cases_are_every_case_json_can_carry():
+    assert {b[0] for b in BAD if _as_json(b[1]) is None or len(b[1]) > 16 * 1024} | {"huge array", "huge string"} \
+        == MSGPACK_ONLY
+    assert len(JSON_CASES) == len(BAD) - len(MSGPACK_ONLY)
+
+
+@pytest.mark.parametrize(("case", "payload", "field", "fragment"), JSON_CASES, ids=[b[0] for b in JSON_CASES])
+def test_every_rule_refuses_json_the_same_way(instrument, workspace, case, payload, field, fragment):
+    """The schemas and the checks after them are the same for both encodings: the same field, the same words."""
+    text = _as_json(payload)
+    assert text is not None
+    with pytest.raises(WireError) as as_msgpack:
+        decode_target(payload, instrument, workspace, "application/msgpack")
+    with pytest.raises(WireError) as as_json:
+        decode_target(text, instrument, workspace)
+    assert (as_json.value.field, as_json.value.problem) == (as_msgpack.value.field, as_msgpack.value.problem)
+
+
+@pytest.mark.parametrize(("payload", "encoding", "fragment"), [
+    (b"hello", None, "not valid JSON"),
+    (b"hello", "application/msgpack", "not a msgpack map"),  # `h` is the msgpack integer 104, then "ello"
+    (b'{"id": "x", "position": [0, 0, 56.5], "orientation": [0, 0, 1, 0]}', "application/msgpack",
+     "not a msgpack map"),  # the README's JSON target declared as msgpack: `{` is the integer 123
+    (b'{"id": "x", "position": [0, 0, 56.5]', None, "not valid JSON"),
+    (b'{"id": NaN}', None, "NaN is not a JSON number"),
+    (b"\xc1\xff", "application/json", "not UTF-8"),
+    (b"[" * 8000, None, "not valid JSON"),
+])
+def test_a_payload_in_neither_encoding_says_what_the_service_accepts(instrument, workspace, payload, encoding,
+                                                                       fragment):
+    with pytest.raises(WireError) as err:
+        decode_target(payload, instrument, workspace, encoding)
+    text = str(err.value)
+    assert err.value.field == "payload" and fragment in text and "\n" not in text
+    assert "trailing bytes" not in text
+    assert "msgpack map (encoding application/msgpack)" in text and "JSON object (encoding application/json" in text
+
+
+def test_a_json_joint_state_is_read_as_its_msgpack_twin(instrument):
+    q = decode_joint_state(b'{"q": [1.0, 0, 0, 0, 0.1]}', instrument)
+    np.testing.assert_array_equal(q, decode_joint_state(pack({"q": [1.0, 0, 0, 0, 0.1]}), instrument))
+    with pytest.raises(WireError, match="JointState as a msgpack map"):
+        decode_joint_state(b"q=1,0,0,0,0", instrument)
+
+
+def test_json_bytes_is_the_same_map_and_valid_json():
+    from service.edge.wire import json_bytes
+
+    result = schema("ik_result")["examples"][0]
+    assert json.loads(json_bytes(result)) == result
+    text = json_bytes({"message": "x -20.0…20.0 mm, 50.4°", "e": float("inf")}).decode()
+    assert "…" in text and "°" in text and json.loads(text) == {"message": "x -20.0…20.0 mm, 50.4°", "e": None}

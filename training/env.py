@@ -88,7 +88,7 @@ class EnvBatch:
             self.q[i] = inst.random_q(rng)
             self.rho_best[i] = 0.0
             if unreachable and self.config.reward.best_effort_reference:
-                starts = inst.clamp(q_target)[None]  # the clamped target: as good as more starts, 4x cheaper
+                starts = inst.clamp(q_target)[None]  # the clamped target: as good as more starts, and cheaper
                 self.rho_best[i] = best_relative_error(
                     inst, self.target2base[i], starts, self.form, self.goal_size_mm, self.goal_rot_deg
                 )

@@ -8,7 +8,7 @@ They take numbers and a few arrays and import nothing above :mod:`service.core.k
 formulation is data too: one :func:`service.core.formulation.step_params` array per formulation, one
 :func:`service.core.formulation.tolerance_array` per request tolerance, laid out by the index constants
 below (the only definition of each layout). One stacked array is also the cheapest way through numba's
-dispatcher (about half the per-call cost of the same numbers as separate arguments).
+dispatcher (docs/results/design_measurements.md).
 
 The arithmetic is the plain numpy path's, in the same order: matrix products accumulate with fused
 multiply-adds in index order, as numpy's ``@`` does, and both paths take ``atan2``, ``log10``, ``hypot``

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import re
 import signal
 import threading
 import time
@@ -20,8 +22,10 @@ import numpy as np
 import zenoh
 
 from service.core.kinematics import Instrument
-from service.edge.config import ServiceConfig, SettingsError
+from service.edge.config import InstrumentSettings, ServiceConfig, SettingsError
 from service.edge.foxglove import LiveViz
+from service.edge.identity import Identity, listen_endpoints
+from service.edge.memory import TRIM_SECONDS, trim
 from service.edge.node import InstrumentNode, _Sequence
 from service.edge.recorder import Recorder
 from service.edge.zenoh_config import init_log
@@ -70,11 +74,34 @@ def load_instrument(config: ServiceConfig) -> Instrument:
     return instrument
 
 
+def zenoh_error_text(err: BaseException) -> str:
+    """A Zenoh error as one readable line: without the Rust source locations (`` at …/tcp.rs:61.``) it carries."""
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(err)).strip()
+
+
+def load_solver(settings: InstrumentSettings, instrument: Instrument) -> PolicySolver:
+    """The policy of one served instrument.
+
+    :raises SettingsError: for a model that cannot be served (no such file, not ONNX, made for another
+        instrument or formulation), naming the instrument.
+    """
+    try:
+        return PolicySolver.load(settings.model, instrument=instrument,
+                                 polish=PolishConfig() if settings.polish else None)
+    except (ValueError, OSError) as err:  # ModelMismatchError is a ValueError
+        raise SettingsError(f"instrument {settings.name!r}: {err}") from None
+    except Exception as err:  # onnxruntime's own errors (not an ONNX file, a broken graph) are bare Exceptions
+        raise SettingsError(f"instrument {settings.name!r}: model {settings.model}: onnxruntime cannot load it "
+                            f"({type(err).__name__}: {err})") from None
+
+
 def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
     """Run until ``stop`` is set (or SIGINT/SIGTERM in the main thread); returns the exit code.
 
     :raises SettingsError: before anything starts, for settings the instrument refuses (:func:`load_instrument`)
-        or a Zenoh configuration Zenoh refuses (its file missing or malformed, say).
+        or a Zenoh configuration Zenoh refuses (its file missing or malformed, say), a model that cannot be served
+        (:func:`load_solver`), a Zenoh session that cannot open (a port in use), or a recordings folder that cannot
+        be written; none of them leaves a file behind.
     """
     stop = stop or threading.Event()
     instrument = load_instrument(config)
@@ -87,25 +114,44 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
-    solvers = {i.name: PolicySolver.load(i.model, instrument=instrument, polish=PolishConfig() if i.polish else None)
-               for i in config.instruments}
+    solvers = {i.name: load_solver(i, instrument) for i in config.instruments}
     for solver in solvers.values():  # compile (or load the compiled) kernels before anyone waits on them
         solver.solve(instrument.fk(np.zeros(instrument.dof)), np.zeros(instrument.dof))
-    recorder = Recorder(config.recorder, _metadata(config, solvers)).start()
+    try:  # before the recorder: a start that fails here (a port in use) leaves no file behind
+        session = zenoh.open(zenoh_config)
+    except zenoh.ZError as err:
+        raise SettingsError(f"zenoh: cannot open the session (listen {list(config.zenoh.listen_endpoints)}, connect "
+                            f"{list(config.zenoh.connect)}): {zenoh_error_text(err)}") from None
+    try:
+        recorder = Recorder(config.recorder, _metadata(config, solvers)).start()
+    except OSError as err:
+        session.close()
+        raise SettingsError(f"recordings {config.recorder.folder}: {err}") from None
+    except BaseException:
+        session.close()
+        raise
     nodes: list[InstrumentNode] = []
     instruments = {name: s.instrument for name, s in solvers.items()}
     viz = LiveViz(recorder, instruments, every_step=config.viz == "steps").start() if config.viz != "off" else None
-    session = zenoh.open(zenoh_config)
     try:
         sequence = _Sequence()
         for settings in config.instruments:
             nodes.append(InstrumentNode(settings, solvers[settings.name], session, config.prefix,
                                         recorder, sequence, viz).start())
+        if config.runtime_file is not None:  # who answers health --self: this session, on these endpoints
+            Identity(str(session.zid()), os.getpid(), config.prefix, tuple(i.name for i in config.instruments),
+                     listen_endpoints(zenoh_config.get_json("listen/endpoints"), config.zenoh.mode)
+                     ).write(config.runtime_file)
         log.info("endo-ik %s ready: zenoh %s, listen %s, connect %s, prefix %s, recordings %s",
                  service_version(), config.zenoh.mode, list(config.zenoh.listen_endpoints),
                  list(config.zenoh.connect), config.prefix, config.recorder.folder)
-        last = time.monotonic()
+        last = last_trim = time.monotonic()
         while not stop.wait(0.2):
+            for node in nodes:  # the …/recording token follows the recorder's state
+                node.watch_recording()
+            if time.monotonic() - last_trim >= TRIM_SECONDS:  # RSS follows use (service/edge/memory.py)
+                last_trim = time.monotonic()
+                trim()
             if time.monotonic() - last >= config.summary_seconds:
                 last = time.monotonic()
                 for node in nodes:
@@ -118,6 +164,8 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
                                  d["solve_us_p50"], d["solve_us_p99"])
         log.info("stopping")
     finally:
+        if config.runtime_file is not None:
+            config.runtime_file.unlink(missing_ok=True)
         for node in nodes:
             node.close()
         if viz is not None:

@@ -1,8 +1,8 @@
 """``endo-ik client``: publish or query one target and print the result and the joint commands.
 
-Also the ``health`` check the Docker image runs: the liveliness token is present and the
-instrument's status queryable answers (its worker is alive). The settings, :class:`ClientSettings`,
-live in :mod:`service.edge.config` beside the service's (the same defaults).
+Also the ``health`` check the Docker image runs: the liveliness token is present, the
+instrument's status queryable answers (its worker is alive) and its recording works. The settings,
+:class:`ClientSettings`, live in :mod:`service.edge.config` beside the service's (the same defaults).
 """
 
 from __future__ import annotations
@@ -68,8 +68,12 @@ def solve(settings: ClientSettings, request: dict[str, Any], query: bool) -> tup
     return (results[0] if results else None), sorted(commands, key=lambda c: c["step"])
 
 
-def health(settings: ClientSettings) -> tuple[bool, str]:
-    """Whether the instrument's service is alive (liveliness token) and answering (status query)."""
+def health(settings: ClientSettings, zid: str | None = None) -> tuple[bool, str]:
+    """Whether the instrument's service is alive (liveliness token), answering (status query) and recording
+    (the status's ``recording`` field: unhealthy, with why, while the recording fails).
+
+    :param zid: count only an answer from this Zenoh session (``endo-ik health --self``: the service of this
+        host or container, whatever else answers on its endpoint)."""
     try:
         session_cm = zenoh.open(settings.zenoh_config())
     except zenoh.ZError as err:
@@ -78,8 +82,32 @@ def health(settings: ClientSettings) -> tuple[bool, str]:
         tokens = list(session.liveliness().get(settings.key("alive"), timeout=settings.timeout_s))
         if not any(t.ok is not None for t in tokens):
             return False, f"no liveliness token on {settings.key('alive')}"
-        for reply in session.get(settings.key("status"), timeout=settings.timeout_s):
+        others = []
+        target = zenoh.QueryTarget.ALL if zid is not None else zenoh.QueryTarget.BEST_MATCHING
+        for reply in session.get(settings.key("status"), target=target, timeout=settings.timeout_s):
+            replier = str(reply.replier_id.zid) if reply.replier_id is not None else None
+            if zid is not None and replier != zid:
+                others.append(replier)
+                continue
             if reply.ok is not None:
                 status = msgpack.unpackb(reply.ok.payload.to_bytes())
-                return True, json.dumps(status)
+                recording = status.get("recording") or {}
+                if recording.get("ok") is False:
+                    return False, recording_failure(recording) + "; status " + status_text(status)
+                return True, status_text(status)
+        if others:
+            return False, f"{settings.key('status')} answered by {others}, not by this service ({zid})"
         return False, f"no answer on {settings.key('status')} within {settings.timeout_s} s"
+
+
+def status_text(status: dict[str, Any]) -> str:
+    """A status map as one line of JSON: its times to 0.1 µs, non-ASCII as is."""
+    return json.dumps({k: round(v, 1) if isinstance(v, float) else v for k, v in status.items()}, ensure_ascii=False)
+
+
+def recording_failure(recording: dict[str, Any]) -> str:
+    """One line for a failing recording (the status's ``recording`` field)."""
+    since = recording.get("since_ns")
+    for_s = f" for {max(0.0, (time.time_ns() - since) / 1e9):.0f} s" if isinstance(since, int) else ""
+    return (f"recording fails{for_s}: {recording.get('cause')}; {recording.get('records_lost', 0)} records lost, "
+            f"{recording.get('records_pending', 0)} held in memory")

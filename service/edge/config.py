@@ -24,6 +24,7 @@ from typing import Any
 
 import zenoh
 
+from service.edge.identity import default_runtime_file
 from service.edge.zenoh_config import MODES, client_config, zenoh_config
 
 DEFAULT_PREFIX = "endo/ik"
@@ -83,17 +84,31 @@ class ZenohSettings:
 class RecorderConfig:
     """:param folder: where files go (default ``$ENDO_IK_RECORDINGS`` or ``recordings``). :param max_bytes:
     rotate past this size. :param max_seconds: rotate past this age. :param flush_seconds: close and
-    write the open chunk this often (bounds crash loss)."""
+    write the open chunk this often (bounds crash loss). :param require_recording: fail closed: while
+    recording fails, targets and solves are rejected (default: served, the failure reported).
+    :param keep_bytes: bound the folder's recordings to this total, oldest removed first (``None``: no
+    bound). :param keep_seconds: remove recordings older than this (``None``: kept). :param pending_bytes:
+    while recording fails, hold at most this much in memory for the next file; past it, records are dropped
+    (counted, and stated in the next file)."""
 
     folder: Path = field(default_factory=default_recordings)
     max_bytes: int = 256 * 1024 * 1024
     max_seconds: float = 3600.0
     flush_seconds: float = 1.0
+    require_recording: bool = False
+    keep_bytes: int | None = None
+    keep_seconds: float | None = None
+    pending_bytes: int = 8 * 1024 * 1024
 
     def __post_init__(self) -> None:
-        for name in ("max_bytes", "max_seconds", "flush_seconds"):
+        for name in ("max_bytes", "max_seconds", "flush_seconds", "pending_bytes"):
             if not getattr(self, name) > 0:
                 raise SettingsError(f"recorder.{name}: expected a positive number, got {getattr(self, name)!r}")
+        if self.keep_seconds is not None and not self.keep_seconds > 0:
+            raise SettingsError(f"recorder.keep_seconds: expected a positive number, got {self.keep_seconds!r}")
+        if self.keep_bytes is not None and not self.keep_bytes >= 2 * self.max_bytes:
+            raise SettingsError(f"recorder.keep_bytes: expected at least two rotations ({2 * self.max_bytes} bytes: "
+                                f"the open file and the one before it), got {self.keep_bytes!r}")
 
 
 @dataclass(frozen=True)
@@ -105,6 +120,11 @@ class InstrumentSettings:
     :param near_position_mm, near_orientation_deg: a target this close to the current tip is commanded
         as its final q only (else the path's steps, then the final one).
     :param home_q: the configuration assumed commanded before the first request (mm, then rad).
+    :param max_joint_speed: how fast each joint can move, mm/s for the prismatic q1, rad/s for the others:
+        a joint state that moved farther than this allows since the previous accepted one (or, for the
+        first, since the start, from the last commanded q) is refused, not used as a start.
+    :param joint_state_margin_s: added to the elapsed time of that bound (two states measured apart may
+        arrive together; encoder noise), s.
     """
 
     name: str
@@ -113,6 +133,8 @@ class InstrumentSettings:
     near_position_mm: float = 1.0
     near_orientation_deg: float = 1.0
     home_q: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    max_joint_speed: tuple[float, ...] = (50.0, 6.0, 6.0, 6.0, 6.0)
+    joint_state_margin_s: float = 0.02
 
     def __post_init__(self) -> None:
         _check_name(self.name, "instrument name")
@@ -122,6 +144,14 @@ class InstrumentSettings:
                 raise SettingsError(f"instrument {self.name!r}: {name}: expected a finite number >= 0, got {value!r}")
         if not all(math.isfinite(v) for v in self.home_q):
             raise SettingsError(f"instrument {self.name!r}: home_q: expected finite numbers, got {list(self.home_q)}")
+        if len(self.max_joint_speed) != len(self.home_q) or not all(
+            math.isfinite(v) and v > 0 for v in self.max_joint_speed
+        ):
+            raise SettingsError(f"instrument {self.name!r}: max_joint_speed: expected {len(self.home_q)} finite "
+                                f"numbers > 0 (mm/s, then rad/s), got {list(self.max_joint_speed)}")
+        if not (math.isfinite(self.joint_state_margin_s) and self.joint_state_margin_s >= 0):
+            raise SettingsError(f"instrument {self.name!r}: joint_state_margin_s: expected a finite number >= 0, "
+                                f"got {self.joint_state_margin_s!r}")
 
     @classmethod
     def parse(cls, text: str) -> InstrumentSettings:
@@ -136,7 +166,9 @@ class ServiceConfig:
     """Everything ``serve`` needs. :param prefix: the keys' prefix. :param instruments: what is served.
     :param zenoh: the session. :param recorder: the MCAP files. :param summary_seconds: log a summary per
     instrument this often. :param instrument_description: the instrument JSON (``None``: the shipped one).
-    :param viz: Foxglove channels: ``final`` (per request), ``steps`` (every command) or ``off``."""
+    :param viz: Foxglove channels: ``final`` (per request), ``steps`` (every command) or ``off``.
+    :param runtime_file: where the running service writes who it is, for ``endo-ik health --self``
+        (:mod:`service.edge.identity`; default ``$ENDO_IK_RUNTIME_FILE``, else none)."""
 
     prefix: str = DEFAULT_PREFIX
     instruments: tuple[InstrumentSettings, ...] = (InstrumentSettings(DEFAULT_INSTRUMENT),)
@@ -145,6 +177,7 @@ class ServiceConfig:
     summary_seconds: float = 10.0
     instrument_description: Path | None = None
     viz: str = "off"
+    runtime_file: Path | None = field(default_factory=default_runtime_file)
 
     def __post_init__(self) -> None:
         if not self.prefix or self.prefix.startswith("/") or self.prefix.endswith("/") or any(
@@ -194,15 +227,20 @@ class ServiceConfig:
 @dataclass(frozen=True)
 class ClientSettings:
     """A client of the service (``endo-ik client``, ``endo-ik health``). :param connect: endpoints of the
-    service (or a router). :param prefix, instrument: the keys. :param timeout_s: how long to wait."""
+    service (or a router); empty: the config file's. :param prefix, instrument: the keys. :param timeout_s: how
+    long to wait. :param config_file: a Zenoh JSON5 file applied first: the credentials or TLS certificates of a
+    secured service (``config/``)."""
 
     connect: tuple[str, ...] = (DEFAULT_LISTEN,)
     prefix: str = DEFAULT_PREFIX
     instrument: str = DEFAULT_INSTRUMENT
     timeout_s: float = 5.0
+    config_file: Path | None = None
 
     def zenoh_config(self) -> zenoh.Config:
-        return client_config(self.connect)
+        if self.config_file is None:
+            return client_config(self.connect)
+        return zenoh_config("client", connect=self.connect, config_file=self.config_file)
 
     def key(self, kind: str) -> str:
         return f"{self.prefix}/{self.instrument}/{kind}"

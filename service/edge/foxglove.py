@@ -46,7 +46,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                        "pose": {"type": "object", "properties": {"position": _VEC, "orientation": _QUAT}}}},
     "endo_ik.PlotPoint": {
         "title": "endo_ik.PlotPoint", "type": "object",
-        "properties": {"id": {"type": ["string", "integer", "null"]}, "step": {"type": "integer"},
+        "properties": {"id": {"anyOf": [{"type": "string"}, {"type": "integer"}, {"type": "null"}]},
+                       "step": {"type": "integer"},
                        **{f: {"type": "number"} for f in JOINT_FIELDS},
                        "position_error_mm": {"type": "number"}, "orientation_error_deg": {"type": "number"}}},
 }

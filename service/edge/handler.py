@@ -30,15 +30,16 @@ from service.edge.messages import (
     rejected_result,
     start_record,
 )
+from service.edge.recording_state import RecordingState
 from service.edge.wire import (
     RequestedTolerance,
     TargetRequest,
     WireError,
     Workspace,
+    decode_message,
     decode_target,
     floats,
     request_id_of,
-    unpack,
 )
 from service.solvers.result import SolveResult, Tolerance
 
@@ -66,17 +67,21 @@ class Clock:
 @dataclass(frozen=True)
 class InstrumentState:
     """What the next solve may start from. :param last_commanded: ``(5,)`` the last q commanded (at start: home),
-    mm then rad. :param measured: ``(5,)`` the latest joint state the robot reported, or ``None``."""
+    mm then rad. :param measured: ``(5,)`` the latest joint state the robot reported, or ``None``.
+    :param measured_ns: when ``measured`` was accepted (the handler's ``Clock.perf_ns``), or, before any was,
+    when the service started: what the next joint state's speed bound counts from."""
 
     last_commanded: Array
     measured: Array | None = None
+    measured_ns: int = 0
 
     @classmethod
-    def home(cls, settings: InstrumentSettings) -> InstrumentState:
-        return cls(np.array(settings.home_q, dtype=np.float64))
+    def home(cls, settings: InstrumentSettings, started_ns: int = 0) -> InstrumentState:
+        return cls(np.array(settings.home_q, dtype=np.float64), measured_ns=started_ns)
 
-    def with_measured(self, q: Array) -> InstrumentState:
-        return replace(self, measured=np.array(q, dtype=np.float64))
+    def with_measured(self, q: Array, at_ns: int | None = None) -> InstrumentState:
+        return replace(self, measured=np.array(q, dtype=np.float64),
+                       measured_ns=self.measured_ns if at_ns is None else at_ns)
 
     def with_command(self, q: Array) -> InstrumentState:
         return replace(self, last_commanded=np.array(q, dtype=np.float64))
@@ -149,6 +154,27 @@ def start_of(request: TargetRequest, state: InstrumentState) -> tuple[Array, str
     return state.last_commanded.copy(), "last_command"
 
 
+def joint_state_jump(q: Array, state: InstrumentState, now_ns: int, settings: InstrumentSettings) -> WireError | None:
+    """Why a measured ``q`` ``(5,)`` cannot be the instrument's, else ``None``: a joint moved farther than
+    ``settings.max_joint_speed`` allows in the time since the previous accepted joint state (before any: from the
+    last commanded q, since the start), plus ``joint_state_margin_s``. Times are the handler's ``perf_ns``."""
+    first = state.measured is None
+    reference = state.last_commanded if state.measured is None else state.measured
+    elapsed_s = max(now_ns - state.measured_ns, 0) / 1e9
+    speed = np.asarray(settings.max_joint_speed, dtype=np.float64)
+    allowed = speed * (elapsed_s + settings.joint_state_margin_s)
+    moved = np.abs(np.asarray(q, dtype=np.float64) - reference)
+    over = np.flatnonzero(~(moved <= allowed))
+    if over.size == 0:
+        return None
+    j = int(over[0])
+    unit = "mm" if j == 0 else "rad"
+    since = "the last commanded q, since the start" if first else "the previous joint state"
+    return WireError(f"q[{j}]", f"moved {moved[j]:.4g} {unit} from {since} in {elapsed_s * 1e3:.4g} ms; the joint "
+                                f"moves at most {allowed[j]:.4g} {unit} in that time ({speed[j]:g} {unit}/s, "
+                                f"{settings.joint_state_margin_s * 1e3:g} ms margin): not used as a start")
+
+
 def merged_tolerance(model: Tolerance, asked: RequestedTolerance | None) -> Tolerance:
     """The reach tolerance of a request: a bound the request leaves out stays the model's."""
     if asked is None:
@@ -185,12 +211,19 @@ def verdict_message(r: SolveResult, commanded: bool) -> str:
     return "no usable solution; the instrument does not move"
 
 
-def payload_id(payload: bytes) -> str | int | None:
-    """The id of a payload that may not decode, for its rejection to echo (``None``: none usable)."""
+def payload_id(payload: bytes, encoding: str | None = None) -> str | int | None:
+    """The id of a payload that may not decode, for its rejection to echo (``None``: none usable); ``encoding``
+    as :func:`~service.edge.wire.decode_message` (``None``: by content)."""
     try:
-        return request_id_of(unpack(payload))
+        return request_id_of(decode_message(payload, encoding))
     except WireError:
         return None
+
+
+def unrecorded_problem(recording: RecordingState, now_ns: int) -> str:
+    """Why a request is refused under ``--require-recording`` while the recording fails."""
+    return (f"recording impossible for {recording.failing_for_s(now_ns):.0f} s ({recording.cause}); "
+            "refused until it recovers (--require-recording)")
 
 
 @dataclass(frozen=True)
@@ -217,24 +250,34 @@ def conflate(sequences: Sequence[int], dropped_before: int) -> Conflation:
 @dataclass(frozen=True)
 class RequestHandler:
     """One instrument's rules. :param solver: solves targets. :param settings: near bounds, home.
-    :param workspace: where targets are accepted. :param clock: time (the system's unless a test gives its own)."""
+    :param workspace: where targets are accepted. :param clock: time (the system's unless a test gives its own).
+    :param require_recording: refuse targets and solves while the recording fails (fail closed)."""
 
     solver: ServedSolver
     settings: InstrumentSettings
     workspace: Workspace
     clock: Clock = Clock()
+    require_recording: bool = False
 
     @cached_property
     def answerer(self) -> Answerer:
         """Who the results name (the solver, its model, the instrument: fixed for the handler's life)."""
         return Answerer(self.solver.name, self.solver.model_id, self.settings.name)
 
-    def answer(self, payload: bytes, source: str, key: str, received_ns: int, state: InstrumentState) -> Outcome:
-        """A request's bytes (``source`` target|solve, received on ``key``) decoded, then solved or rejected."""
+    def answer(self, payload: bytes, source: str, key: str, received_ns: int, state: InstrumentState,
+               recording: RecordingState | None = None, encoding: str | None = None) -> Outcome:
+        """A request's bytes (``source`` target|solve, received on ``key``) decoded, then solved or rejected.
+
+        :param encoding: how to read the bytes: the sample's Zenoh encoding or a format, msgpack or json
+            (:func:`~service.edge.wire.decode_message`; ``None``: by content).
+        :param recording: the recording's health; with :attr:`require_recording`, a failing one rejects the
+            request before anything else (nothing is solved, nothing moves)."""
+        if self.require_recording and recording is not None and not recording.ok:
+            return self.unrecorded(payload, key, recording, received_ns)
         try:
-            request = decode_target(payload, self.solver.instrument, self.workspace)
+            request = decode_target(payload, self.solver.instrument, self.workspace, encoding)
         except WireError as err:
-            return self.reject(payload, err, key)
+            return self.reject(payload, err, key, encoding)
         return self.handle(request, source, received_ns, state)
 
     def handle(self, request: TargetRequest, source: str, received_ns: int, state: InstrumentState) -> Outcome:
@@ -274,11 +317,21 @@ class RequestHandler:
             return (), "produced a path outside the limits (or not finite); not commanded"
         return commanded_steps(len(path), is_near(r, self.settings)), None
 
-    def reject(self, payload: bytes, err: WireError, key: str) -> Outcome:
+    def reject(self, payload: bytes, err: WireError, key: str, encoding: str | None = None) -> Outcome:
         """A request refused by the decoder: the IKResult ``rejected`` (to publish and reply) and its records."""
-        rid = payload_id(payload)
+        rid = payload_id(payload, encoding)
         result = rejected_result(self.answerer, rid, str(err), self.clock.wall_ns())
         return Outcome(result, head=(rejected_record(rid, key, err),), count=Count(requests=1, rejected=1))
+
+    def unrecorded(self, payload: bytes, key: str, recording: RecordingState, received_ns: int) -> Outcome:
+        """A request refused because it cannot be recorded (``--require-recording``): replied ``rejected``,
+        counted; recorded (once recording recovers, if held) as refused with its bytes but, as a busy query,
+        without its result: the refusal says nothing of the input, so replay has no verdict to compare."""
+        rid = payload_id(payload)
+        err = WireError("recording", unrecorded_problem(recording, received_ns))
+        result = rejected_result(self.answerer, rid, str(err), self.clock.wall_ns())
+        return Outcome(result, head=(rejected_record(rid, key, err),), count=Count(requests=1, rejected=1),
+                       result_recorded=False)
 
     def busy(self, key: str, message: str) -> Outcome:
         """A query refused because too many wait: replied ``rejected``, recorded as refused, never solved."""
@@ -286,8 +339,21 @@ class RequestHandler:
         return Outcome(result, head=(rejected_record(None, key, WireError("payload", message)),),
                        count=Count(rejected=1), result_recorded=False)
 
+    def accept_joint_state(self, q: Array, state: InstrumentState) -> InstrumentState:
+        """The state with a decoded joint state ``q`` ``(5,)`` as the measured one, received now.
+
+        :raises WireError: when ``q`` jumps farther than the instrument can move (:func:`joint_state_jump`):
+            the state is unchanged and the node refuses it (:meth:`refuse_joint_state`).
+        """
+        now_ns = self.clock.perf_ns()
+        err = joint_state_jump(q, state, now_ns, self.settings)
+        if err is not None:
+            raise err
+        return state.with_measured(q, now_ns)
+
     def refuse_joint_state(self, payload: bytes, err: WireError, key: str) -> Outcome:
-        """A joint state refused: answered to nobody; recorded with its bytes (the request channel holds none)."""
+        """A joint state refused (it does not decode, or :meth:`accept_joint_state` refused its jump): answered to
+        nobody; recorded with its bytes (the request channel holds none)."""
         return Outcome(None, head=(rejected_record(None, key, err, payload),), count=Count(rejected=1))
 
     def rejection(self, message: str) -> Message:

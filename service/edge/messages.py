@@ -53,7 +53,7 @@ def joint_commands(rid: str | int, rows: list[list[float]], steps: Iterable[int]
     """The JointCommands of a path: for each index of ``steps``, the path row ``rows[k]`` (``(5,)`` mm then rad),
     ``final`` on the path's last row, stamped by ``stamp()`` (service time, ns) as it is built.
 
-    One packer for the whole path (msgpack's ``packb`` makes one per call: ~0.3 µs a command on this path)."""
+    One packer for the whole path (msgpack's ``packb`` makes one per call)."""
     packer = msgpack.Packer(use_bin_type=True)  # per call: the workers and Zenoh's threads build at once
     last = len(rows) - 1
     out = []
@@ -113,6 +113,18 @@ def dropped_record(superseded_by: int, dropped_total: int) -> Record:
     return Record("dropped", pack({"superseded_by": superseded_by, "dropped_total": dropped_total}))
 
 
-def status_reply(instrument: str, model: str, counters: Mapping[str, Any]) -> bytes:
-    """The ``…/status`` payload: the instrument, its model and its counters."""
-    return pack({"instrument": instrument, "model": model, **counters})
+def status_body(instrument: str, model: str, counters: Mapping[str, Any],
+                recording: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The ``…/status`` map: the instrument, its model, its counters and the recording's health
+    (:meth:`~service.edge.recording_state.RecordingState.as_dict`: ``ok``, ``cause``, ``since_ns``, records lost
+    and pending)."""
+    body = {"instrument": instrument, "model": model, **counters}
+    if recording is not None:
+        body["recording"] = dict(recording)
+    return body
+
+
+def status_reply(instrument: str, model: str, counters: Mapping[str, Any],
+                 recording: Mapping[str, Any] | None = None) -> bytes:
+    """The ``…/status`` payload, msgpack (:func:`status_body`)."""
+    return pack(status_body(instrument, model, counters, recording))

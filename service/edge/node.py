@@ -5,8 +5,8 @@ applies it (state, counters), publishes its joint commands then its result (and 
 then writes its records: what reaches the robot goes first, the recording after.
 
 Threads, per instrument: the **target worker** blocks in Zenoh's own FIFO channel of the target
-subscriber (no Python runs on Zenoh's threads for a target, and no hand-off in between: measured
-−30 µs a request against a callback that wakes a worker); when it wakes it takes every target
+subscriber (no Python runs on Zenoh's threads for a target, and no hand-off in between: cheaper than
+a callback that wakes a worker, docs/results/design_measurements.md); when it wakes it takes every target
 waiting and solves only the newest (conflation: each older one is recorded with its drop, once the
 newest is answered). The **query worker** answers ``solve`` and ``status`` queries from a bounded
 queue filled by their callbacks. A lock lets one solve run at a time, so commands of two requests
@@ -29,9 +29,20 @@ from service.edge.config import InstrumentSettings
 from service.edge.counters import Count, Counters, Tally
 from service.edge.foxglove import LiveViz, VizJob
 from service.edge.handler import InstrumentState, Outcome, RequestHandler, conflate
-from service.edge.messages import status_reply
+from service.edge.messages import status_body
 from service.edge.recorder import Recorder
-from service.edge.wire import ENCODING, WireError, Workspace, decode_joint_state
+from service.edge.wire import (
+    ENCODING,
+    ENCODINGS,
+    JSON,
+    MSGPACK,
+    WireError,
+    Workspace,
+    decode_joint_state,
+    json_bytes,
+    pack,
+    wire_format,
+)
 from service.solvers.policy import PolicySolver
 
 log = logging.getLogger("endo_ik.node")
@@ -47,6 +58,17 @@ class _Pending:
     source: str  # "target" | "solve" | "status"
     query: zenoh.Query | None = None
     recorded: bool = False  # the request's bytes are in the recording
+    encoding: str = MSGPACK  # how it is read, answered and recorded: MSGPACK or JSON (wire.wire_format)
+
+    def reply_of(self, body: dict[str, Any], data: bytes | None = None) -> tuple[bytes, str]:
+        """A reply's bytes and Zenoh encoding in the request's format (``data``: ``body`` packed already)."""
+        if self.encoding == JSON:
+            return json_bytes(body), ENCODINGS[JSON]
+        return (data if data is not None else pack(body)), ENCODING
+
+
+def _format_of(payload: bytes, encoding: Any) -> str:
+    return wire_format(payload, str(encoding) if encoding is not None else None)
 
 
 class InstrumentNode:
@@ -60,15 +82,17 @@ class InstrumentNode:
         self.viz = viz
         self.name = settings.name
         self.instrument = solver.instrument
-        self.handler = RequestHandler(solver, settings, Workspace.of(self.instrument))
+        self.handler = RequestHandler(solver, settings, Workspace.of(self.instrument),
+                                      require_recording=recorder.config.require_recording)
         self.keys = {k: f"{prefix}/{self.name}/{k}" for k in
-                     ("target", "solve", "joints", "result", "joint_state", "alive", "status", "ping")}
+                     ("target", "solve", "joints", "result", "joint_state", "alive", "status", "ping", "recording")}
+        self._recording_token: Any = None  # the …/recording liveliness token, there while recording works
         self._sequence = sequence
         self._cv = threading.Condition()  # guards the query queue, the stop flag and the state
         self._busy = threading.Lock()  # one solve at a time, across both workers
         self._queries: deque[_Pending] = deque()
         self._stop = False
-        self._state = InstrumentState.home(settings)
+        self._state = InstrumentState.home(settings, self.handler.clock.perf_ns())  # joint states' speed bound
         self._tally = Tally()
         self._entities: list[Any] = []
         self._workers = [threading.Thread(target=self._run_targets, name=f"targets-{self.name}", daemon=True),
@@ -103,14 +127,26 @@ class InstrumentNode:
         for worker in self._workers:
             worker.start()
         self._entities.append(s.liveliness().declare_token(self.keys["alive"]))
+        self.watch_recording()
         log.info("%s: serving %s (model %s)", self.name, f"{self.keys['target']}, {self.keys['solve']}",
                  self.solver.model_id)
         return self
 
+    def watch_recording(self) -> None:
+        """The ``…/recording`` liveliness token follows the recorder's state: declared while it records,
+        undeclared while it fails (the service's loop calls this every 0.2 s)."""
+        ok = self.recorder.state.ok
+        if ok and self._recording_token is None:
+            self._recording_token = self.session.liveliness().declare_token(self.keys["recording"])
+        elif not ok and self._recording_token is not None:
+            token, self._recording_token = self._recording_token, None
+            token.undeclare()
+
     def _on_solve(self, query: zenoh.Query) -> None:
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            item = _Pending(self._sequence.next(), payload, time.time_ns(), "solve", query)
+            item = _Pending(self._sequence.next(), payload, time.time_ns(), "solve", query,
+                            encoding=_format_of(payload, query.encoding))
             self._enqueue_query(item)
         except Exception:
             log.exception("%s: solve callback failed", self.name)
@@ -124,7 +160,11 @@ class InstrumentNode:
             log.exception("%s: ping failed", self.name)
 
     def _on_status(self, query: zenoh.Query) -> None:
-        self._enqueue_query(_Pending(0, b"", time.time_ns(), "status", query))
+        """Answered in JSON when asked (``…/status?format=json``, or a JSON payload such as ``{}``), else msgpack."""
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        asked = query.parameters.get("format")
+        fmt = asked if asked in (JSON, MSGPACK) else (_format_of(payload, query.encoding) if payload else MSGPACK)
+        self._enqueue_query(_Pending(0, b"", time.time_ns(), "status", query, encoding=fmt))
 
     def _enqueue_query(self, item: _Pending) -> None:
         with self._cv:
@@ -133,7 +173,8 @@ class InstrumentNode:
                 outcome = self.handler.busy(self.keys[item.source],
                                             f"busy: {MAX_PENDING_QUERIES} queries already waiting on {self.name}")
                 assert outcome.result is not None
-                item.query.reply_err(outcome.result.data, encoding=ENCODING)
+                data, encoding = item.reply_of(outcome.result.body, outcome.result.data)
+                item.query.reply_err(data, encoding=encoding)
                 item.query.drop()
                 if item.source == "solve":  # a refused status query is answered, not counted or recorded
                     self._tally.add(outcome.count)
@@ -145,9 +186,9 @@ class InstrumentNode:
     def _on_joint_state(self, sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
         try:
-            q = decode_joint_state(payload, self.instrument)
+            q = decode_joint_state(payload, self.instrument, str(sample.encoding))
             with self._cv:
-                self._state = self._state.with_measured(q)
+                self._state = self.handler.accept_joint_state(q, self._state)  # refuses a jump: WireError
         except WireError as err:
             item = _Pending(self._sequence.next(), payload, time.time_ns(), "joint_state")
             outcome = self.handler.refuse_joint_state(payload, err, self.keys["joint_state"])
@@ -174,10 +215,14 @@ class InstrumentNode:
 
     def _take_targets(self, channel: Any, first: zenoh.Sample) -> None:
         waiting = [first]
-        while (more := channel.try_recv()) is not None:
-            waiting.append(more)
+        try:
+            while (more := channel.try_recv()) is not None:
+                waiting.append(more)
+        except zenoh.ZError:  # "empty and closed": undeclared meanwhile (closing); what was taken is handled below
+            pass
         now = time.time_ns()  # when the worker took them from Zenoh's channel
-        items = [_Pending(self._sequence.next(), s.payload.to_bytes(), now, "target") for s in waiting]
+        items = [_Pending(self._sequence.next(), b, now, "target", encoding=_format_of(b, s.encoding))
+                 for s, b in ((s, s.payload.to_bytes()) for s in waiting)]
         with self._cv:  # a waiting query goes first
             while self._queries and not self._stop:
                 self._cv.wait(0.05)
@@ -220,7 +265,9 @@ class InstrumentNode:
             if item.source != "status":
                 self._record_request(item)
             if item.query is not None:
-                item.query.reply_err(self.handler.rejection(f"internal error: {exc}").data, encoding=ENCODING)
+                rejection = self.handler.rejection(f"internal error: {exc}")
+                data, encoding = item.reply_of(rejection.body, rejection.data)
+                item.query.reply_err(data, encoding=encoding)
         finally:
             if item.query is not None:
                 item.query.drop()
@@ -228,13 +275,15 @@ class InstrumentNode:
     def _handle(self, item: _Pending) -> None:
         if item.source == "status":
             assert item.query is not None
-            item.query.reply(self.keys["status"], status_reply(self.name, self.solver.model_id, self._tally.as_dict()),
-                             encoding=ENCODING)
+            data, encoding = item.reply_of(status_body(self.name, self.solver.model_id, self._tally.as_dict(),
+                                                       self.recorder.state.as_dict()))
+            item.query.reply(self.keys["status"], data, encoding=encoding)
             return
         with self._cv:
             state = self._state
         try:
-            outcome = self.handler.answer(item.payload, item.source, self.keys[item.source], item.received_ns, state)
+            outcome = self.handler.answer(item.payload, item.source, self.keys[item.source], item.received_ns, state,
+                                          self.recorder.state, encoding=item.encoding)
         except Exception:
             self._tally.add(Count(requests=1))  # a request all the same; _serve answers the error
             raise
@@ -257,11 +306,12 @@ class InstrumentNode:
         assert outcome.result is not None
         data = outcome.result.data
         self._pub_result.put(data)
-        if item.query is not None:
+        if item.query is not None:  # in the query's own format (published: msgpack, for every subscriber)
+            reply, encoding = item.reply_of(outcome.result.body, data)
             if outcome.ok:
-                item.query.reply(self.keys["solve"], data, encoding=ENCODING)
+                item.query.reply(self.keys["solve"], reply, encoding=encoding)
             else:
-                item.query.reply_err(data, encoding=ENCODING)
+                item.query.reply_err(reply, encoding=encoding)
 
     # -- recording --------------------------------------------------------------------------------
 
@@ -275,11 +325,11 @@ class InstrumentNode:
             self.recorder.write(self.name, record.kind, record.data, item.sequence)
 
     def _record_request(self, item: _Pending) -> None:
-        """The request's exact bytes, once (``request`` channel, ``source`` target|solve)."""
+        """The request's exact bytes, once (``request`` channel of its format, ``source`` target|solve)."""
         if not item.recorded:
             item.recorded = True
             self.recorder.write(self.name, "request", item.payload, item.sequence, source=item.source,
-                                log_time_ns=item.received_ns)
+                                log_time_ns=item.received_ns, message_encoding=item.encoding)
 
     def take_window(self) -> Counters:
         """The counters since the last call (for periodic log summaries)."""
@@ -295,6 +345,9 @@ class InstrumentNode:
             log.debug("undeclare failed", exc_info=True)
         for worker in self._workers:
             worker.join(timeout=1.5)
+        if self._recording_token is not None:
+            self._entities.append(self._recording_token)
+            self._recording_token = None
         for entity in reversed(self._entities):
             if entity is self._targets:
                 continue
@@ -309,7 +362,9 @@ class InstrumentNode:
             if item.source == "solve":
                 self._record_request(item)
             if item.query is not None:
-                item.query.reply_err(self.handler.rejection("service stopping").data, encoding=ENCODING)
+                rejection = self.handler.rejection("service stopping")
+                data, encoding = item.reply_of(rejection.body, rejection.data)
+                item.query.reply_err(data, encoding=encoding)
                 item.query.drop()
 
 

@@ -2,7 +2,8 @@
 
 Layout (also in the README). One file holds every instrument of a service process; each record's
 MCAP ``sequence`` is the service-wide request number that links a request to its start state,
-commands and result. Topics, all ``message_encoding = msgpack``, schemas in ``schemas/``:
+commands and result. Topics, ``message_encoding = msgpack`` (a request read as JSON: ``json``, on a channel
+of its own), schemas in ``schemas/``:
 
 =================================== ============================ ======================================
 topic                               schema                       what
@@ -23,17 +24,25 @@ description and hash, formulation, configuration (JSON strings).
 Files are ``endo-ik_<UTC start>_<n>.mcap`` and rotate past ``max_bytes`` or ``max_seconds``. Every
 ``flush_seconds`` the open chunk is closed and written, so a crash loses at most about that much;
 :func:`repair` rewrites such an unfinished file as a complete one on the next start.
+
+A recording that cannot be written is reported, held within a bound, and resumed in a new file (see
+:class:`Recorder`; its health is a :class:`~service.edge.recording_state.RecordingState`); the folder is
+bounded by size and age (:mod:`service.edge.retention`).
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
+import shutil
 import struct
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterable
+from dataclasses import replace
 from pathlib import Path
 from typing import BinaryIO
 
@@ -43,7 +52,9 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from service.edge.config import RecorderConfig
+from service.edge import retention
+from service.edge.config import RecorderConfig, SettingsError
+from service.edge.recording_state import RecordingState, cause_of
 from service.edge.wire import schema
 
 log = logging.getLogger("endo_ik.recorder")
@@ -60,8 +71,29 @@ def topic(instrument: str, kind: str) -> str:
     return f"/endo_ik/{instrument}/{kind}"
 
 
+_MSGPACK, _JSON = "m", "j"
+RECORD_OVERHEAD = 160  # bytes a held record costs beyond its data (its tuple, its bytes object): the bound counts both
+MIN_FREE_BYTES = 64 * 1024  # below this, a recovery is not tried (a file made now would fail at once)
+SUMMARY_SECONDS = 30.0  # while recording fails, the log says so once, then this often
+RETENTION_SECONDS = 60.0  # the age bound is applied this often (and the size bound after each rotation)
+
+# One record as written: (channel spec, data, log time ns, sequence). The spec is
+# (_MSGPACK, instrument, kind, source, message encoding) or (_JSON, topic, schema name, schema body).
+_Entry = tuple[tuple, bytes, int, int]
+
+
 class Recorder:
-    """Thread-safe MCAP writer with rotation and a background flush.
+    """Thread-safe MCAP writer with rotation, a background flush, retention, and a failure policy.
+
+    A recording that cannot be written (disk full, folder or file removed, permission lost, an I/O error)
+    is handled the same whatever the cause: :attr:`state` turns failing with its cause (the node reports
+    it), the file is abandoned as it is on disk (complete up to its last flush; the next start repairs
+    it), and the records that were not yet on disk, then every new one, are held in memory up to
+    ``pending_bytes``; past that the oldest requests' records are dropped, whole requests at a time, and
+    counted. Every flush period a new file is tried; when one can be written it opens with an
+    ``endo_ik.gap`` metadata record (since, until, cause, records lost, records written from memory, the
+    file before) and the held records, and :attr:`state` is ok again. The folder is never recreated while
+    serving (a missing folder may be an unmounted volume): recording resumes when it exists again.
 
     :param metadata: the ``endo_ik`` metadata record of every file (string values).
     """
@@ -70,12 +102,22 @@ class Recorder:
         self.config, self.metadata = config, metadata
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        self._closed = False
         self._file: BinaryIO | None = None
         self._writer: Writer | None = None
-        self._channels: dict[tuple[str, str], int] = {}
+        self._channels: dict[tuple[str, ...], int] = {}
         self._schemas: dict[str, int] = {}
         self._opened_at = 0.0
         self._count = 0
+        self._file_messages = 0  # records in the open file (lost if the file is removed)
+        self._unflushed: list[_Entry] = []  # added since the last fsync: held again if the file fails
+        self._pending: OrderedDict[int, list[_Entry]] = OrderedDict()  # while failing, by request, oldest first
+        self._evicted_upto = -1  # the newest sequence dropped past the bound: its later records go too
+        self._failed_file: str | None = None  # the file abandoned at the failure
+        self._lost_before = 0  # records lost before the current failure
+        self._retention_due = True
+        self._state = RecordingState()
+        self._opener: Callable[[Path], BinaryIO] = lambda path: path.open("wb")  # tests inject faults here
         self.path: Path | None = None
         self.files: list[Path] = []
         self.messages_written = 0
@@ -84,25 +126,59 @@ class Recorder:
             repair(unfinished)
         self._flusher = threading.Thread(target=self._flush_loop, name="mcap-flush", daemon=True)
 
+    @property
+    def state(self) -> RecordingState:
+        """The recording's health now (one snapshot; no lock: the recorder replaces it as a whole)."""
+        return self._state
+
     def start(self) -> Recorder:
+        """Apply retention, check the free space, open the first file and start the flusher.
+
+        :raises SettingsError: with ``require_recording``, when less than one rotation is free.
+        :raises OSError: when the first file cannot be made.
+        """
+        with self._lock:
+            self._retain()
+        self._check_free_space()
         with self._lock:
             self._open()
+            assert self.path is not None
+            self._state = RecordingState(file=self.path.name)
         self._flusher.start()
         return self
 
-    def _open(self) -> None:
+    def _check_free_space(self) -> None:
+        free = shutil.disk_usage(self.config.folder).free
+        if free >= self.config.max_bytes:
+            return
+        text = (f"recordings: {free / 2**20:.1f} MiB free in {self.config.folder}, less than one rotation "
+                f"({self.config.max_bytes / 2**20:.0f} MiB)")
+        if self.config.require_recording:
+            raise SettingsError(f"{text}: not starting with --require-recording (free space, or lower --rotate-mb)")
+        log.warning("%s: recording will fail when the disk fills; serving goes on (see --keep-mb)", text)
+
+    # -- files ------------------------------------------------------------------------------------
+
+    def _open(self, gap: dict[str, str] | None = None) -> None:
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
         self._count += 1
         path = self.config.folder / f"endo-ik_{stamp}_{os.getpid()}_{self._count:03d}.mcap"
-        self._file = path.open("wb")
+        self._file = self._opener(path)
+        self.path = path
         writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=512 * 1024)
+        self._writer, self._channels, self._schemas = writer, {}, {}
         writer.start(profile="", library="endo-ik")
         writer.add_metadata("endo_ik", self.metadata)
-        self._writer, self._channels, self._schemas = writer, {}, {}
+        if gap is not None:
+            writer.add_metadata("endo_ik.gap", gap)
         self._opened_at = time.monotonic()
-        self.path = path
+        self._file_messages = 0
+        self._unflushed = []
         self.files.append(path)
-        log.info("recording to %s", path)
+        if self._state.ok:
+            self._state = replace(self._state, file=path.name)
+        if gap is None:
+            log.info("recording to %s", path)  # a recovery says so itself, once it succeeded
 
     def _close(self) -> None:
         if self._writer is not None and self._file is not None:
@@ -110,79 +186,271 @@ class Recorder:
             self._file.flush()
             os.fsync(self._file.fileno())
             self._file.close()
+            self._unflushed = []
         self._writer, self._file = None, None
 
-    def _channel(self, instrument: str, kind: str, source: str | None) -> int:
-        key = (topic(instrument, kind), source or "")
+    def _abandon(self) -> None:
+        """Let go of the open file as it is (its last flush is on disk), whatever closing it says."""
+        f, self._writer, self._file = self._file, None, None
+        if f is not None:
+            try:
+                f.close()  # flushes what the buffer holds (it may fail again), then closes the descriptor
+            except (OSError, ValueError):
+                pass
+
+    def _discard(self) -> None:
+        """Remove a file a recovery made and could not write (it would hold nothing of use)."""
+        path = self.path
+        self._abandon()
+        if path is not None:
+            try:
+                path.unlink()
+            except OSError:
+                pass
+            if self.files and self.files[-1] == path:
+                self.files.pop()
+            self._count -= 1
+        self.path = None
+
+    def _check_file(self) -> None:
+        """Raise ``FileNotFoundError`` when the open file is no longer at its path (removed, or its folder)."""
+        assert self.path is not None and self._file is not None
+        on_disk, ours = os.stat(self.path), os.fstat(self._file.fileno())
+        if (on_disk.st_dev, on_disk.st_ino) != (ours.st_dev, ours.st_ino):
+            raise FileNotFoundError(errno.ENOENT, "replaced by another file", str(self.path))
+
+    # -- records ----------------------------------------------------------------------------------
+
+    def _channel(self, spec: tuple) -> int:
+        key: tuple[str, ...]
+        if spec[0] == _MSGPACK:
+            _, instrument, kind, source, encoding = spec
+            key = (topic(instrument, kind), source, encoding)
+        else:
+            key = (spec[1], "json")
         if key not in self._channels:
             assert self._writer is not None
-            name = TOPIC_SCHEMAS[kind]
-            if name not in self._schemas:
-                self._schemas[name] = self._writer.register_schema(
-                    name=name, encoding=SCHEMA_ENCODING, data=json.dumps(schema(name)).encode()
+            if spec[0] == _MSGPACK:
+                name = TOPIC_SCHEMAS[kind]
+                if name not in self._schemas:
+                    self._schemas[name] = self._writer.register_schema(
+                        name=name, encoding=SCHEMA_ENCODING, data=json.dumps(schema(name)).encode()
+                    )
+                meta = {"instrument": instrument}
+                if source:
+                    meta["source"] = source
+                self._channels[key] = self._writer.register_channel(
+                    topic=key[0], message_encoding=encoding, schema_id=self._schemas[name], metadata=meta
                 )
-            meta = {"instrument": instrument}
-            if source:
-                meta["source"] = source
-            self._channels[key] = self._writer.register_channel(
-                topic=key[0], message_encoding=MESSAGE_ENCODING, schema_id=self._schemas[name], metadata=meta
-            )
-        return self._channels[key]
-
-    def write(self, instrument: str, kind: str, data: bytes, sequence: int, source: str | None = None,
-              log_time_ns: int | None = None) -> None:
-        """Record ``data`` (msgpack bytes) on ``/endo_ik/<instrument>/<kind>``, linked by ``sequence``."""
-        now = time.time_ns() if log_time_ns is None else log_time_ns
-        with self._lock:
-            if self._writer is None:
-                return  # closed: the service is stopping
-            self._writer.add_message(self._channel(instrument, kind, source), log_time=now, data=data,
-                                     publish_time=now, sequence=sequence & 0xFFFFFFFF)
-            self.messages_written += 1
-            assert self._file is not None
-            too_big = self._file.tell() > self.config.max_bytes
-            too_old = time.monotonic() - self._opened_at > self.config.max_seconds
-            if too_big or too_old:
-                self._close()
-                self._open()
-
-    def write_json(self, topic_name: str, schema_name: str, schema_body: dict, data: bytes, sequence: int,
-                   log_time_ns: int) -> None:
-        """Record a JSON message (a derived, human-facing channel) with its JSON Schema."""
-        with self._lock:
-            if self._writer is None:
-                return
-            key = (topic_name, "json")
-            if key not in self._channels:
+            else:
+                _, topic_name, schema_name, schema_body = spec
                 if schema_name not in self._schemas:
                     self._schemas[schema_name] = self._writer.register_schema(
                         name=schema_name, encoding=SCHEMA_ENCODING, data=json.dumps(schema_body).encode())
                 self._channels[key] = self._writer.register_channel(
                     topic=topic_name, message_encoding="json", schema_id=self._schemas[schema_name],
                     metadata={"units": "m (Foxglove)" if schema_name.startswith("foxglove.") else "mm, rad, deg"})
-            self._writer.add_message(self._channels[key], log_time=log_time_ns, data=data, publish_time=log_time_ns,
-                                     sequence=sequence & 0xFFFFFFFF)
-            self.messages_written += 1
+        return self._channels[key]
 
-    def flush(self) -> None:
-        """Close the open chunk and write it to disk now."""
+    def _add(self, entry: _Entry) -> None:
+        assert self._writer is not None
+        spec, data, log_time, sequence = entry
+        self._writer.add_message(self._channel(spec), log_time=log_time, data=data, publish_time=log_time,
+                                 sequence=sequence & 0xFFFFFFFF)
+        self._file_messages += 1
+        self.messages_written += 1
+
+    def write(self, instrument: str, kind: str, data: bytes, sequence: int, source: str | None = None,
+              log_time_ns: int | None = None, message_encoding: str = MESSAGE_ENCODING) -> None:
+        """Record ``data`` (msgpack bytes; a request's exact bytes may be ``json``, ``message_encoding`` says:
+        a channel per encoding) on ``/endo_ik/<instrument>/<kind>``, linked by ``sequence``."""
+        now = time.time_ns() if log_time_ns is None else log_time_ns
+        self._put(((_MSGPACK, instrument, kind, source or "", message_encoding), data, now, sequence))
+
+    def write_json(self, topic_name: str, schema_name: str, schema_body: dict, data: bytes, sequence: int,
+                   log_time_ns: int) -> None:
+        """Record a JSON message (a derived, human-facing channel) with its JSON Schema."""
+        self._put(((_JSON, topic_name, schema_name, schema_body), data, log_time_ns, sequence))
+
+    def _put(self, entry: _Entry) -> None:
         with self._lock:
-            if self._writer is not None and self._file is not None:
+            if self._closed:
+                return  # the service is stopping
+            if not self._state.ok:
+                self._hold(entry)
+                return
+            assert self._file is not None
+            added = False
+            try:
+                self._add(entry)
+                self._unflushed.append(entry)
+                added = True
+                too_big = self._file.tell() > self.config.max_bytes
+                too_old = time.monotonic() - self._opened_at > self.config.max_seconds
+                if too_big or too_old:
+                    self._close()
+                    self._retention_due = True
+                    self._open()
+            except OSError as err:
+                self._fail(err)
+                if not added:
+                    self._hold(entry)
+
+    def _hold(self, entry: _Entry) -> None:
+        """Keep a record for the next file, within the bound (the oldest requests' records go first)."""
+        sequence = entry[3]
+        group = self._pending.get(sequence)
+        if group is None:
+            if sequence <= self._evicted_upto:
+                self._lost(1)  # a request whose first records were dropped: the rest goes with them
+                return
+            group = self._pending[sequence] = []
+        group.append(entry)
+        pending = self._state.bytes_pending + len(entry[1]) + RECORD_OVERHEAD
+        records, lost = self._state.records_pending + 1, 0
+        while pending > self.config.pending_bytes and self._pending:
+            old_sequence, old = self._pending.popitem(last=False)
+            self._evicted_upto = max(self._evicted_upto, old_sequence)
+            pending -= sum(len(e[1]) + RECORD_OVERHEAD for e in old)
+            records -= len(old)
+            lost += len(old)
+        self._state = replace(self._state, records_pending=records, bytes_pending=pending,
+                              records_lost=self._state.records_lost + lost)
+
+    def _lost(self, n: int) -> None:
+        self._state = replace(self._state, records_lost=self._state.records_lost + n)
+
+    def _fail(self, err: BaseException, vanished: bool = False) -> None:
+        """The open file failed: abandon it, hold what was not on disk, report (once) and retry later."""
+        first = self._state.ok
+        where = self.path if self.path is not None else self.config.folder
+        if first:
+            self._failed_file = self.path.name if self.path is not None else None
+            self._lost_before = self._state.records_lost
+            self._evicted_upto = -1
+        unflushed, self._unflushed = self._unflushed, []
+        self._abandon()
+        self.path = None
+        self._state = self._state.failing(cause_of(err, where), time.time_ns())
+        if vanished:  # what was flushed went with the file
+            self._lost(self._file_messages - len(unflushed))
+        for entry in unflushed:
+            self._hold(entry)
+        if first:
+            then = ("targets and solves are rejected until it recovers (--require-recording)"
+                    if self.config.require_recording else "serving goes on")
+            log.error("recording fails: %s; %s; records are held in memory up to %.0f MiB for the next file, "
+                      "then dropped (counted); a new file is tried every %g s",
+                      self._state.cause, then, self.config.pending_bytes / 2**20, self.config.flush_seconds)
+
+    def _recover(self) -> None:
+        """While failing: try a new file with the gap's metadata and the held records."""
+        with self._lock:
+            if self._closed or self._state.ok:
+                return
+            folder = self.config.folder
+            if not folder.is_dir():
+                self._state = self._state.failing(
+                    f"recordings folder missing: {folder} (not recreated while serving: it may be an unmounted "
+                    "volume; recording resumes when it exists)", time.time_ns())
+                return
+            try:
+                if shutil.disk_usage(folder).free < MIN_FREE_BYTES:
+                    return  # still full: the cause stands
+            except OSError:
+                pass
+            state = self._state
+            held = [e for group in self._pending.values() for e in group]
+            now, written_before = time.time_ns(), self.messages_written
+            gap = {"since_ns": str(state.since_ns), "until_ns": str(now), "cause": state.cause or "",
+                   "records_lost": str(state.records_lost - self._lost_before), "records_from_memory": str(len(held)),
+                   "previous_file": self._failed_file or ""}
+            try:
+                self._open(gap)
+                for entry in held:
+                    self._add(entry)
+                    self._unflushed.append(entry)
+                assert self._writer is not None and self._file is not None
                 self._writer.flush()
                 os.fsync(self._file.fileno())
+                self._unflushed = []
+            except OSError as err:
+                where = self.path or folder
+                self._discard()
+                self.messages_written = written_before  # counted by _add, not kept
+                self._state = self._state.failing(cause_of(err, where), time.time_ns())
+                return
+            self._pending.clear()
+            assert self.path is not None
+            self._state = state.recovered(self.path.name)
+            self._retention_due = True
+            log.warning("recording recovered after %.1f s (%s): %s records lost, %d written from memory; "
+                        "now %s (its endo_ik.gap metadata states the gap)", (now - (state.since_ns or now)) / 1e9,
+                        state.cause, gap["records_lost"], len(held), self.path)
+
+    def flush(self) -> None:
+        """Close the open chunk and write it to disk now (fsync); a failure turns :attr:`state` failing."""
+        with self._lock:
+            if self._closed or self._writer is None or self._file is None:
+                return
+            try:
+                self._check_file()
+            except FileNotFoundError as err:
+                self._fail(err, vanished=True)
+                return
+            except OSError as err:
+                self._fail(err)
+                return
+            try:
+                self._writer.flush()
+                os.fsync(self._file.fileno())
+                self._unflushed = []
+            except OSError as err:
+                self._fail(err)
+
+    def _retain(self) -> None:
+        """The folder's bound (size, age); never the open file. Called with the lock held."""
+        self._retention_due = False
+        retention.apply(self.config.folder, self.config.keep_bytes, self.config.keep_seconds, self.path)
 
     def _flush_loop(self) -> None:
+        last_summary = last_retention = time.monotonic()
         while not self._stop.wait(self.config.flush_seconds):
             try:
-                self.flush()
-            except Exception:  # a failed flush must not end recording; the next one retries
+                if self._state.ok:
+                    self.flush()
+                    last_summary = time.monotonic()
+                else:
+                    self._recover()
+                    if not self._state.ok and time.monotonic() - last_summary >= SUMMARY_SECONDS:
+                        last_summary = time.monotonic()
+                        log.warning("%s", self._state.describe(time.time_ns()))
+                if self._retention_due or time.monotonic() - last_retention >= RETENTION_SECONDS:
+                    last_retention = time.monotonic()
+                    with self._lock:
+                        if not self._closed:
+                            self._retain()
+            except Exception:  # unforeseen: the loop must go on (the next period retries)
                 log.exception("recording flush failed")
 
     def close(self) -> None:
-        """Finish the current file (summary, footer); idempotent."""
+        """Finish the current file (summary, footer); idempotent. Never raises for a failing recording."""
         self._stop.set()
         with self._lock:
-            self._close()
+            if self._closed:
+                return
+            self._closed = True
+            if self._state.ok:
+                try:
+                    self._close()
+                except OSError as err:
+                    self._abandon()
+                    log.error("recording could not be finished: %s; the next start repairs %s",
+                              cause_of(err, self.path), self.path)
+            else:
+                log.error("stopping while %s: the records held in memory are lost",
+                          self._state.describe(time.time_ns()))
+                self._abandon()
 
 
 def is_finished(path: Path) -> bool:

@@ -1,15 +1,24 @@
-"""The wire codec: msgpack payloads in and out, validated against ``schemas/`` and the rules no schema says.
+"""The wire codec: msgpack or JSON payloads in, validated against ``schemas/`` and the rules no schema says.
 
 Decoding is the edge where bad input stops: :func:`decode_target` turns raw bytes into a frozen
 :class:`TargetRequest` or raises :class:`WireError` naming the field, what was received and what was
 expected. Nothing past this module re-checks what it let through. Encoding, the other half: every map
 the service sends or records (IKResult, JointCommand, the records) is built by :mod:`service.edge.messages`
-on :func:`pack`.
+on :func:`pack`; :func:`json_bytes` is the same map for a JSON client.
+
+Two encodings, one contract (the schemas): a payload is read as msgpack or as JSON by :func:`wire_format`,
+from the sample's Zenoh encoding when it names one (``application/msgpack``; ``application/json``,
+``text/json``), else by content (``zenoh/bytes``, the default, ``text/plain`` and any other): UTF-8 text is
+JSON (no msgpack map is valid UTF-8), anything else msgpack. A query is answered in the format it was
+read as; what the service publishes (``…/joints``, ``…/result``) and records is msgpack, and a request is
+recorded with its exact bytes on the channel of its format.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import re
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -26,6 +35,12 @@ from service.core.kinematics import Array, FieldError, Instrument, check_finite_
 from service.core.rotations import matrix_from_quaternion
 
 ENCODING = "application/msgpack"
+JSON_ENCODING = "application/json"
+MSGPACK, JSON = "msgpack", "json"  # the two formats, named as MCAP message encodings (the recording's channels)
+ENCODINGS = {MSGPACK: ENCODING, JSON: JSON_ENCODING}  # a format's Zenoh encoding (replies, published samples)
+_DECLARED = {"application/msgpack": MSGPACK, "application/x-msgpack": MSGPACK, "application/json": JSON,
+             "text/json": JSON}
+_CONTROL = re.compile(rb"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")  # not text (tab, newline, return are)
 MAX_PAYLOAD_BYTES = 16 * 1024
 QUATERNION_NORM_TOL = 1e-6
 ROTATION_TOL = 1e-6
@@ -59,7 +74,8 @@ def validator(name: str) -> Draft202012Validator:
 
 @cache
 def fast_validator(name: str) -> Callable[[Any], Any]:
-    """The schema compiled to Python by fastjsonschema: ~10 µs a message instead of ~70 (the hot path)."""
+    """The schema compiled to Python by fastjsonschema: the hot path (several times faster than
+    jsonschema's validator: docs/results/design_measurements.md)."""
     compiled: Callable[[Any], Any] = fastjsonschema.compile(schema(name))
     return compiled
 
@@ -89,10 +105,45 @@ def check_schema(name: str, message: Any) -> None:
     raise WireError(_field_path(err.absolute_path), text)
 
 
-def unpack(payload: bytes, what: str = "payload") -> Any:
+def wire_format(payload: bytes, encoding: str | None = None) -> str:
+    """How a payload is read, :data:`MSGPACK` or :data:`JSON`: by its Zenoh ``encoding`` when that names one
+    (``application/msgpack``, ``application/json``, ``text/json``; a ``;schema`` suffix is ignored), else by
+    content: UTF-8 text (no control characters) is JSON, anything else msgpack (a msgpack map is never UTF-8)."""
+    declared = _DECLARED.get((encoding or "").split(";", 1)[0].strip().lower())
+    if declared is not None:
+        return declared
+    if not payload or _CONTROL.search(payload):
+        return MSGPACK
+    try:
+        payload.decode("utf-8")
+    except UnicodeDecodeError:
+        return MSGPACK
+    return JSON
+
+
+def accepted(name: str = "target_pose") -> str:
+    """What the service accepts for schema ``name``: the end of every message refusing a payload's encoding."""
+    title = schema(name)["title"]
+    return (f"the service accepts a {title} as a msgpack map (encoding {ENCODING}) or as a JSON object "
+            f"(encoding {JSON_ENCODING}, or UTF-8 text), described by schemas/{name}.schema.json")
+
+
+def _kind(value: Any) -> str:
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string", bytes: "binary data",
+            type(None): "nil"}.get(type(value), type(value).__name__)
+
+
+def _preview(payload: bytes) -> str:
+    text = payload[:40].decode("utf-8", errors="replace")
+    return repr(text + ("…" if len(payload) > 40 else ""))
+
+
+def unpack(payload: bytes, what: str = "payload", name: str = "target_pose") -> Any:
     """msgpack bytes to Python objects, bounded in size.
 
-    :raises WireError: when too large, not msgpack, or trailing bytes follow the message.
+    :param name: the schema the payload should follow (named in the message when it is not msgpack at all).
+    :raises WireError: when too large, not msgpack, a lone scalar followed by more bytes (text, JSON sent as
+        msgpack: not a msgpack map), or trailing bytes after the message.
     """
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise WireError(what, f"{len(payload)} bytes, at most {MAX_PAYLOAD_BYTES} accepted")
@@ -101,10 +152,69 @@ def unpack(payload: bytes, what: str = "payload") -> Any:
             payload, raw=False, strict_map_key=True, max_str_len=4096, max_bin_len=4096, max_array_len=64,
             max_map_len=64, max_ext_len=0,
         )
-    except msgpack.ExtraData:
-        raise WireError(what, "trailing bytes after the msgpack message") from None
+    except msgpack.ExtraData as extra:
+        if isinstance(extra.unpacked, dict | list):
+            raise WireError(what, "trailing bytes after the msgpack message") from None
+        # ``{`` and ``h`` are whole msgpack messages (one-byte integers): text or JSON read as msgpack
+        head = len(payload) - len(extra.extra)
+        first = "its first byte is" if head == 1 else f"its first {head} bytes are"
+        raise WireError(what, f"not a msgpack map: {first} a whole msgpack message ({_kind(extra.unpacked)}) "
+                              f"and {len(extra.extra)} more bytes follow ({_preview(payload)}); {accepted(name)}"
+                        ) from None
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
         raise WireError(what, f"not a valid msgpack message ({type(exc).__name__}: {exc})") from None
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def load_json(payload: bytes, what: str = "payload", name: str = "target_pose") -> Any:
+    """JSON bytes (UTF-8) to Python objects, bounded in size; ``NaN`` and ``Infinity`` are not JSON.
+
+    :raises WireError: when too large, not UTF-8, or not valid JSON.
+    """
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise WireError(what, f"{len(payload)} bytes, at most {MAX_PAYLOAD_BYTES} accepted")
+    try:
+        text = payload.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise WireError(what, f"not UTF-8 text, so not JSON ({exc.reason} at byte {exc.start}); "
+                              f"{accepted(name)}") from None
+    try:
+        return json.loads(text, parse_constant=_no_constant)
+    except json.JSONDecodeError as exc:
+        raise WireError(what, f"not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno} of "
+                              f"{_preview(payload)}); {accepted(name)}") from None
+    except (ValueError, RecursionError) as exc:  # a constant, an integer of too many digits, too deep
+        raise WireError(what, f"not valid JSON ({type(exc).__name__}: {exc}); {accepted(name)}") from None
+
+
+def decode_message(payload: bytes, encoding: str | None = None, what: str = "payload",
+                   name: str = "target_pose") -> Any:
+    """A payload's objects, read as :func:`wire_format` says (``encoding``: the sample's Zenoh encoding, or a
+    format, :data:`MSGPACK` or :data:`JSON`, as the recording's channels name them).
+
+    :raises WireError: as :func:`unpack` or :func:`load_json`.
+    """
+    fmt = encoding if encoding in (MSGPACK, JSON) else wire_format(payload, encoding)
+    return load_json(payload, what, name) if fmt == JSON else unpack(payload, what, name)
+
+
+def _json_value(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_value(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_value(v) for v in value]
+    return value
+
+
+def json_bytes(message: Any) -> bytes:
+    """A message (the same map as msgpack's) as JSON bytes, UTF-8, non-ASCII kept; a non-finite number (which
+    JSON has not) as ``null``."""
+    return json.dumps(_json_value(message), ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode()
 
 
 def _finite(values: Any, field: str) -> Array:
@@ -161,13 +271,15 @@ def request_id_of(message: Any) -> str | int | None:
     return None
 
 
-def decode_target(payload: bytes, instrument: Instrument, workspace: Workspace) -> TargetRequest:
+def decode_target(payload: bytes, instrument: Instrument, workspace: Workspace,
+                  encoding: str | None = None) -> TargetRequest:
     """Bytes of a TargetPose to a :class:`TargetRequest`.
 
-    :raises WireError: naming the first problem: size, msgpack, schema, finiteness, quaternion norm,
+    :param encoding: the sample's Zenoh encoding, or a format (:func:`decode_message`); ``None``: by content.
+    :raises WireError: naming the first problem: size, msgpack or JSON, schema, finiteness, quaternion norm,
         rotation properness, seed limits, workspace.
     """
-    message = unpack(payload)
+    message = decode_message(payload, encoding)
     check_schema("target_pose", message)
     # Finite but huge numbers (1e308) overflow in the norms below: the checks then refuse them, quietly.
     with np.errstate(over="ignore", invalid="ignore"):
@@ -219,12 +331,13 @@ def _target_request(message: dict[str, Any], instrument: Instrument, workspace: 
     )
 
 
-def decode_joint_state(payload: bytes, instrument: Instrument) -> Array:
-    """Bytes of a JointState to q ``(5,)``, inside the limits within 1e-6 (then clamped onto them).
+def decode_joint_state(payload: bytes, instrument: Instrument, encoding: str | None = None) -> Array:
+    """Bytes of a JointState (msgpack or JSON, as :func:`decode_target`) to q ``(5,)``, inside the limits
+    within 1e-6 (then clamped onto them).
 
     :raises WireError: as :func:`decode_target`.
     """
-    message = unpack(payload)
+    message = decode_message(payload, encoding, name="joint_state")
     check_schema("joint_state", message)
     q = _finite(message["q"], "q")
     if not instrument.within_limits(q, tolerance=1e-6):

@@ -7,12 +7,13 @@ from pathlib import Path
 from service.core.kinematics import Instrument
 from service.solvers.result import Solver
 
-SOLVER_NAMES = ("policy", "policy+polish", "dls", "lsq")
+SOLVER_NAMES = ("policy", "policy+polish", "gn", "dls", "lsq")
 
 
 def build_solvers(names: str, instrument: Instrument, model: Path | None = None) -> list[Solver]:
     """Solvers by comma-separated name: ``policy`` (the shipped model, or ``model``), ``policy+polish``,
-    ``dls`` (the paper's baseline), ``lsq`` (scipy bounded least squares).
+    ``gn`` (compiled bounded Gauss-Newton, the numerical peer), ``dls`` (the paper's baseline, numpy),
+    ``lsq`` (scipy bounded least squares).
 
     :raises ValueError: for an unknown name, or none.
     """
@@ -30,6 +31,10 @@ def build_solvers(names: str, instrument: Instrument, model: Path | None = None)
     for name in wanted:
         if name == "dls":
             solvers.append(DLSSolver(instrument))
+        elif name == "gn":
+            from service.solvers.gauss_newton import GaussNewtonSolver
+
+            solvers.append(GaussNewtonSolver(instrument))
         elif name in ("policy", "policy+polish"):
             from service.solvers.policy import PolicySolver
 

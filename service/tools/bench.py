@@ -195,7 +195,7 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
 
     inst = Instrument.default()
     targets = make_targets(inst, n, seed)
-    solvers = build_solvers("policy,policy+polish,dls,lsq", inst)
+    solvers = build_solvers("policy,policy+polish,gn,dls,lsq", inst)
     out: dict[str, Any] = {"targets": n, "seed": seed, "solvers": {}}
     reach = targets.half == "reachable"
     out["passes"] = passes
@@ -260,21 +260,24 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
 
 def solvers_table(r: dict[str, Any]) -> str:
     dls = r["solvers"]["dls"]
+    gn = r["solvers"].get("gn")  # the compiled numerical peer (older result files have none)
     passes = r.get("passes", 1)
     lines = [f"Solvers on {r['targets']} targets of the paper's protocol (seed {r['seed']}), one request at a time, "
              f"one process ({r['machine']['processor']}, {r['machine']['cpus']} cores); a target's time is the "
              f"fastest of {passes} passes over the list (the solver's own cost; the last column is one pass, "
              "the machine's interruptions included).", "",
-             "| solver | half | time µs p50 / p99 / max | p50 / DLS p50 | p99 / p50 | p99 / p50, one pass | "
-             "success 0.1 mm & 0.1° | pos. error median mm | orient. error median ° | < 1e-4 mm & 1e-4° |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| solver | half | time µs p50 / p99 / max | p50 / GN p50 | p50 / DLS p50 | p99 / p50 | "
+             "p99 / p50, one pass | success 0.1 mm & 0.1° | pos. error median mm | orient. error median ° | "
+             "< 1e-4 mm & 1e-4° |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, per in r["solvers"].items():
         for half in ("reachable", "scaled"):
             s, t = per[half], per[half]["time_us"]
             one = s.get("time_us_single_pass", t)
             lines.append(
                 f"| {name} | {half} | {t['p50']:.0f} / {t['p99']:.0f} / {t['max']:.0f} | "
-                f"{t['p50'] / dls[half]['time_us']['p50']:.2f} | {t['p99'] / t['p50']:.2f} | "
+                + (f"{t['p50'] / gn[half]['time_us']['p50']:.2f} | " if gn else "– | ")
+                + f"{t['p50'] / dls[half]['time_us']['p50']:.2f} | {t['p99'] / t['p50']:.2f} | "
                 f"{one['p99'] / one['p50']:.2f} | "
                 f"{100 * s['success_0.1mm_0.1deg']:.2f} % | {s['position_error_mm_median']:.2g} | "
                 f"{s['orientation_error_deg_median']:.2g} | {100 * s['below_1e-4']:.2f} % |")

@@ -31,7 +31,7 @@ def export_foxglove(src: Path, dst: Path) -> int:
         if req.result is None or req.payload is None:
             continue
         try:
-            target = decode_target(req.payload, instrument, workspace).target2base
+            target = decode_target(req.payload, instrument, workspace, req.encoding).target2base
         except WireError:
             continue
         if req.commands:
@@ -47,12 +47,13 @@ def export_foxglove(src: Path, dst: Path) -> int:
         w = Writer(f, compression=CompressionType.ZSTD)
         w.start(profile="", library="endo-ik export-foxglove")
         copy_records(w, schemas, channels, messages, metas, keep=lambda c: "/viz/" not in c.topic)  # derived anew
-        viz_sid = {name: w.register_schema(name, "jsonschema", json.dumps(body).encode())
-                   for name, body in SCHEMAS.items()}
+        viz_sid: dict[str, int] = {}  # each viewer schema once, when a channel first needs it
         viz_cid: dict[str, int] = {}
         for topic, seq, stamp, data in derived:
             if topic not in viz_cid:
                 name = TOPICS[topic.rsplit("/", 1)[1]]
+                if name not in viz_sid:
+                    viz_sid[name] = w.register_schema(name, "jsonschema", json.dumps(SCHEMAS[name]).encode())
                 units = "m (Foxglove)" if name.startswith("foxglove.") else "mm, rad, deg"
                 viz_cid[topic] = w.register_channel(topic, "json", viz_sid[name], {"units": units})
             w.add_message(viz_cid[topic], stamp, data, stamp, seq & 0xFFFFFFFF)

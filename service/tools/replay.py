@@ -1,8 +1,10 @@
 """Replay recordings: re-solve every recorded request with today's model, or check the recording's own claims.
 
-A recording (see :mod:`service.recorder`) groups records by their MCAP ``sequence``: a request's bytes,
-its start state, its joint commands, its result, a rejection or a drop. Replay reads every complete
-record (a file cut short by a crash replays up to its last complete chunk), then for each request:
+A recording (see :mod:`service.edge.recorder`) groups records by their MCAP ``sequence``: a request's bytes,
+its start state, its joint commands, its result, a rejection or a drop. A request's bytes are read in the
+format its channel names (``message_encoding`` msgpack or json: how the service read them); every other
+record is msgpack. Replay reads every complete record (a file cut short by a crash replays up to its last
+complete chunk), then for each request:
 
 - **re-solve** (default): decode the recorded bytes with today's validator and solve from the recorded
   start state with the recorded tolerance; compare status, final q, errors and path length (steps)
@@ -24,11 +26,12 @@ from typing import Any
 
 import msgpack
 import numpy as np
+from mcap.records import Channel
 
 from service.core.formulation import Formulation, step_sizes
 from service.core.kinematics import Instrument, orientation_error_deg, position_error_mm
 from service.edge.recorder import read_complete_records
-from service.edge.wire import WireError, Workspace, decode_target
+from service.edge.wire import JSON, MSGPACK, WireError, Workspace, decode_target
 from service.solvers.policy import PolicySolver
 from service.solvers.result import Tolerance
 
@@ -46,6 +49,7 @@ class Request:
     instrument: str
     source: str | None = None
     payload: bytes | None = None
+    encoding: str = MSGPACK  # the request's format (its channel's message_encoding: msgpack or json)
     start: dict[str, Any] | None = None
     commands: list[dict[str, Any]] = field(default_factory=list)
     result: dict[str, Any] | None = None
@@ -84,9 +88,9 @@ def read_recording(path: Path) -> Recording:
         instrument, kind = parts[1], parts[2]
         req = requests.setdefault((instrument, m.sequence), Request(path.name, m.sequence, instrument))
         if kind == "request":
-            req.payload, req.source = m.data, channel.metadata.get("source")
+            req.payload, req.source, req.encoding = m.data, channel.metadata.get("source"), channel.message_encoding
             continue
-        body = msgpack.unpackb(m.data)
+        body = _body(channel, m.data)
         if kind == "start":
             req.start = body
         elif kind == "joints":
@@ -99,6 +103,16 @@ def read_recording(path: Path) -> Recording:
             req.dropped = body
     metadata = {meta.name: dict(meta.metadata) for meta in metas}
     return Recording(path, truncated, metadata, sorted(requests.values(), key=lambda r: r.sequence))
+
+
+def _body(channel: Channel, data: bytes) -> Any:
+    """A record's map, in its channel's message encoding (the service writes msgpack)."""
+    return json.loads(data) if channel.message_encoding == JSON else msgpack.unpackb(data)
+
+
+def is_joint_state(req: Request) -> bool:
+    """A refused joint state: recorded with its reason, but not a request (nothing was asked, nothing to replay)."""
+    return req.payload is None and req.result is None and req.rejected is not None
 
 
 @dataclass(frozen=True)
@@ -127,6 +141,9 @@ class Outcome:
     id: Any
     verdict: str
     detail: str = ""
+    dq: float = 0.0  # the largest joint difference, mm or rad
+    dposition_mm: float = 0.0  # the position errors' difference
+    dorientation_deg: float = 0.0  # the orientation errors' difference
 
 
 def _num(x: Any) -> float:
@@ -144,7 +161,7 @@ def replay_request(req: Request, solver: PolicySolver, workspace: Workspace, tol
         return base
     old = req.result
     try:
-        request = decode_target(req.payload, solver.instrument, workspace)
+        request = decode_target(req.payload, solver.instrument, workspace, req.encoding)
     except WireError as err:
         if old["status"] != "rejected":
             base.verdict, base.detail = "changed", f"now rejected ({err}); recorded {old['status']}"
@@ -183,6 +200,7 @@ def replay_request(req: Request, solver: PolicySolver, workspace: Workspace, tol
     within = (r.status == old["status"] and dq <= tol.q and dpos <= tol.position_mm
               and drot <= tol.orientation_deg and abs(dsteps) <= tol.steps)
     base.verdict, base.detail = ("within" if within else "changed"), "; ".join(differences)
+    base.dq, base.dposition_mm, base.dorientation_deg = dq, dpos, drot
     return base
 
 
@@ -204,7 +222,7 @@ def check_request(req: Request, instrument: Instrument, workspace: Workspace,
     if req.payload is None:
         return problems
     try:
-        request = decode_target(req.payload, instrument, workspace)
+        request = decode_target(req.payload, instrument, workspace, req.encoding)
     except WireError as err:
         return [f"recorded as {res['status']} but the recorded request is invalid: {err}"]
     q = np.array(res["q"], dtype=np.float64)
@@ -237,15 +255,25 @@ def check_request(req: Request, instrument: Instrument, workspace: Workspace,
 
 @dataclass
 class Report:
+    """What a replay found. :param files: per file: name, requests, refused joint states, truncated, model.
+    :param outcomes: one per request (refused joint states are no request: counted in ``files``, not here)."""
+
     files: list[dict[str, Any]]
     outcomes: list[Outcome]
     check_problems: list[dict[str, Any]]
     mode: str
 
+    @property
+    def joint_states(self) -> int:
+        """Refused joint states in all files: recorded with their reason, nothing to replay."""
+        return sum(f.get("joint_states", 0) for f in self.files)
+
     def counts(self) -> dict[str, int]:
         out: dict[str, int] = {"requests": len(self.outcomes)}
         for o in self.outcomes:
             out[o.verdict] = out.get(o.verdict, 0) + 1
+        if self.joint_states:
+            out["refused_joint_states"] = self.joint_states
         return out
 
     @property
@@ -257,11 +285,15 @@ class Report:
                 "outcomes": [asdict(o) for o in self.outcomes], "check_problems": self.check_problems}
 
     def text(self) -> str:
+        """The report as printed: per file its counts, a table of the real differences (``changed`` only: a
+        difference within the tolerances is summed up in the summary), the check's problems, the summary."""
         lines = []
         for f in self.files:
             note = " (cut short: replayed up to its last complete chunk)" if f["truncated"] else ""
-            lines.append(f"{f['file']}: {f['requests']} requests, recorded with {f['model']}{note}")
-        changed = [o for o in self.outcomes if o.verdict in ("changed", "within")]
+            states = _joint_states(f.get("joint_states", 0))
+            lines.append(f"{f['file']}: {f['requests']} requests{', ' + states if states else ''}, "
+                         f"recorded with {f['model']}{note}")
+        changed = [o for o in self.outcomes if o.verdict == "changed"]
         if changed:
             lines += ["", "| file | seq | instrument | id | verdict | how |", "|---|---|---|---|---|---|"]
             lines += [f"| {o.file} | {o.sequence} | {o.instrument} | {o.id} | {o.verdict} | {o.detail} |"
@@ -271,12 +303,26 @@ class Report:
             lines += [f"| {p['file']} | {p['sequence']} | {p['id']} | {p['problem']} |" for p in self.check_problems]
         c = self.counts()
         keys = ("identical", "within", "changed", "dropped", "incomplete")
-        summary = ", ".join(f"{c.get(k, 0)} {k}" for k in keys)
+        summary = ", ".join(f"{c.get(k, 0)} {k}" + (self._within() if k == "within" else "") for k in keys)
+        states = _joint_states(self.joint_states)
         if self.mode == "check":
             summary = f"{len(self.check_problems)} problems in {c['requests']} requests"
-        lines += ["", f"{self.mode}: {c['requests']} requests: {summary}",
+        lines += ["", f"{self.mode}: {c['requests']} requests: {summary}"
+                  + (f"; besides, {states} (recorded with the reason; not a request: nothing to replay)"
+                     if states else ""),
                   "REGRESSION" if self.regression else "OK: everything matches"]
         return "\n".join(lines) + "\n"
+
+    def _within(self) -> str:
+        within = [o for o in self.outcomes if o.verdict == "within"]
+        if not within:
+            return " tolerance"
+        return (f" tolerance (largest differences: Δq {max(o.dq for o in within):.2g}, Δerror "
+                f"{max(o.dposition_mm for o in within):.2g} mm and {max(o.dorientation_deg for o in within):.2g}°)")
+
+
+def _joint_states(n: int) -> str:
+    return f"{n} refused joint state{'s' if n != 1 else ''}" if n else ""
 
 
 def _formulation(meta: dict[str, dict[str, str]], instrument: str) -> Formulation | None:
@@ -302,12 +348,13 @@ def replay(paths: Iterable[Path], solver: PolicySolver | None, tolerance: Replay
     with tqdm(total=total, desc="replay", unit="req", disable=not progress) as bar:
         for rec in recordings:
             models = sorted({v for k, v in rec.metadata.get("endo_ik", {}).items() if k.startswith("model.")})
-            files.append({"file": rec.path.name, "requests": len(rec.requests), "truncated": rec.truncated,
-                          "model": ", ".join(models) or "unknown model"})
+            states = sum(is_joint_state(r) for r in rec.requests)
+            files.append({"file": rec.path.name, "requests": len(rec.requests) - states, "joint_states": states,
+                          "truncated": rec.truncated, "model": ", ".join(models) or "unknown model"})
             for req in rec.requests:
                 bar.update(1)
-                if req.payload is None and req.result is None and req.rejected is not None:
-                    continue  # a refused joint state: not a request
+                if is_joint_state(req):
+                    continue  # counted in its file's line and the summary
                 if check:
                     rid = req.result.get("id") if req.result else None
                     for p in check_request(req, instrument, workspace, _formulation(rec.metadata, req.instrument)):

@@ -1,0 +1,282 @@
+"""The README's commands, run as printed against a service started as the README starts it.
+
+Every command line of the README's ``sh`` code blocks is either run here, with the exit code and the output
+the README promises (:data:`EXPECTED`), or listed in :data:`SKIPPED` with why (Docker, training for minutes,
+a Zenoh router, the suite itself): an explicit list, reviewed with the README, and a command in neither makes
+the test fail. How they run:
+
+- in a working folder of their own (``recordings/regression``, ``tests`` and the other folders the commands
+  name are links to the repository's), with the venv's ``bin`` first on the PATH: what ``. .venv/bin/activate``
+  does; each through ``bash -c`` as printed;
+- against a service started as ``make serve`` starts it (the Makefile's recipe, checked to be
+  ``$(BIN)/endo-ik serve``), in that folder, recording to its default ``recordings/``; the one substitution is
+  the port: a free one instead of 7447 (``tcp/127.0.0.1:7447`` in a command becomes it, and ``endo-ik
+  client``/``health`` without ``--connect`` get ``--connect`` to it), so the test runs beside anything else;
+- the stock zenoh-python examples (``z_put.py``, ``z_get.py``, ``z_sub.py``; not in this repository) through
+  :mod:`tests.zenoh_examples`, the same zenoh-python calls with the same options, ``z_sub`` around the others;
+- the README's in-process Python block as a script (its Zenoh client block: ``tests/test_service.py``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shlex
+import subprocess
+import sys
+import time
+from contextlib import ExitStack
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from service.tools.spawn import accepts, client_config, free_port
+from tests import zenoh_examples
+
+ROOT = Path(__file__).parents[1]
+README = ROOT / "README.md"
+VENV_BIN = Path(sys.executable).parent
+ACTIVATE = ". .venv/bin/activate"
+SERVE = "make serve"
+
+SKIPPED = {
+    "make test": "the test suite this test is part of (CI runs it: .ci/run)",
+    "make lint": "CI's own step (.ci/run): ruff and mypy over the tree, not a user's command",
+    "make eval": "the 10,000-target evaluation, about a minute (the same command as `endo-ik eval` below)",
+    "make train": "training from scratch, minutes (tests/test_training.py trains small runs)",
+    "git clone --depth 1 https://github.com/eclipse-zenoh/zenoh-python && cd zenoh-python/examples":
+        "fetches the stock examples from GitHub; tests/zenoh_examples.py makes their calls",
+    "endo-ik eval --solvers policy,gn,dls --targets 10000 --seed 1 --out results/eval":
+        "about a minute of measurement (tests/test_evaluate.py runs the protocol on a few targets)",
+    "endo-ik bench all --out results/bench": "minutes of measurement (tests/test_bench.py runs it small)",
+    "endo-ik train --config shipped --out runs --export service/data/policy.onnx": "training, minutes",
+    "endo-ik train --config paper --out runs": "training, minutes",
+    "endo-ik train --config shipped --resume": "training, minutes (and an interrupted run to resume)",
+    "endo-ik export runs/shipped --out my_policy.onnx": "needs a training run (tests/test_training.py exports one)",
+    "docker build -t endo-ik-service .": "Docker or podman: scripts/image_check.py runs the three (make image-check)",
+    "docker run --net=host endo-ik-service": "Docker or podman: scripts/image_check.py",
+    'mkdir -p recordings && docker run -p 7447:7447 --user "$(id -u):$(id -g)" -v "$PWD/recordings:/data/recordings" '
+    "endo-ik-service": "Docker or podman: scripts/image_check.py",
+    "zenohd --listen tcp/0.0.0.0:7447": "needs zenohd (tests/test_fleet.py runs the fleet with a router session)",
+    "endo-ik serve --mode client --connect tcp/ROUTER:7447 --instrument left  --runtime-file /run/endo-ik/left.json":
+        "needs a Zenoh router at ROUTER (tests/test_fleet.py)",
+    "endo-ik serve --mode client --connect tcp/ROUTER:7447 --instrument right --runtime-file /run/endo-ik/right.json":
+        "needs a Zenoh router at ROUTER (tests/test_fleet.py)",
+    "endo-ik client --connect tcp/ROUTER:7447 --instrument right --query --position 0 0 56.5":
+        "needs a Zenoh router at ROUTER (tests/test_fleet.py)",
+}
+
+# command as printed → (exit code, fragments its output must hold)
+EXPECTED: dict[str, tuple[int, tuple[str, ...]]] = {
+    "endo-ik client --position -7.4923 -5.2385 56.8988 --orientation 0.144254039 -0.031966349 -0.988893118 "
+    "0.016103584": (0, ('"status": "reached"', '"final": true', '"commanded": true')),
+    "endo-ik client --query --position 0 0 56.5": (0, ('"status": "reached"', '"start_source": "last_command"')),
+    "endo-ik health": (0, ("healthy: ", '"instrument": "left"')),
+    "endo-ik replay recordings/regression/session.mcap": (0, ("0 changed", "OK: everything matches")),
+    "endo-ik replay recordings/regression/session.mcap --model tests/data/early_policy.onnx --json diff.json":
+        (1, ("| changed |", "REGRESSION")),
+    "endo-ik replay --check recordings/": (0, ("0 problems", "OK: everything matches")),
+    "endo-ik replay --export-foxglove viz.mcap recordings/regression/session.mcap":
+        (0, ("wrote viz.mcap", "viewer messages")),
+}
+
+LINKED = ("tests", "schemas", "scripts", "config", "docs", "service", "training")
+
+
+def readme_commands() -> list[tuple[str, str]]:
+    """``(block tag, command)`` of every line of the README's ``sh`` blocks, comments (``  # …``) cut, lines
+    continued with ``\\`` joined."""
+    out = []
+    for tag, body in re.findall(r"```sh( [\w-]+)?\n(.*?)```", README.read_text(), flags=re.S):
+        for line in body.replace("\\\n", " ").splitlines():
+            command = re.split(r"\s{2,}#", line)[0].strip()
+            if command:
+                out.append((tag.strip(), command))
+    return out
+
+
+def test_every_command_is_run_or_skipped_for_a_reason():
+    commands = [c for _, c in readme_commands()]
+    zenoh_lines = [c for t, c in readme_commands() if t == "zenoh-examples" and c not in SKIPPED]
+    handled = set(EXPECTED) | set(SKIPPED) | set(zenoh_lines) | {ACTIVATE, SERVE}
+    assert not [c for c in commands if c not in handled], "add to EXPECTED or SKIPPED (with why)"
+    assert not [c for c in list(EXPECTED) + list(SKIPPED) if c not in commands], "listed but not in the README"
+    assert all(why for why in SKIPPED.values())
+    assert {zenoh_examples.split(c)[0] for c in zenoh_lines} == {"z_sub", "z_put", "z_get"}
+    # make serve is the service the other commands talk to: what its recipe runs
+    makefile = (ROOT / "Makefile").read_text()
+    recipe = re.search(r"^serve: .*\n\t(.*)$", makefile, flags=re.M)
+    assert recipe and recipe.group(1).strip() == "$(BIN)/endo-ik serve", "the README test starts what make serve does"
+    assert "BIN := $(VENV)/bin" in makefile and "VENV ?= .venv" in makefile
+
+
+def _workdir(tmp: Path) -> Path:
+    work = tmp / "work"
+    (work / "recordings").mkdir(parents=True)
+    (work / "recordings" / "regression").symlink_to(ROOT / "recordings" / "regression")
+    for name in LINKED:
+        (work / name).symlink_to(ROOT / name)
+    return work
+
+
+def _env() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k not in ("ENDO_IK_RECORDINGS", "ZENOH_CONFIG", "VIRTUAL_ENV")}
+    env["PATH"] = f"{VENV_BIN}{os.pathsep}{env.get('PATH', '')}"  # what `. .venv/bin/activate` does
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def _serve(work: Path, port: int, log: Path) -> subprocess.Popen:
+    """``endo-ik serve`` as make serve runs it, on ``port``; returns once its status answers."""
+    with log.open("w") as out:
+        proc = subprocess.Popen(["endo-ik", "serve", "--listen", f"tcp/127.0.0.1:{port}"], cwd=work, env=_env(),
+                                stdout=out, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 60
+    while not accepts(port):
+        assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+        time.sleep(0.1)
+    with zenoh.open(client_config(port)) as session:
+        while not any(r.ok is not None for r in session.get("endo/ik/left/status", timeout=1.0)):
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.1)
+    return proc
+
+
+def _on_port(command: str, port: int) -> str:
+    """The one substitution: the service's port."""
+    command = command.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
+    words = shlex.split(command)
+    if words[:2] in (["endo-ik", "client"], ["endo-ik", "health"]) and "--connect" not in words:
+        command += f" --connect tcp/127.0.0.1:{port}"
+    return command
+
+
+@pytest.mark.timeout(240)
+def test_the_readmes_commands_run_as_printed(tmp_path):
+    work = _workdir(tmp_path)
+    port = free_port()
+    proc = _serve(work, port, tmp_path / "serve.log")
+    ran = []
+    try:
+        with ExitStack() as stack:
+            subscriber = None
+            for tag, command in readme_commands():
+                if command in SKIPPED or command in (ACTIVATE, SERVE):
+                    continue
+                if tag == "zenoh-examples":
+                    tool, argv = zenoh_examples.split(_on_port(command, port))
+                    if tool == "z_sub":
+                        subscriber = stack.enter_context(zenoh_examples.z_sub(argv))
+                        time.sleep(0.5)
+                        continue
+                    lines = zenoh_examples.run(_on_port(command, port))
+                    _check_example(command, lines)
+                    ran.append(command)
+                    continue
+                code, fragments = EXPECTED[command]
+                out = subprocess.run(["bash", "-c", _on_port(command, port)], cwd=work, env=_env(),
+                                     capture_output=True, text=True, timeout=120)
+                text = out.stdout + out.stderr
+                assert out.returncode == code, f"{command}: exit {out.returncode}, expected {code}\n{text[-3000:]}"
+                missing = [f for f in fragments if f not in text]
+                assert not missing, f"{command}: {missing} not in\n{text[-3000:]}"
+                assert "Traceback" not in text, f"{command}\n{text[-3000:]}"
+                ran.append(command)
+            assert subscriber is not None
+            time.sleep(0.3)
+            put = next(c for t, c in readme_commands() if t == "zenoh-examples" and "z_put.py" in c)
+            payload = zenoh_examples.parse("z_put", zenoh_examples.split(put)[1]).payload
+            assert f"('endo/ik/left/target': '{payload}')" in "\n".join(subscriber), subscriber
+    finally:
+        proc.terminate()
+        proc.wait(timeout=15)
+    assert proc.returncode == 0, (tmp_path / "serve.log").read_text()
+    assert set(EXPECTED) <= set(ran)
+    assert (work / "diff.json").exists() and (work / "viz.mcap").exists()
+    assert list((work / "recordings").glob("endo-ik_*.mcap")), "the service recorded to recordings/ as the README says"
+
+
+def _check_example(command: str, lines: list[str]) -> None:
+    """What the README says each stock example prints."""
+    if "z_put.py" in command:
+        assert lines[-1].startswith("Putting Data ('endo/ik/left/target'"), lines
+        return
+    last = lines[-1]
+    if " -p hello" in command:
+        assert last.startswith(">> Received (ERROR: ") and "not valid JSON" in last and "the service accepts" in last
+        return
+    assert last.startswith(">> Received ('"), lines
+    body = json.loads(last.split("': '", 1)[1].removesuffix("')"))
+    if "status" in command:
+        assert body["instrument"] == "left" and body["recording"]["ok"] is True
+    else:
+        assert body["status"] == "reached" and body["id"] == "z-get-1"
+
+
+def test_the_readmes_in_process_python_runs(tmp_path):
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+    block = next(b for b in blocks if "PolicySolver.load()" in b)
+    out = subprocess.run([sys.executable, "-c", block], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("reached ")
+
+
+def test_make_serve_installs_what_the_service_needs_and_make_test_what_the_tests_need():
+    """`make serve`: the project and its core dependencies (no extra, so no torch); `make test`: the extras the
+    tests need (torch, pinned) and Ajv; one venv, a stamp per use, a lock between them (scripts/setup_venv.py)."""
+    import tomllib
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import setup_venv
+    finally:
+        sys.path.pop(0)
+    assert setup_venv.INSTALLS["service"] == ["-e", "."]
+    assert setup_venv.INSTALLS["test"] == ["-e", ".[train,test]"]
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert not [d for d in project["dependencies"] if d.startswith("torch")]
+    assert "torch==2.13.0" in project["optional-dependencies"]["train"]
+    makefile = (ROOT / "Makefile").read_text()
+    assert re.search(r"^serve: setup-service$", makefile, flags=re.M)
+    assert re.search(r"^test: setup-test$", makefile, flags=re.M)
+    assert "scripts/setup_venv.py $(VENV) service" in makefile and "scripts/setup_venv.py $(VENV) test" in makefile
+    lock = json.loads((ROOT / "scripts" / "ajv" / "package-lock.json").read_text())
+    assert {"ajv", "ajv-formats"} <= {p.removeprefix("node_modules/") for p in lock["packages"]}
+
+
+def test_what_the_service_records_by_default_is_ignored_by_git():
+    ignored = (ROOT / ".gitignore").read_text().splitlines()
+    assert "/recordings/*.mcap" in ignored and "/recordings/*.mcap.*" in ignored  # not recordings/regression/
+    assert "/scripts/ajv/node_modules/" in ignored and "/.venv.lock" in ignored
+
+
+def test_nothing_points_outside_the_repository():
+    """The model's statement is docs/kinematics.md: no file names a folder outside the repository."""
+    outside = "shared" + "/"
+    found = []
+    for folder in ("service", "training", "schemas", "scripts", "tests", "docs", "config"):
+        for path in (ROOT / folder).rglob("*"):
+            if "node_modules" in path.parts or "__pycache__" in path.parts or not path.is_file():
+                continue
+            if path.suffix in (".py", ".md", ".json", ".json5", ".txt", ".mjs", ".toml", ".cfg"):
+                if outside in path.read_text(errors="replace"):
+                    found.append(str(path.relative_to(ROOT)))
+    for name in ("README.md", "Makefile", "Dockerfile", "pyproject.toml"):
+        if outside in (ROOT / name).read_text():
+            found.append(name)
+    assert not found
+
+
+def test_the_readme_speaks_to_users():
+    """Dated, machine-specific figures live in docs/performance.md; the README links it."""
+    text = README.read_text()
+    for phrase in ("this machine", "shared VM", "sessions' runs", "on this AVX"):
+        assert phrase not in text, phrase
+    assert "(docs/performance.md)" in text and (ROOT / "docs" / "performance.md").exists()
+    headings = re.findall(r"^## (.+)$", text, flags=re.M)
+    order = [next(i for i, h in enumerate(headings) if h.startswith(name)) for name in
+             ("Setup", "The first solve", "Any Zenoh client", "The service", "Recordings", "When something fails",
+              "Deployment", "What the service guarantees")]
+    assert order == sorted(order), headings

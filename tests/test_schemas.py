@@ -1,0 +1,101 @@
+"""The wire contract read by a validator that is not ours: Ajv (JavaScript) in strict mode.
+
+``scripts/ajv/check.mjs`` compiles every schema with all of Ajv's strict restrictions (no union types, no keyword
+without its type, every required property defined, no unknown keyword or format) and validates the schemas'
+examples and the messages this test gives it: every record of the committed regression set (the viewer channels
+of its Foxglove export included), the README's example messages. Ajv and ajv-formats are the exact versions of
+``scripts/ajv/package-lock.json``, installed by ``make test`` (``npm ci``) into ``scripts/ajv/node_modules``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import msgpack
+import pytest
+from mcap.reader import make_reader
+
+from service.edge.foxglove import SCHEMAS as VIEWER_SCHEMAS
+from service.edge.wire import SCHEMA_NAMES
+
+ROOT = Path(__file__).parents[1]
+AJV = ROOT / "scripts" / "ajv"
+REGRESSION = ROOT / "recordings" / "regression" / "session.mcap"
+
+
+def ajv(schema_dir: Path, messages: list | None = None, tmp: Path | None = None) -> subprocess.CompletedProcess:
+    node = shutil.which("node")
+    if node is None or not (AJV / "node_modules" / "ajv").is_dir():
+        pytest.fail("Ajv is not installed: `make test` installs it (npm ci --prefix scripts/ajv; node 18 or later)")
+    args = [node, str(AJV / "check.mjs"), str(schema_dir)]
+    if messages is not None:
+        assert tmp is not None
+        (tmp / "messages.json").write_text(json.dumps(messages))
+        args.append(str(tmp / "messages.json"))
+    return subprocess.run(args, capture_output=True, text=True, timeout=120)
+
+
+def test_every_schema_compiles_in_ajvs_strict_mode_and_its_examples_validate():
+    out = ajv(ROOT / "schemas")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert f"{len(SCHEMA_NAMES)} schemas compiled" in out.stdout and "0 problems" in out.stdout
+
+
+def _recorded_messages(path: Path) -> list[tuple[str, object]]:
+    """``(schema name, message)`` of every record a reader should find valid: all but the bytes of requests that
+    were refused (bad input, recorded as received)."""
+    rows, refused, requests = [], set(), []
+    with path.open("rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if channel.topic.endswith("/request"):  # read once its result says it was not refused
+                requests.append((message.sequence, schema.name, channel.message_encoding, message.data))
+                continue
+            body = _body(channel.message_encoding, message.data)
+            if channel.topic.endswith("/result") and body["status"] == "rejected":
+                refused.add(message.sequence)
+            rows.append((schema.name, body))
+    rows += [(name, _body(encoding, data)) for sequence, name, encoding, data in requests if sequence not in refused]
+    return rows
+
+
+def _body(encoding: str, data: bytes) -> object:
+    return json.loads(data) if encoding == "json" else msgpack.unpackb(data)
+
+
+def test_every_recorded_message_and_every_readme_example_validates_in_strict_mode(tmp_path):
+    from service.cli import main
+
+    exported = tmp_path / "viz.mcap"
+    assert main(["replay", "--export-foxglove", str(exported), str(REGRESSION)]) == 0
+    messages = _recorded_messages(exported)
+    kinds = {name for name, _ in messages}
+    assert kinds >= {"target_pose", "record_start", "joint_command", "ik_result", "record_rejected",
+                     "record_dropped", *VIEWER_SCHEMAS}, kinds
+    # a refused joint state's record carries its bytes as hex: described, and valid
+    assert any(name == "record_rejected" and body["payload"] for name, body in messages)
+    readme = (ROOT / "README.md").read_text()
+    messages += [(name, json.loads(block)) for name, block in re.findall(r"```json (\w+)\n(.*?)```", readme, re.S)]
+    schemas = tmp_path / "schemas"
+    shutil.copytree(ROOT / "schemas", schemas, ignore=shutil.ignore_patterns("__*"))
+    for name, body in VIEWER_SCHEMAS.items():  # the viewer channels' schemas, as the recordings hold them
+        (schemas / f"{name}.schema.json").write_text(json.dumps(body))
+    out = ajv(schemas, [list(m) for m in messages], tmp_path)
+    assert out.returncode == 0, out.stdout[-4000:] + out.stderr
+    assert f"{len(messages)} messages; 0 problems" in out.stdout
+
+
+def test_strict_mode_refuses_what_the_schemas_no_longer_do(tmp_path):
+    """The check bites: a union type and a required property defined elsewhere, as five schemas had them."""
+    (tmp_path / "union.schema.json").write_text(json.dumps(
+        {"$schema": "https://json-schema.org/draft/2020-12/schema", "type": "object",
+         "properties": {"id": {"type": ["string", "integer"]}}}))
+    (tmp_path / "required.schema.json").write_text(json.dumps(
+        {"$schema": "https://json-schema.org/draft/2020-12/schema", "type": "object",
+         "properties": {"matrix": {"type": "array"}}, "oneOf": [{"not": {"required": ["matrix"]}}]}))
+    out = ajv(tmp_path)
+    assert out.returncode == 1
+    assert "union type" in out.stdout and 'required property "matrix" is not defined' in out.stdout
