@@ -546,3 +546,9 @@ def test_by_default_a_start_with_less_free_space_than_one_rotation_is_warned_and
     assert any("less than one rotation" in r.getMessage() for r in caplog.records)
     with pytest.raises(SettingsError, match="less than one rotation"):
         Recorder(RecorderConfig(tmp_path, max_bytes=2**60, require_recording=True), {}).start()
+
+
+def test_the_heap_trim_runs_where_the_c_library_has_it():
+    from service.edge.memory import trim
+
+    assert isinstance(trim(), bool)  # glibc: malloc_trim(0); elsewhere a no-op that says False
