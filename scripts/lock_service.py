@@ -1,6 +1,6 @@
 """Write ``requirements/service.txt``: the exact version of every package the service runs (the image installs it).
 
-A fresh virtual environment gets the project's own dependencies (no extras) as pip resolves them today;
+A fresh virtual environment gets the project's dependencies (no extras) as pip resolves them today;
 their versions, frozen, are the lock. Run it after changing ``dependencies`` in pyproject.toml;
 ``tests/test_lock.py`` fails while the lock and pyproject disagree.
 
@@ -12,6 +12,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import tempfile
+import tomllib
 import venv
 from pathlib import Path
 
@@ -28,8 +29,10 @@ def main() -> int:
         env = Path(tmp) / "venv"
         venv.create(env, with_pip=True)
         python = str(env / "bin" / "python")
-        subprocess.run([python, "-m", "pip", "install", "--quiet", str(ROOT)], check=True)
-        frozen = subprocess.run([python, "-m", "pip", "freeze", "--exclude", "endo-ik"], check=True,
+        # the dependencies alone: installing the project itself would build it in the source tree (build/)
+        dependencies = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+        subprocess.run([python, "-m", "pip", "install", "--quiet", *dependencies], check=True)
+        frozen = subprocess.run([python, "-m", "pip", "freeze"], check=True,
                                 capture_output=True, text=True).stdout
     pins = sorted((line for line in frozen.splitlines() if line and not line.startswith("#")), key=str.lower)
     LOCK.parent.mkdir(exist_ok=True)
