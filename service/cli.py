@@ -276,10 +276,8 @@ def _policy(model: Path | None) -> Any:
 
     try:
         return PolicySolver.load(model)
-    except (ValueError, OSError) as err:  # ModelMismatchError is a ValueError
+    except (ValueError, OSError) as err:  # ModelMismatchError and UnreadableModel are ValueErrors
         raise CommandError(str(err)) from None
-    except Exception as err:  # onnxruntime's own errors (not an ONNX file, a broken graph) are bare Exceptions
-        raise CommandError(f"model {model}: onnxruntime cannot load it ({type(err).__name__}: {err})") from None
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:

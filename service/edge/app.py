@@ -88,11 +88,8 @@ def load_solver(settings: InstrumentSettings, instrument: Instrument) -> PolicyS
     try:
         return PolicySolver.load(settings.model, instrument=instrument,
                                  polish=PolishConfig() if settings.polish else None)
-    except (ValueError, OSError) as err:  # ModelMismatchError is a ValueError
+    except (ValueError, OSError) as err:  # ModelMismatchError and UnreadableModel are ValueErrors
         raise SettingsError(f"instrument {settings.name!r}: {err}") from None
-    except Exception as err:  # onnxruntime's own errors (not an ONNX file, a broken graph) are bare Exceptions
-        raise SettingsError(f"instrument {settings.name!r}: model {settings.model}: onnxruntime cannot load it "
-                            f"({type(err).__name__}: {err})") from None
 
 
 def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:

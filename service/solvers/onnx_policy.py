@@ -30,6 +30,10 @@ class ModelMismatchError(ValueError):
     """The model was made for another instrument or another observation/step definition."""
 
 
+class UnreadableModel(ValueError):
+    """The file is not a model onnxruntime can load (not ONNX, a broken graph)."""
+
+
 def shipped_model_path() -> Path:
     return Path(str(resources.files("service").joinpath("data").joinpath(SHIPPED_MODEL)))
 
@@ -63,6 +67,7 @@ class OnnxPolicy:
         """Load a model file (``None``: the shipped one) for ``instrument``.
 
         :raises ModelMismatchError: when the model was made for another instrument or formulation.
+        :raises UnreadableModel: when onnxruntime cannot load the file.
         :raises FileNotFoundError: when the file does not exist.
         """
         p = Path(path) if path is not None else shipped_model_path()
@@ -76,7 +81,10 @@ class OnnxPolicy:
         options.intra_op_num_threads = 1
         options.inter_op_num_threads = 1
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        session = ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
+        try:
+            session = ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
+        except Exception as err:  # onnxruntime raises its own bare exception types for what it cannot load
+            raise UnreadableModel(f"{where}: onnxruntime cannot load it ({type(err).__name__}: {err})") from None
         metadata = dict(session.get_modelmeta().custom_metadata_map)
         missing = [k for k in METADATA_KEYS if k not in metadata]
         if missing:
