@@ -30,13 +30,6 @@ from service.tools.replay import read_recording
 KEY = f"{DEFAULT_PREFIX}/{DEFAULT_INSTRUMENT}"  # the service's default instrument
 
 
-def rss_mib(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rate", type=float, default=10_000.0)
@@ -51,7 +44,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         svc = harness.start(Path(tmp) / "rec", "--log-level", "warning", flush_seconds=1.0)
         try:
-            rss_before = rss_mib(svc.proc.pid)
+            rss_before = svc.rss_mib()
             latencies: list[float] = []
             stop = threading.Event()
 
@@ -86,7 +79,7 @@ def main() -> None:
                 thread.join()
                 reply = next(iter(session.get(f"{KEY}/status", timeout=5.0)))
                 status = msgpack.unpackb(reply.ok.payload.to_bytes())
-            rss_after = rss_mib(svc.proc.pid)
+            rss_after = svc.rss_mib()
         finally:
             harness.stop(svc)
         rec = [r for p in sorted((Path(tmp) / "rec").glob("*.mcap")) for r in read_recording(p).requests]

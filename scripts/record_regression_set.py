@@ -22,9 +22,8 @@ import numpy as np
 import zenoh
 
 from service.core.kinematics import Instrument
-from service.core.rotations import quaternion_from_matrix
 from service.edge.config import DEFAULT_INSTRUMENT, DEFAULT_PREFIX
-from service.edge.wire import ENCODING, pack
+from service.edge.wire import ENCODING, pack, pose_fields
 from service.edge.wire_examples import BAD
 from service.tools import spawn as harness
 
@@ -34,9 +33,7 @@ INST = Instrument.default()
 
 
 def target(rid: str, q: np.ndarray, **extra: object) -> bytes:
-    T = INST.fk(q)
-    return pack({"id": rid, "position": T[:3, 3].tolist(),
-                 "orientation": quaternion_from_matrix(T[:3, :3]).tolist(), **extra})
+    return pack({"id": rid, **pose_fields(INST.fk(q)), **extra})
 
 
 def session_script(session: zenoh.Session, key: str) -> dict[str, int]:

@@ -40,13 +40,6 @@ MOVE_SIGMA = (0.05, 0.0025, 0.0025, 0.0025, 0.0025)  # per target (2 ms at 500 H
 # endo-ik bench service's teleoperation move, still 25 mm/s
 
 
-def rss_mib(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
-
-
 def folder_bytes(folder: Path) -> int:
     total = 0
     for p in folder.glob("*.mcap"):
@@ -201,7 +194,7 @@ def main() -> int:
                     print(f"service exited with {svc.proc.returncode}", flush=True)
                     code = 1
                     break
-                rss = rss_mib(svc.proc.pid)
+                rss = svc.rss_mib()
                 dropped = int(status.get("dropped", 0))
                 recording = status.get("recording") or {}
                 rec_ok = recording.get("ok", True)

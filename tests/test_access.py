@@ -31,10 +31,9 @@ import pytest
 import zenoh
 
 from service.core.kinematics import Instrument
-from service.core.rotations import quaternion_from_matrix
 from service.edge import zenoh_config
 from service.edge.config import DEFAULT_PREFIX
-from service.edge.wire import ENCODING, pack
+from service.edge.wire import ENCODING, pack, pose_fields
 from service.tools.spawn import ServiceProcess, accepts, client_config, free_port
 from tests.zenoh_helpers import Listener, stop_service
 
@@ -260,8 +259,7 @@ def key(instrument: str, kind: str) -> str:
 
 
 def target(rid: str, q: np.ndarray = Q_PROBE) -> bytes:
-    T = INST.fk(q)
-    return pack({"id": rid, "position": T[:3, 3].tolist(), "orientation": quaternion_from_matrix(T[:3, :3]).tolist()})
+    return pack({"id": rid, **pose_fields(INST.fk(q))})
 
 
 def replies(session: zenoh.Session, key_expr: str, payload: bytes | None = None,

@@ -173,8 +173,7 @@ def test_the_service_serves_what_its_settings_file_says_and_records_it(tmp_path,
     import numpy as np
     from mcap.reader import make_reader
 
-    from service.core.rotations import quaternion_from_matrix
-    from service.edge.wire import pack
+    from service.edge.wire import pack, pose_fields
     from tests.zenoh_helpers import client, query, start_service, stop_service
 
     q = np.array([12.0, 0.2, 0.1, -0.3, 0.2])
@@ -184,8 +183,7 @@ def test_the_service_serves_what_its_settings_file_says_and_records_it(tmp_path,
     try:
         with client(svc.port, prefix="clinic/ik", instrument="right") as (session, joints, _):
             T = instrument.fk(q + np.array([0.3, 0.0, 0.0, 0.0, 0.0]))  # near home_q: its final q only
-            target = {"id": "near-home", "position": T[:3, 3].tolist(),
-                      "orientation": quaternion_from_matrix(T[:3, :3]).tolist()}
+            target = {"id": "near-home", **pose_fields(T)}
             ok, result = query(session, "clinic/ik/right/solve", pack(target))
             assert ok and result["status"] == "reached" and result["instrument"] == "right"
             commands = joints.wait_for(lambda ms: any(m.get("final") for m in ms))

@@ -19,8 +19,7 @@ import pytest
 import zenoh
 
 from service.core.kinematics import Instrument
-from service.core.rotations import quaternion_from_matrix
-from service.edge.wire import pack
+from service.edge.wire import pack, pose_fields
 from service.edge.zenoh_config import zenoh_config
 from tests.zenoh_helpers import client_config, free_port, query, start_service, stop_service
 
@@ -28,8 +27,7 @@ PREFIX = "endo/ik"
 
 
 def _target(rid: str, q: np.ndarray) -> bytes:
-    T = Instrument.default().fk(q)
-    return pack({"id": rid, "position": T[:3, 3].tolist(), "orientation": quaternion_from_matrix(T[:3, :3]).tolist()})
+    return pack({"id": rid, **pose_fields(Instrument.default().fk(q))})
 
 
 def _alive(session: zenoh.Session, instrument: str, timeout: float = 2.0) -> bool:

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from service.core.kinematics import Array, Instrument
-from service.core.rotations import quaternion_from_matrix
 from service.edge.config import InstrumentSettings
 from service.edge.counters import Count, Counters, Tally
 from service.edge.handler import (
@@ -26,7 +25,16 @@ from service.edge.handler import (
 )
 from service.edge.messages import status_reply
 from service.edge.recording_state import RecordingState
-from service.edge.wire import RequestedTolerance, TargetRequest, WireError, Workspace, check_schema, decode_target, pack
+from service.edge.wire import (
+    RequestedTolerance,
+    TargetRequest,
+    WireError,
+    Workspace,
+    check_schema,
+    decode_target,
+    pack,
+    pose_fields,
+)
 from service.edge.wire_examples import BAD, valid
 from service.solvers.policy import PolicySolver
 from service.solvers.result import SolveResult, Tolerance, pose_errors
@@ -69,9 +77,7 @@ def request(rid: str | int, q_goal: Array, seed: Array | None = None, tolerance:
 
 def target_msg(rid: str, q: Array, **extra: object) -> dict:
     """A TargetPose map for the tip pose of ``q``, as a client sends it."""
-    T = INST.fk(np.asarray(q, dtype=float))
-    return {"id": rid, "position": T[:3, 3].tolist(), "orientation": quaternion_from_matrix(T[:3, :3]).tolist(),
-            **extra}
+    return {"id": rid, **pose_fields(INST.fk(np.asarray(q, dtype=float))), **extra}
 
 
 def home() -> InstrumentState:

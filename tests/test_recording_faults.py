@@ -27,11 +27,10 @@ import pytest
 import zenoh
 
 from service.core.kinematics import Instrument
-from service.core.rotations import quaternion_from_matrix
 from service.edge import retention
 from service.edge.config import RecorderConfig, SettingsError
 from service.edge.recorder import Recorder, is_finished, read_complete_records
-from service.edge.wire import ENCODING, pack
+from service.edge.wire import ENCODING, pack, pose_fields
 from service.tools.replay import ReplayTolerance, replay
 from tests.zenoh_helpers import client, query, start_service, stop_service
 
@@ -260,8 +259,7 @@ def targets(n: int, seed: int = 0) -> list[bytes]:
     for k in range(n):
         q = inst.clamp(q + rng.normal(0, [0.05, 0.0025, 0.0025, 0.0025, 0.0025]))
         T = inst.fk(q)
-        out.append(pack({"id": f"t-{k}", "position": T[:3, 3].tolist(),
-                         "orientation": quaternion_from_matrix(T[:3, :3]).tolist()}))
+        out.append(pack({"id": f"t-{k}", **pose_fields(T)}))
     return out
 
 

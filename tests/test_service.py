@@ -12,9 +12,8 @@ import pytest
 from mcap.reader import make_reader
 
 from service.core.kinematics import Instrument, orientation_error_deg, position_error_mm
-from service.core.rotations import quaternion_from_matrix
 from service.edge.recorder import is_finished, read_complete_records
-from service.edge.wire import check_schema, pack
+from service.edge.wire import check_schema, pack, pose_fields
 from service.edge.wire_examples import BAD
 from tests.zenoh_helpers import client, query, start_service, stop_service
 
@@ -22,9 +21,7 @@ INST = Instrument.default()
 
 
 def target_msg(rid, q, **extra) -> dict:
-    T = INST.fk(np.asarray(q, dtype=float))
-    orientation = quaternion_from_matrix(T[:3, :3]).tolist()
-    return {"id": rid, "position": T[:3, 3].tolist(), "orientation": orientation, **extra}
+    return {"id": rid, **pose_fields(INST.fk(np.asarray(q, dtype=float))), **extra}
 
 
 def read_recording(folder: Path) -> list[tuple[str, int, bytes]]:

@@ -32,7 +32,7 @@ import numpy as np
 from jsonschema import Draft202012Validator
 
 from service.core.kinematics import Array, FieldError, Instrument, check_finite_array, check_transform
-from service.core.rotations import matrix_from_quaternion
+from service.core.rotations import matrix_from_quaternion, quaternion_from_matrix
 
 ENCODING = "application/msgpack"
 JSON_ENCODING = "application/json"
@@ -377,6 +377,13 @@ def pack(message: Any) -> bytes:
     """A message to msgpack bytes (floats as float64)."""
     data: bytes = msgpack.packb(message, use_bin_type=True)
     return data
+
+
+def pose_fields(target2base: Array) -> dict[str, list[float]]:
+    """A TargetPose's ``position`` (mm) and ``orientation`` (unit quaternion, scalar last) of a ``(4, 4)`` pose:
+    what a client sends for a target it holds as a matrix (the decoder's inverse)."""
+    T = np.asarray(target2base, dtype=np.float64)
+    return {"position": T[:3, 3].tolist(), "orientation": quaternion_from_matrix(T[:3, :3]).tolist()}
 
 
 def floats(values: Array) -> list[float]:

@@ -22,9 +22,8 @@ import numpy as np
 import zenoh
 
 from service.core.kinematics import Instrument
-from service.core.rotations import quaternion_from_matrix
 from service.edge.config import DEFAULT_INSTRUMENT, DEFAULT_PREFIX
-from service.edge.wire import ENCODING, pack
+from service.edge.wire import ENCODING, pack, pose_fields
 from service.edge.zenoh_config import client_config
 from service.tools import spawn as harness
 
@@ -76,8 +75,7 @@ def _percentiles(values: list[float]) -> dict[str, float]:
 
 
 def _target(inst: Instrument, q: np.ndarray, rid: str) -> bytes:
-    T = inst.fk(q)
-    return pack({"id": rid, "position": T[:3, 3].tolist(), "orientation": quaternion_from_matrix(T[:3, :3]).tolist()})
+    return pack({"id": rid, **pose_fields(inst.fk(q))})
 
 
 def bench_service(n: int = 300, connect: str | None = None, seed: int = 1, instrument_name: str = DEFAULT_INSTRUMENT,

@@ -56,6 +56,16 @@ class ServiceProcess:
     def log(self) -> str:
         return self.log_path.read_text()
 
+    def rss_mib(self) -> float:
+        """The process's resident memory, MiB (``/proc``; NaN where there is none)."""
+        try:
+            for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+        except OSError:
+            pass
+        return float("nan")
+
 
 def start(recordings: Path, *extra: str, port: int | None = None, log_path: Path | None = None,
           flush_seconds: float = 0.2, timeout_s: float = 30.0, prefix: str | None = None,
