@@ -24,8 +24,10 @@ from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any, TypeVar
 
+from service.core.description import resolve_description, shipped_descriptions
 from service.core.kinematics import Instrument
 from service.edge.config import (
+    DEFAULT_INSTRUMENT,
     DEFAULT_LISTEN,
     DEFAULT_RECORDINGS,
     RECORDINGS_ENV,
@@ -57,10 +59,21 @@ def _given(obj: T, **values: Any) -> T:
     return replace(obj, **{k: v for k, v in values.items() if v is not None})  # type: ignore[type-var]
 
 
+def _instrument(given: str | None) -> Instrument:
+    """The instrument of ``--instrument`` (a description file or a shipped one's name; ``None``: Table I).
+
+    :raises CommandError: for a file that is missing or a description that is not valid, naming the field.
+    """
+    try:
+        return Instrument.from_file(resolve_description(given))
+    except (OSError, ValueError) as err:
+        raise CommandError(f"--instrument: {err}") from None
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from service.tools.evaluate import evaluate, markdown_table
 
-    instrument = Instrument.from_file(args.instrument) if args.instrument else Instrument.default()
+    instrument = _instrument(args.instrument)
     try:
         solvers = build_solvers(args.solvers, instrument, args.model)
     except (ValueError, OSError) as err:
@@ -75,9 +88,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 def serve_config(args: argparse.Namespace) -> ServiceConfig:
     """The service's configuration: the defaults, then the ``--settings`` file, then the options given.
 
-    ``--instrument`` chooses the instruments served (each keeps what the file says of it, its model
-    replaced when ``NAME=MODEL``); ``--near-*`` and ``--home-q`` apply to each of them; ``--polish``
-    turns the polish on for those it names.
+    ``--instrument`` chooses the instruments served (each keeps what the file says of it, its description
+    replaced when ``NAME=DESCRIPTION``); ``--model NAME=MODEL`` gives one its model; ``--near-*`` and
+    ``--home-q`` apply to each of them; ``--polish`` turns the polish on for those it names.
 
     :raises SettingsError: on a setting the configuration refuses.
     """
@@ -89,12 +102,14 @@ def serve_config(args: argparse.Namespace) -> ServiceConfig:
         for text in args.instrument:
             given = InstrumentSettings.parse(text)
             base = known.get(given.name, given)
-            chosen.append(_given(base, model=given.model))
+            chosen.append(_given(base, description=given.description))
         instruments = tuple(chosen)
+    names = [i.name for i in instruments]
+    models = dict(_named_model(text, names) for text in args.model)
+    instruments = tuple(_given(i, model=models.get(i.name)) for i in instruments)
     home_q = tuple(args.home_q) if args.home_q else None
     instruments = tuple(_given(i, near_position_mm=args.near_position_mm,
                                near_orientation_deg=args.near_orientation_deg, home_q=home_q) for i in instruments)
-    names = [i.name for i in instruments]
     for name in args.polish:
         if name != "all" and name not in names:
             raise SettingsError(f"--polish: no instrument {name!r} is served (serving {', '.join(names)})")
@@ -109,8 +124,23 @@ def serve_config(args: argparse.Namespace) -> ServiceConfig:
                       keep_bytes=round(args.keep_mb * MIB) if args.keep_mb is not None else None,
                       keep_seconds=args.keep_days * 86400.0 if args.keep_days is not None else None)
     return _given(config, prefix=args.prefix, instruments=instruments, zenoh=zenoh, recorder=recorder,
-                  summary_seconds=args.summary_seconds, instrument_description=args.description, viz=args.viz,
+                  summary_seconds=args.summary_seconds, viz=args.viz,
                   runtime_file=args.runtime_file)
+
+
+def _named_model(text: str, names: Sequence[str]) -> tuple[str, Path]:
+    """``--model NAME=MODEL`` (or ``MODEL`` when one instrument is served) as ``(NAME, MODEL)``.
+
+    :raises SettingsError: for a name that is not served.
+    """
+    name, sep, model = text.partition("=")
+    if not sep:
+        if len(names) != 1:
+            raise SettingsError(f"--model {text!r}: serving {', '.join(names)}: give NAME=MODEL")
+        return names[0], Path(text)
+    if name not in names:
+        raise SettingsError(f"--model {text!r}: no instrument {name!r} is served (serving {', '.join(names)})")
+    return name, Path(model)
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -209,12 +239,39 @@ def _cmd_warm_up(args: argparse.Namespace) -> int:
     from service.solvers.polish import PolishConfig
 
     began = time.perf_counter()
-    instrument = Instrument.from_file(args.description) if args.description else Instrument.default()
-    solver = PolicySolver.load(args.model, instrument=instrument, polish=PolishConfig())
+    instrument = _instrument(args.instrument)
+    try:
+        solver = PolicySolver.load(args.model, instrument=instrument, polish=PolishConfig())
+    except (ValueError, OSError) as err:
+        raise CommandError(str(err)) from None
     q = np.zeros(instrument.dof)
     result = solver.solve(instrument.fk(instrument.clamp(q + 0.1)), q)
     print(f"warm-up: {solver.model_id} on {instrument.description.name}: {result.status} in {result.steps} steps; "
           f"kernels compiled or loaded from their cache in {time.perf_counter() - began:.1f} s")
+    return 0
+
+
+def _cmd_model_info(args: argparse.Namespace) -> int:
+    import json
+
+    from service.solvers.onnx_policy import UnreadableModel, model_info, shipped_models
+
+    paths = [args.model] if args.model is not None else shipped_models()
+    for path in paths:
+        try:
+            info = model_info(path)
+        except (UnreadableModel, OSError) as err:
+            raise CommandError(str(err)) from None
+        if args.json:
+            print(json.dumps({"model": str(path), "model_id": info.model_id, "sha256": info.sha256,
+                              "family": json.loads(info.family.to_json())}, indent=2))
+            continue
+        family = info.family
+        print(f"{path}: {info.model_id}, serves the family around {family.nominal.name!r}: "
+              f"{len(family.structure)} joints ({', '.join(family.structure)}); spread: lengths "
+              f"±{family.spread.lengths:.0%}, limits ±{family.spread.limits:.0%}, θ ±{family.spread.theta_rad:g} rad")
+        for name, lo, hi, unit in family.rows():
+            print(f"  {name:24s} {lo:10.6g}" + (f" {unit}" if lo == hi else f" … {hi:.6g} {unit}"))
     return 0
 
 
@@ -226,7 +283,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what in ("solvers", "all"):
         from service.tools.bench import bench_solvers, solvers_plot, solvers_table
 
-        solver_results = bench_solvers(n=args.targets, seed=args.seed, passes=args.passes)
+        try:
+            solver_results = bench_solvers(n=args.targets, seed=args.seed, passes=args.passes,
+                                           instrument=_instrument(args.instrument), model=args.model)
+        except (ValueError, OSError) as err:  # a model that cannot serve the instrument
+            raise CommandError(str(err)) from None
         table = solvers_table(solver_results)
         print(table)
         if args.out is not None:
@@ -239,7 +300,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         init_log()
         connect = args.connect[0] if args.connect else None
-        results = bench_service(n=args.n, connect=connect, seed=args.seed)
+        serve_args: tuple[str, ...] = ()
+        if args.instrument is not None:
+            serve_args += ("--instrument", f"{DEFAULT_INSTRUMENT}={args.instrument}")
+        if args.model is not None:
+            serve_args += ("--model", f"{DEFAULT_INSTRUMENT}={args.model}")
+        results = bench_service(n=args.n, connect=connect, seed=args.seed, serve_args=serve_args,
+                                instrument=_instrument(args.instrument))
         write(results, service_table(results), args.out)
     return 0
 
@@ -267,19 +334,6 @@ def _recordings(given: Sequence[Path]) -> list[Path]:
     return paths
 
 
-def _policy(model: Path | None) -> Any:
-    """The policy solver of ``model`` (``None``: the shipped one).
-
-    :raises CommandError: for a model that cannot be loaded (no such file, not ONNX, made for another instrument).
-    """
-    from service.solvers.policy import PolicySolver
-
-    try:
-        return PolicySolver.load(model)
-    except (ValueError, OSError) as err:  # ModelMismatchError and UnreadableModel are ValueErrors
-        raise CommandError(str(err)) from None
-
-
 def _cmd_replay(args: argparse.Namespace) -> int:
     from service.tools.replay import ReplayTolerance, UnreadableRecording, replay, write_json
 
@@ -297,13 +351,21 @@ def _cmd_replay(args: argparse.Namespace) -> int:
             raise CommandError(f"cannot write {args.export_foxglove}: {err}") from None
         print(f"wrote {args.export_foxglove}: the recording and {added} viewer messages (open it in Foxglove)")
         return 0
-    solver = None if args.check else _policy(args.model)
+    from service.tools.replay import ReplaySolvers
+
+    models: dict[str | None, Path] = {}
+    for text in args.model:
+        name, sep, model = text.partition("=")
+        models[name if sep else None] = Path(model if sep else text)
+    solvers = ReplaySolvers(_instrument(args.instrument) if args.instrument else None, models)
     tol = ReplayTolerance(q=args.tol_q, position_mm=args.tol_position_mm, orientation_deg=args.tol_orientation_deg,
                           steps=args.tol_steps)
     try:
-        report = replay(paths, solver, tol, check=args.check, progress=not args.no_progress)
+        report = replay(paths, solvers, tol, check=args.check, progress=not args.no_progress)
     except UnreadableRecording as err:
         raise CommandError(f"cannot read {err}") from None
+    except (ValueError, OSError) as err:  # a model that cannot serve a recorded description
+        raise CommandError(str(err)) from None
     print(report.text(), end="")
     if args.json is not None:
         write_json(report, args.json)
@@ -313,8 +375,8 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="endo-ik",
-        description="Inverse kinematics of the 5-DOF i²Snake instrument with a learned PPO policy, served over "
-                    "Zenoh and recorded to MCAP. Units: mm and rad.")
+        description="Inverse kinematics of endoscopic instruments from their description (first the 5-DOF "
+                    "i²Snake) with a learned PPO policy, served over Zenoh and recorded to MCAP. Units: mm and rad.")
     sub = parser.add_subparsers(dest="command", required=True)
 
     d = ServiceConfig()  # the defaults, which the help texts say
@@ -324,9 +386,14 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--settings", type=Path, default=None, metavar="FILE.json",
                     help="the service's settings, a JSON file (the README's format; relative paths are relative to "
                          "it); the options below apply on top")
-    sv.add_argument("--instrument", action="append", metavar="NAME[=MODEL]",
-                    help="instrument id (and its ONNX model); repeat for several (default: "
-                         f"{', '.join(i.name for i in d.instruments)}, or the settings file's)")
+    sv.add_argument("--instrument", action="append", metavar="NAME[=DESCRIPTION]",
+                    help="serve an instrument under the id NAME (the keys' chunk), with its description: a JSON file "
+                         f"or a shipped one's name ({', '.join(shipped_descriptions())}; default the first); "
+                         f"repeat for several (default: {', '.join(i.name for i in d.instruments)}, or the settings "
+                         "file's)")
+    sv.add_argument("--model", action="append", default=[], metavar="NAME=MODEL",
+                    help="the ONNX policy of instrument NAME (default: the shipped model whose family covers its "
+                         "description); repeatable")
     sv.add_argument("--prefix", default=None, help=f"key prefix (default {d.prefix})")
     sv.add_argument("--listen", action="append", metavar="ENDPOINT",
                     help=f"Zenoh listen endpoint (repeatable; default {DEFAULT_LISTEN}, or with --config the file's)")
@@ -358,7 +425,6 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default $ENDO_IK_RUNTIME_FILE, else none)")
     sv.add_argument("--summary-seconds", type=float, default=None,
                     help=f"log a summary per instrument this often (default {d.summary_seconds:g} s)")
-    sv.add_argument("--description", type=Path, default=None, help="instrument description JSON (default: shipped)")
     sv.add_argument("--polish", action="append", default=[], metavar="INSTRUMENT",
                     help="polish this instrument's reached solves to ~1e-6 mm and its best efforts to the bounded "
                          "optimum (repeatable; 'all' for every one)")
@@ -367,9 +433,9 @@ def build_parser() -> argparse.ArgumentParser:
                          f"is commanded as its final q only (default {instrument.near_position_mm:g})")
     sv.add_argument("--near-orientation-deg", type=float, default=None, metavar="DEG",
                     help=f"every instrument: see --near-position-mm (default {instrument.near_orientation_deg:g})")
-    sv.add_argument("--home-q", type=float, nargs=len(instrument.home_q), default=None, metavar="Q",
-                    help="every instrument: the configuration assumed commanded before the first request, mm then "
-                         f"rad (default {' '.join(f'{v:g}' for v in instrument.home_q)})")
+    sv.add_argument("--home-q", type=float, nargs="+", default=None, metavar="Q",
+                    help="every instrument: the configuration assumed commanded before the first request, one value "
+                         "per joint, mm then rad (default: every joint at 0, held inside its limits)")
     sv.add_argument("--viz", default=None, choices=VIZ_MODES,
                     help="Foxglove channels: the final configuration of each request, every path step, "
                          f"or none (default: {d.viz}; they cost solve time; see README)")
@@ -393,7 +459,8 @@ def build_parser() -> argparse.ArgumentParser:
     cl.add_argument("--orientation", type=float, nargs=4, metavar=("QX", "QY", "QZ", "QW"),
                     help="unit quaternion, scalar last (default 0 0 1 0: the straight instrument's tip)")
     cl.add_argument("--matrix", type=float, nargs=16, help="4x4 pose, rows, mm")
-    cl.add_argument("--seed", type=float, nargs=5, help="start configuration: mm, then rad")
+    cl.add_argument("--seed", type=float, nargs="+", metavar="Q",
+                    help="start configuration, one value per joint: mm, then rad")
     cl.add_argument("--id", default=None)
     cl.add_argument("--allow-approximate", action="store_true", help="command an unreachable target's best effort")
     cl.add_argument("--query", action="store_true", help="use the solve queryable instead of a put on target")
@@ -411,8 +478,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     wu = sub.add_parser("warm-up", help="compile the solver's kernels into their cache (the image does at build)")
     wu.add_argument("--model", type=Path, default=None, help="ONNX policy (default: shipped)")
-    wu.add_argument("--description", type=Path, default=None, help="instrument description JSON (default: shipped)")
+    wu.add_argument("--instrument", default=None, metavar="DESCRIPTION",
+                    help="instrument description: a JSON file or a shipped one's name (default: Table I)")
     wu.set_defaults(func=_cmd_warm_up)
+
+    mi = sub.add_parser("model-info", help="what a model serves: its instrument family (structure, every range)")
+    mi.add_argument("model", type=Path, nargs="?", default=None, help="ONNX policy (default: every shipped one)")
+    mi.add_argument("--json", action="store_true", help="print JSON")
+    mi.set_defaults(func=_cmd_model_info)
 
     be = sub.add_parser("bench", help="benchmarks that print tables: solvers side by side, latency over Zenoh")
     be.add_argument("what", choices=("solvers", "service", "all"),
@@ -424,12 +497,21 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--seed", type=int, default=1)
     be.add_argument("--connect", action="append", metavar="ENDPOINT",
                     help="a running service (default: start one on a free loopback port)")
+    be.add_argument("--instrument", default=None, metavar="DESCRIPTION",
+                    help="instrument description: a JSON file or a shipped one's name (default: Table I)")
+    be.add_argument("--model", type=Path, default=None,
+                    help="ONNX policy (default: the shipped model whose family covers the instrument)")
     be.add_argument("--out", type=Path, default=None, help="folder for bench_service.md and .json")
     be.set_defaults(func=_cmd_bench)
 
     rp = sub.add_parser("replay", help="re-solve recorded requests with today's model (or --check the recording)")
     rp.add_argument("recordings", type=Path, nargs="+", help="MCAP files or folders of them")
-    rp.add_argument("--model", type=Path, default=None, help="ONNX policy (default: shipped)")
+    rp.add_argument("--model", action="append", default=[], metavar="[NAME=]MODEL",
+                    help="ONNX policy for every instrument, or NAME=MODEL for one (repeatable; default: the shipped "
+                         "model whose family covers each instrument's description)")
+    rp.add_argument("--instrument", default=None, metavar="DESCRIPTION",
+                    help="solve and check with this description (a file or a shipped one's name) instead of the "
+                         "recorded one")
     rp.add_argument("--check", action="store_true", help="verify the recording's own claims, without re-solving")
     rp.add_argument("--tol-q", type=float, default=1e-6, help="joint difference that still matches (default 1e-6)")
     rp.add_argument("--tol-position-mm", type=float, default=1e-6)
@@ -447,8 +529,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--targets", type=int, default=10_000, help="number of targets, half reachable (default 10000)")
     ev.add_argument("--seed", type=int, default=1, help="seed of targets and start configurations (default 1)")
     ev.add_argument("--out", type=Path, default=None, help="folder for eval.md, eval.json, eval_boxplot.png")
-    ev.add_argument("--model", type=Path, default=None, help="ONNX policy for solver 'policy' (default: shipped)")
-    ev.add_argument("--instrument", type=Path, default=None, help="instrument description JSON (default: shipped)")
+    ev.add_argument("--model", type=Path, default=None,
+                    help="ONNX policy for solver 'policy' (default: the shipped model whose family covers the "
+                         "instrument)")
+    ev.add_argument("--instrument", default=None, metavar="DESCRIPTION",
+                    help="instrument description: a JSON file or a shipped one's name (default: Table I)")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     ev.set_defaults(func=_cmd_eval)
 

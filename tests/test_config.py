@@ -62,8 +62,8 @@ def test_a_settings_file_sets_every_part_of_the_configuration_relative_to_its_fo
     config = ServiceConfig.from_file(_settings(tmp_path, EXAMPLE))
     left, right = config.instruments
     assert config.prefix == "clinic/ik" and config.viz == "final" and config.summary_seconds == 30.0
-    assert left == InstrumentSettings("left", None, True, 0.5, 1.0, (10.0, 0.0, 0.0, 0.0, 0.0))
-    assert right == InstrumentSettings("right", tmp_path / "models/right.onnx", near_orientation_deg=2.0)
+    assert left == InstrumentSettings("left", polish=True, near_position_mm=0.5, home_q=(10.0, 0.0, 0.0, 0.0, 0.0))
+    assert right == InstrumentSettings("right", model=tmp_path / "models/right.onnx", near_orientation_deg=2.0)
     assert config.zenoh == ZenohSettings("peer", ("tcp/0.0.0.0:7447",), (), None, False)
     assert config.recorder == RecorderConfig(Path("/data/recordings"), 64 * 1024 * 1024, 900.0, 0.5)
     # the JSON form is a settings file: the recordings keep it (metadata `configuration`), it reads back the same
@@ -96,12 +96,13 @@ def test_the_command_line_applies_on_top_of_the_settings_file(tmp_path, monkeypa
     monkeypatch.delenv("ZENOH_CONFIG", raising=False)
     path = _settings(tmp_path, EXAMPLE)
     assert _serve("--settings", str(path)) == ServiceConfig.from_file(path)
-    config = _serve("--settings", str(path), "--instrument", "right=other.onnx", "--instrument", "third",
+    config = _serve("--settings", str(path), "--instrument", "right=snake.json", "--model", "right=other.onnx",
+                    "--instrument", "third",
                     "--polish", "third", "--prefix", "endo/x", "--listen", "tcp/127.0.0.1:9", "--rotate-mb", "3",
                     "--rotate-minutes", "2", "--flush-seconds", "0.25", "--recordings", "rec", "--viz", "off",
                     "--summary-seconds", "5", "--home-q", "5", "0", "0", "0", "0", "--scout")
     right, third = config.instruments  # the instruments the command line names, each as the file has it
-    assert right == InstrumentSettings("right", Path("other.onnx"), near_orientation_deg=2.0,
+    assert right == InstrumentSettings("right", Path("snake.json"), Path("other.onnx"), near_orientation_deg=2.0,
                                        home_q=(5.0, 0.0, 0.0, 0.0, 0.0))
     assert third == InstrumentSettings("third", polish=True, home_q=(5.0, 0.0, 0.0, 0.0, 0.0))
     assert config.prefix == "endo/x" and config.viz == "off" and config.summary_seconds == 5.0
@@ -144,7 +145,7 @@ def test_the_training_commands_come_from_an_entry_point_of_the_training_package(
     from importlib.metadata import entry_points
 
     assert [ep.value for ep in entry_points(group=COMMANDS_GROUP)] == ["training.commands:add_commands"]
-    assert "{serve,client,health,warm-up,bench,replay,eval,train,export}" in _help(capsys)
+    assert "{serve,client,health,warm-up,model-info,bench,replay,eval,train,export}" in _help(capsys)
     assert "--resume" in _help(capsys, "train") and "--checkpoint" in _help(capsys, "export")
 
 
@@ -193,7 +194,9 @@ def test_the_service_serves_what_its_settings_file_says_and_records_it(tmp_path,
     with next(iter(svc.recordings.glob("*.mcap"))).open("rb") as f:
         meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}["endo_ik"]
     served = ServiceConfig.from_dict(json.loads(meta["configuration"]))
-    assert served.prefix == "clinic/ik" and served.instruments == ServiceConfig.from_file(path).instruments
+    # recorded as served: the home and speed bounds the instrument's description filled in
+    assert served.prefix == "clinic/ik"
+    assert served.instruments == tuple(i.resolved(instrument) for i in ServiceConfig.from_file(path).instruments)
     assert served.recorder.folder == svc.recordings and served.zenoh.listen == (f"tcp/127.0.0.1:{svc.port}",)
 
 
@@ -202,6 +205,6 @@ def test_the_readmes_settings_example_is_a_valid_settings_file(tmp_path):
     block = re.search(r"`endo-ik serve --settings FILE\.json`.*?```json\n(.*?)```", text, flags=re.S)
     assert block, "the README shows a settings file after `endo-ik serve --settings FILE.json`"
     config = ServiceConfig.from_file(_settings(tmp_path, json.loads(block.group(1))))
-    assert [i.name for i in config.instruments] == ["left", "right"]
+    assert [i.name for i in config.instruments] == ["left", "right", "snake"]
     assert config.instruments[0].polish and config.instruments[0].home_q == (10.0, 0.0, 0.0, 0.0, 0.0)
     assert config.recorder.folder == Path("/data/recordings")

@@ -65,15 +65,15 @@ def test_a_step_never_exceeds_the_step_size_nor_leaves_the_limits(config):
         env.step(np.random.default_rng().uniform(-3, 3, env.action_space.shape[0]))
         q1 = env.batch.q[0]
         assert np.all(np.abs(q1 - q0) <= eps + 1e-12)
-        assert env.batch.instrument.within_limits(q1)
+        assert env.batch.kin.instruments[0].within_limits(q1)  # the episode's own instrument's limits
 
 
 def test_episode_ends_when_on_goal_for_on_goal_num_steps(config):
     env = IKEnv(config)
     env.reset(seed=5)
     batch = env.batch
-    batch.target2base[0] = batch.instrument.fk(batch.q[0])  # put the target where the tip is
-    batch.m = measure(batch.instrument, batch.q, batch.target2base)
+    batch.target2base[0] = batch.kin.instruments[0].fk(batch.q[0])  # the target where the tip is (its own instrument)
+    batch.m = measure(batch.kin, batch.q, batch.target2base)
     for k in range(1, config.formulation.on_goal_num + 1):
         _, _, terminated, truncated, _ = env.step(np.zeros(env.action_space.shape[0]))
         assert terminated == (k == config.formulation.on_goal_num)

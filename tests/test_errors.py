@@ -57,13 +57,14 @@ def test_a_second_service_on_a_port_in_use_says_so_and_leaves_no_file(service, t
 
 def test_a_model_that_does_not_fit_the_instrument_says_which_and_why(tmp_path):
     description = json.loads((ROOT / "service" / "data" / "instrument.json").read_text())
-    description["tool_length"] = 9.0  # another instrument: the shipped model was not trained for it
+    description["tool_length"] = 9.0  # +27 %: outside the shipped model's family (±25 %)
     (tmp_path / "other.json").write_text(json.dumps(description))
     port = str(free_port())
     cases = [
-        (("--description", str(tmp_path / "other.json")), "trained for instrument"),
-        (("--instrument", f"left={tmp_path / 'missing.onnx'}"), "no such file"),
-        (("--instrument", f"left={ROOT / 'tests' / 'data' / 'fk_golden.json'}"), "onnxruntime cannot load it"),
+        (("--instrument", f"left={tmp_path / 'other.json'}"),
+         "tool_length = 9 mm is outside the model's range [5.3175, 8.8625] mm"),
+        (("--model", f"left={tmp_path / 'missing.onnx'}"), "no such file"),
+        (("--model", f"left={ROOT / 'tests' / 'data' / 'fk_golden.json'}"), "onnxruntime cannot load it"),
     ]
     for args, fragment in cases:
         out = endo_ik("serve", "--listen", f"tcp/127.0.0.1:{port}", "--recordings", str(tmp_path / "rec"), *args)

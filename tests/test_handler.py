@@ -40,7 +40,7 @@ from service.solvers.policy import PolicySolver
 from service.solvers.result import SolveResult, Tolerance, pose_errors
 
 INST = Instrument.default()
-SETTINGS = InstrumentSettings("left")
+SETTINGS = InstrumentSettings("left").resolved(INST)  # the handler's own: Table I's home and speed bounds
 TARGET_KEY, SOLVE_KEY = "endo/ik/left/target", "endo/ik/left/solve"
 RECORD_SCHEMAS = {"start": "record_start", "joints": "joint_command", "result": "ik_result",
                   "rejected": "record_rejected", "dropped": "record_dropped"}
@@ -476,12 +476,17 @@ def test_the_speed_bound_is_a_setting_of_the_instrument_read_from_the_settings_f
     (left,) = ServiceConfig.from_file(path).instruments
     assert left.max_joint_speed == (10.0, 1.5, 1.5, 1.5, 2.0) and left.joint_state_margin_s == 0.0
     assert ServiceConfig.from_dict(ServiceConfig(instruments=(left,)).to_dict()).instruments == (left,)
-    for bad, fragment in (({"max_joint_speed": [10, 1, 1, 1]}, "max_joint_speed: expected 5 finite numbers > 0"),
-                          ({"max_joint_speed": [10, 1, 0, 1, 1]}, "max_joint_speed"),
+    for bad, fragment in (({"max_joint_speed": [10, 1, 0, 1, 1]}, "max_joint_speed: expected finite numbers > 0"),
                           ({"max_joint_speed": [10, 1, float("nan"), 1, 1]}, "max_joint_speed"),
                           ({"joint_state_margin_s": -0.1}, "joint_state_margin_s: expected a finite number >= 0")):
         with pytest.raises(SettingsError, match=re.escape(fragment)):
             ServiceConfig.from_dict({"instruments": [{"name": "left", **bad}]})
+    # one value per joint: judged against the instrument's description, once it is known
+    raw = {"instruments": [{"name": "left", "max_joint_speed": [10, 1, 1, 1]}]}
+    (short,) = ServiceConfig.from_dict(raw).instruments
+    with pytest.raises(SettingsError, match=re.escape("max_joint_speed: expected 5 values, one per joint")):
+        short.resolved(INST)
+    assert InstrumentSettings("left").resolved(INST).max_joint_speed == (50.0, 6.0, 6.0, 6.0, 6.0)
 
 
 # -- conflation and counting -------------------------------------------------------------------------

@@ -51,6 +51,12 @@ SKIPPED = {
     "endo-ik eval --solvers policy,gn,dls --targets 10000 --seed 1 --out results/eval":
         "about a minute of measurement (tests/test_evaluate.py runs the protocol on a few targets)",
     "endo-ik bench all --out results/bench": "minutes of measurement (tests/test_bench.py runs it small)",
+    "endo-ik serve --instrument left=left-recalibrated.json":
+        "a second service in the foreground (tests/test_instruments.py serves recalibrated descriptions)",
+    "endo-ik train --config shipped --instrument service/data/snake6.json --name snake6 --export my_snake6.onnx":
+        "training, minutes (the model card has its output; tests/test_training.py trains small runs)",
+    "endo-ik serve --instrument left --instrument snake=snake-6dof":
+        "a second service in the foreground (tests/test_instruments.py serves both)",
     "endo-ik train --config shipped --out runs --export service/data/policy.onnx": "training, minutes",
     "endo-ik train --config paper --out runs": "training, minutes",
     "endo-ik train --config shipped --resume": "training, minutes (and an interrupted run to resume)",
@@ -78,6 +84,9 @@ EXPECTED: dict[str, tuple[int, tuple[str, ...]]] = {
     "endo-ik replay recordings/regression/session.mcap --model tests/data/early_policy.onnx --json diff.json":
         (1, ("| changed |", "REGRESSION")),
     "endo-ik replay --check recordings/": (0, ("0 problems", "OK: everything matches")),
+    "endo-ik model-info service/data/policy.onnx": (0, ("serves the family around 'i2snake-5dof'",
+                                                        "lengths ±25%, limits ±25%, θ ±0.02 rad",
+                                                        "joints[2].a                  9.2025 … 15.3375 mm")),
     "endo-ik replay --export-foxglove viz.mcap recordings/regression/session.mcap":
         (0, ("wrote viz.mcap", "viewer messages")),
 }
@@ -221,6 +230,17 @@ def test_the_readmes_in_process_python_runs(tmp_path):
     out = subprocess.run([sys.executable, "-c", block], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("reached ")
+
+
+def test_the_readmes_recalibration_example_is_served_by_the_shipped_model(tmp_path):
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+    block = next(b for b in blocks if "Instrument.from_file" in b)
+    out = subprocess.run([sys.executable, "-c", block], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    from service.solvers.onnx_policy import model_info, shipped_model_path
+
+    assert out.stdout.split() == ["reached", model_info(shipped_model_path()).model_id, "left-recalibrated"]
+    assert (tmp_path / "left-recalibrated.json").is_file()
 
 
 def test_make_serve_installs_what_the_service_needs_and_make_test_what_the_tests_need():

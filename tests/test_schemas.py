@@ -13,6 +13,7 @@ import json
 import re
 import shutil
 import subprocess
+from collections.abc import Callable
 from pathlib import Path
 
 import msgpack
@@ -25,6 +26,8 @@ from service.edge.wire import SCHEMA_NAMES
 ROOT = Path(__file__).parents[1]
 AJV = ROOT / "scripts" / "ajv"
 REGRESSION = ROOT / "recordings" / "regression" / "session.mcap"
+FILE_SCHEMAS = ("instrument",)  # schemas of files the service reads, not of wire messages (SCHEMA_NAMES)
+DESCRIPTIONS = [ROOT / "service" / "data" / "instrument.json", ROOT / "service" / "data" / "snake6.json"]
 
 
 def ajv(schema_dir: Path, messages: list | None = None, tmp: Path | None = None) -> subprocess.CompletedProcess:
@@ -42,7 +45,43 @@ def ajv(schema_dir: Path, messages: list | None = None, tmp: Path | None = None)
 def test_every_schema_compiles_in_ajvs_strict_mode_and_its_examples_validate():
     out = ajv(ROOT / "schemas")
     assert out.returncode == 0, out.stdout + out.stderr
-    assert f"{len(SCHEMA_NAMES)} schemas compiled" in out.stdout and "0 problems" in out.stdout
+    assert f"{len(SCHEMA_NAMES) + len(FILE_SCHEMAS)} schemas compiled" in out.stdout and "0 problems" in out.stdout
+    on_disk = {p.name.removesuffix(".schema.json") for p in (ROOT / "schemas").glob("*.schema.json")}
+    assert on_disk == {*SCHEMA_NAMES, *FILE_SCHEMAS}
+
+
+def _bad(edit: Callable[[dict], object]) -> dict:
+    """The Table I description with ``edit`` made to it."""
+    raw: dict = json.loads(DESCRIPTIONS[0].read_text())
+    edit(raw)
+    return raw
+
+
+# bad descriptions of the Table I file (joints[1..3] rolling, joints[4] revolute) and what Ajv says of each
+BAD_DESCRIPTIONS = [
+    (lambda r: r["joints"][1].update(rolling_radius=0.0), "data/joints/1/rolling_radius must be > 0"),
+    (lambda r: r["joints"][3].pop("rolling_radius"), "data/joints/3 must have required property 'rolling_radius'"),
+    (lambda r: r["joints"][4].update(rolling_radius=2.85), "data/joints/4/rolling_radius must be equal to constant"),
+    (lambda r: r["joints"][1].update(type="spherical"), "data/joints/1/type must be equal to one of the allowed"),
+    (lambda r: r["joints"][4].update(upper=3.2), "data/joints/4/upper must be <= 3.141592653589793"),
+    (lambda r: r.update(joints=r["joints"] * 2), "data/joints must NOT have more than 8 items"),
+    (lambda r: r.update(tool_length=-1.0), "data/tool_length must be >= 0"),
+    (lambda r: r.update(provenance={"date": 20261216}), "data/provenance/date must be string"),
+    (lambda r: r.update(colour="red"), "data must NOT have additional properties"),
+]
+
+
+def test_the_shipped_instrument_descriptions_validate_and_bad_ones_do_not(tmp_path):
+    """The description files, read by Ajv too: the shipped ones are valid, each bad one refused for its fault."""
+    shipped = [["instrument", json.loads(p.read_text())] for p in DESCRIPTIONS]
+    bad = [["instrument", _bad(edit)] for edit, _ in BAD_DESCRIPTIONS]
+    out = ajv(ROOT / "schemas", shipped + bad, tmp_path)
+    assert out.returncode == 1, out.stdout + out.stderr
+    problems = [line for line in out.stdout.splitlines() if line.startswith("message ")]
+    assert len(problems) == len(bad), out.stdout
+    for k, (line, (_, fragment)) in enumerate(zip(problems, BAD_DESCRIPTIONS, strict=True), start=len(shipped)):
+        assert line.startswith(f"message {k} (instrument): ") and fragment in line, line
+    assert f"{len(shipped) + len(bad)} messages; {len(bad)} problems" in out.stdout
 
 
 def _recorded_messages(path: Path) -> list[tuple[str, object]]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from dataclasses import replace
@@ -16,6 +17,7 @@ from stable_baselines3 import PPO
 
 from service.cli import main
 from service.core.description import load_description
+from service.core.family import InstrumentFamily, Spread
 from service.core.kinematics import Instrument
 from service.solvers.onnx_policy import ModelMismatchError, OnnxPolicy
 from service.solvers.policy import PolicySolver
@@ -75,14 +77,31 @@ def test_exported_model_has_dynamic_batch_and_metadata(run):
     assert np.all(np.abs(policy(np.random.default_rng(0).normal(size=(100, size)).astype(np.float32))) <= 1.0)
 
 
-def test_loader_refuses_a_model_made_for_another_instrument(run, tmp_path):
+def test_the_exported_model_carries_the_family_it_was_trained_over(run):
+    graph = onnx.load(str(run.parent / "tiny.onnx"))
+    meta = {p.key: p.value for p in graph.metadata_props}
+    family = InstrumentFamily.from_json(meta["endo_ik.family"])
+    assert family == load_config(run / "config.json").instrument.family()
+    assert family.spread == Spread(lengths=0.25, limits=0.25, theta_rad=0.02)  # the shipped preset's
+    assert family.ranges["joints[2].a"] == pytest.approx((12.27 * 0.75, 12.27 * 1.25))
+    # the run folder holds the description itself, whatever file named it
+    assert json.loads((run / "config.json").read_text())["instrument"]["description"]["name"] == "i2snake-5dof"
+
+
+def test_loader_refuses_an_instrument_outside_the_models_family(run, tmp_path):
     raw = json.loads(Path("service/data/instrument.json").read_text())
-    raw["joints"][2]["a"] = 13.0
+    raw["joints"][2]["a"] = 13.0  # inside: +6 %
+    inside = tmp_path / "inside.json"
+    inside.write_text(json.dumps(raw))
+    assert OnnxPolicy.load(run.parent / "tiny.onnx", Instrument.from_file(inside))
+    raw["joints"][2]["a"] = 16.0  # outside: +30 %
     other = tmp_path / "other.json"
     other.write_text(json.dumps(raw))
-    with pytest.raises(ModelMismatchError, match="trained for instrument"):
+    message = "joints[2].a = 16 mm is outside the model's range [9.2025, 15.3375] mm"
+    with pytest.raises(ModelMismatchError, match=re.escape(message)) as err:
         OnnxPolicy.load(run.parent / "tiny.onnx", Instrument.from_file(other))
-    with pytest.raises(ModelMismatchError, match="trained for instrument"):
+    assert err.value.parameter == "joints[2].a"
+    with pytest.raises(ModelMismatchError, match=re.escape(message)):
         PolicySolver.load(run.parent / "tiny.onnx", instrument=Instrument.from_file(other))
 
 

@@ -23,6 +23,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--config", default="shipped", help="config JSON, or a preset name: shipped, paper")
     tr.add_argument("--out", type=Path, default=Path("runs"), help="runs folder (default runs/)")
     tr.add_argument("--name", default=None, help="run name (default: the config's)")
+    tr.add_argument("--instrument", type=Path, default=None, metavar="FILE",
+                    help="instrument description JSON to train for (default: the config's, else the shipped one); "
+                         "the config's spread makes the family around it")
     tr.add_argument("--timesteps", type=int, default=None, help="override total_timesteps")
     tr.add_argument("--seed", type=int, default=None, help="override the seed")
     tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -60,6 +63,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         config = with_overrides(load_config(args.config), args.set)
     except (OSError, ValueError) as err:  # no such file or preset, not JSON, an unknown key
         return _fail("train", str(err))
+    if args.instrument is not None:
+        config = replace(config, instrument=replace(config.instrument, description=str(args.instrument)))
+        try:
+            config.instrument.load()
+        except (OSError, ValueError) as err:  # no such file, not JSON, a field the format refuses
+            return _fail("train", f"--instrument {args.instrument}: {err}")
     if args.timesteps is not None:
         config = replace(config, total_timesteps=args.timesteps)
     if args.name is not None:

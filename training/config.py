@@ -8,10 +8,12 @@ the defaults below; unknown keys are refused.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from service.core.description import InstrumentDescription, load_description, parse_description
+from service.core.family import InstrumentFamily, Spread
 from service.core.formulation import Formulation
 
 CONFIG_DIR = Path(__file__).parent / "configs"
@@ -91,6 +93,32 @@ class PPOConfig:
 
 
 @dataclass(frozen=True)
+class InstrumentConfig:
+    """The instruments a run trains over: a description and the family around it.
+
+    :param description: a description file's path, the description itself (an object, as a run's
+        ``config.json`` holds it), or ``None`` for the shipped one (Table I).
+    :param spread: the family around it (:class:`service.core.family.Spread`); every episode draws an
+        instrument from it. Zeros: the description alone.
+    """
+
+    description: str | dict[str, Any] | None = None
+    spread: Spread = field(default_factory=Spread)
+
+    def load(self) -> InstrumentDescription:
+        """The description.
+
+        :raises ValueError: naming the field for a description that is not valid; :raises OSError: no such file.
+        """
+        if self.description is None or isinstance(self.description, str):
+            return load_description(self.description)
+        return parse_description(self.description)
+
+    def family(self) -> InstrumentFamily:
+        return InstrumentFamily.around(self.load(), self.spread)
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """One training run.
 
@@ -106,6 +134,7 @@ class TrainConfig:
     n_envs: int = 64
     seed: int = 0
     checkpoint_every: int = 500_000
+    instrument: InstrumentConfig = field(default_factory=InstrumentConfig)
     formulation: Formulation = field(default_factory=Formulation)
     reward: RewardConfig = field(default_factory=RewardConfig)
     targets: TargetConfig = field(default_factory=TargetConfig)
@@ -117,6 +146,11 @@ class TrainConfig:
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
+
+    def with_description_inline(self) -> TrainConfig:
+        """This config with its instrument's description written out (a run folder is then self-contained)."""
+        inline = InstrumentConfig(self.instrument.load().to_dict(), self.instrument.spread)
+        return replace(self, instrument=inline)
 
 
 def _build(cls: Any, raw: dict[str, Any], where: str) -> Any:

@@ -5,7 +5,10 @@ on :mod:`service.formulation` (the observation and step the service uses).
 
 **Spec.**
 
-- *State*: joint vector q (5): insertion mm, then four rotational joints rad.
+- *Instrument*: drawn at every reset from the run's family (``instrument`` in the config,
+  :class:`service.core.family.InstrumentFamily`): each environment has its own, a row of an
+  :class:`service.core.instrument_batch.InstrumentBatch`.
+- *State*: joint vector q (J): insertion mm, then the rotational joints rad (Table I: 5).
 - *Target*: a 4×4 tip pose ``fk(q_t)``, ``q_t`` uniform inside the limits; with probability
   ``targets.unreachable_fraction`` ``q_t`` is first scaled by a factor uniform in
   ``[1, targets.unreachable_scale_max]`` (mostly unreachable: the policy learns a best effort).
@@ -32,7 +35,9 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
+from service.core.family import InstrumentFamily
 from service.core.formulation import Measurement, measure, observe, relative_error, step, update_on_goal
+from service.core.instrument_batch import InstrumentBatch
 from service.core.kinematics import Array, Instrument
 from training.best_effort import best_relative_error
 from training.config import TrainConfig
@@ -46,8 +51,13 @@ class EnvBatch:
     render_mode = None  # asked for by SB3's VecEnv; nothing renders
 
     def __init__(self, config: TrainConfig, n: int, instrument: Instrument | None = None) -> None:
+        """``instrument``: the nominal instrument instead of the config's (the family's spread kept)."""
         self.config, self.n = config, n
-        self.instrument = instrument or Instrument.default()
+        self.family = (InstrumentFamily.around(instrument.description, config.instrument.spread) if instrument
+                       else config.instrument.family())
+        self.instrument = instrument or Instrument(self.family.nominal)
+        self.randomized = any(lo != hi for lo, hi in self.family.ranges.values())
+        self.kin = InstrumentBatch([self.instrument] * n)
         self.form = config.formulation
         level = config.curriculum.levels[0]
         self.goal_size_mm, self.goal_rot_deg = float(level[0]), float(level[1])
@@ -58,7 +68,7 @@ class EnvBatch:
         self.reachable = np.ones(n, dtype=bool)
         self.on_goal_count = np.zeros(n, dtype=np.int64)
         self.steps = np.zeros(n, dtype=np.int64)
-        self.m: Measurement = measure(self.instrument, self.q, self.target2base)
+        self.m: Measurement = measure(self.kin, self.q, self.target2base)
         self.rho = np.ones(n)
         self.rho_best = np.zeros(n)  # best achievable relative error, 0 for a reachable target
         self._rotational = np.array([t != "prismatic" for t in self.instrument.joint_types])
@@ -75,10 +85,13 @@ class EnvBatch:
         return np.maximum(rho, self.config.reward.progress_floor)
 
     def reset(self, indices: Sequence[int] | np.ndarray) -> None:
-        inst, tc = self.instrument, self.config.targets
+        tc = self.config.targets
         idx = np.asarray(indices, dtype=np.int64)
         for i in idx:
             rng = self.rngs[i]
+            if self.randomized:
+                self.kin.set(int(i), Instrument(self.family.sample(rng)))
+            inst = self.kin.instruments[i]
             q_target = inst.random_q(rng)
             unreachable = rng.random() < tc.unreachable_fraction
             if unreachable:
@@ -94,15 +107,15 @@ class EnvBatch:
                 )
         self.on_goal_count[idx] = 0
         self.steps[idx] = 0
-        self.m = measure(inst, self.q, self.target2base)
+        self.m = measure(self.kin, self.q, self.target2base)
         self.rho = self._rho(self.m)
 
     def observations(self) -> Array:
-        return observe(self.form, self.instrument, self.q, self.m, self.goal_size_mm, self.goal_rot_deg)
+        return observe(self.form, self.kin, self.q, self.m, self.goal_size_mm, self.goal_rot_deg)
 
     def step(self, actions: Array) -> tuple[Array, np.ndarray, np.ndarray, dict[str, Array]]:
         """Advance every environment one step: rewards, terminated, truncated ``(n,)`` and reward terms."""
-        inst, rc = self.instrument, self.config.reward
+        inst, rc = self.kin, self.config.reward
         q_new = step(self.form, inst, self.q, actions, self.m)
         m = measure(inst, q_new, self.target2base)
         self.on_goal_count = update_on_goal(self.on_goal_count, m.on_goal(self.goal_size_mm, self.goal_rot_deg))

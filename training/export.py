@@ -81,7 +81,8 @@ def export(model_zip: Path, out: Path, run_dir: Path | None = None, parity_n: in
     model = PPO.load(model_zip, device="cpu")
     level = summary.get("tolerance") or list(config.curriculum.levels[-1])
     formulation: Formulation = config.formulation.with_tolerance(float(level[0]), float(level[1]))
-    instrument = Instrument.default()
+    family = config.instrument.family()
+    instrument = Instrument(family.nominal)
     actor = DeterministicActor(model).eval()
     dim = config.formulation.observation_width(instrument)
     with tempfile.TemporaryDirectory() as tmp, torch.no_grad():
@@ -98,6 +99,7 @@ def export(model_zip: Path, out: Path, run_dir: Path | None = None, parity_n: in
     meta = {
         "endo_ik.instrument_sha256": instrument.description.sha256,
         "endo_ik.instrument": instrument.description.canonical_json(),
+        "endo_ik.family": family.to_json(),
         "endo_ik.formulation_version": FORMULATION_VERSION,
         "endo_ik.formulation": formulation.to_json(),
         "endo_ik.train_config": config.to_json(),

@@ -158,6 +158,7 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
     checkpoint = latest_checkpoint(ckpt_dir) if resume else None
     if resume and checkpoint is None:  # refused before anything is written
         raise NoCheckpoint(f"resume: no checkpoint in {ckpt_dir}")
+    config = config.with_description_inline()  # the run folder says which instrument, whatever file named it
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
     env = BatchedIKEnv(config)

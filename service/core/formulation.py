@@ -71,6 +71,7 @@ from typing import Any, Literal
 import numpy as np
 
 from service.core import libm
+from service.core.instrument_batch import InstrumentBatch, kernel_chains
 from service.core.kernels import (
     OBS_DESCENT,
     OBS_PAPER,
@@ -94,13 +95,13 @@ from service.core.kernels import (
     T_SHOWN_SCALE_DEG,
     T_SHOWN_SCALE_MM,
     T_SIZE,
-    chain_array,
 )
 from service.core.kinematics import Array, Instrument, pose_error
 from service.core.loop_kernels import descent_batch
 
 FORMULATION_VERSION = "endo-ik-formulation/1"
 ObservationKind = Literal["paper", "scaled", "descent"]
+Kinematics = Instrument | InstrumentBatch  # one instrument, or one per row (the training environments)
 
 
 def _observation_width(kind: str, dof: int) -> int:
@@ -205,7 +206,7 @@ class Formulation:
         return cls(**raw)
 
 
-def step_sizes(formulation: Formulation, instrument: Instrument) -> Array:
+def step_sizes(formulation: Formulation, instrument: Kinematics) -> Array:
     """Largest step per joint ``(J,)``: mm for the prismatic joint, rad for the others."""
     return np.array([
         formulation.trans_step_size_mm if kind == "prismatic" else formulation.step_size_rad
@@ -213,7 +214,7 @@ def step_sizes(formulation: Formulation, instrument: Instrument) -> Array:
     ])
 
 
-def step_params(formulation: Formulation, instrument: Instrument) -> Array:
+def step_params(formulation: Formulation, instrument: Kinematics) -> Array:
     """The formulation's step and observation for the compiled kernels, ``(P_STEP + J,)`` float64, laid out
     by :mod:`service.core.kernels`' ``P_*`` indices (the step sizes of :func:`step_sizes` last)."""
     f = formulation
@@ -242,13 +243,13 @@ def tolerance_array(formulation: Formulation, position_mm: float, orientation_de
     return tols
 
 
-def descent_features(instrument: Instrument, formulation: Formulation, q: Array, error: Array, s_p: Array,
+def descent_features(instrument: Kinematics, formulation: Formulation, q: Array, error: Array, s_p: Array,
                      s_r: Array) -> Array:
     """The ``descent`` observation's last ``J + 1`` floats, then the cancellation σ, ``(N, J + 2)``, for ``q``
     ``(N, J)`` and its pose error ``(N, 6)``, with the error scales ``s_p``, ``s_r`` ``(N,)`` (mm, deg;
     :func:`error_scales`)."""
     return descent_batch(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(error, dtype=np.float64),
-                         chain_array(instrument), step_params(formulation, instrument),
+                         kernel_chains(instrument), step_params(formulation, instrument),
                          np.ascontiguousarray(s_p, dtype=np.float64), np.ascontiguousarray(s_r, dtype=np.float64))
 
 
@@ -270,14 +271,14 @@ class Measurement:
         return (self.position_mm <= goal_size_mm) & (self.orientation_deg <= goal_rot_deg)
 
 
-def measure(instrument: Instrument, q: Array, target2base: Array) -> Measurement:
+def measure(instrument: Kinematics, q: Array, target2base: Array) -> Measurement:
     """Pose errors of ``q`` ``(N, J)`` against ``target2base`` ``(N, 4, 4)`` (or one ``(4, 4)`` for all)."""
     error = pose_error(instrument.fk_batch(q), target2base)
     return Measurement(error, np.linalg.norm(error[:, :3], axis=1), np.degrees(np.linalg.norm(error[:, 3:], axis=1)))
 
 
 def observe(
-    formulation: Formulation, instrument: Instrument, q: Array, m: Measurement,
+    formulation: Formulation, instrument: Kinematics, q: Array, m: Measurement,
     goal_size_mm: Array | float | None = None, goal_rot_deg: Array | float | None = None,
 ) -> Array:
     """The policy's observation ``(N, observation_width)`` as float32 (see the module docstring).
@@ -299,7 +300,7 @@ def observe(
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 
-def _scaled_observation(instrument: Instrument, q: Array, m: Measurement, on_goal: Array, tol_p: Array,
+def _scaled_observation(instrument: Kinematics, q: Array, m: Measurement, on_goal: Array, tol_p: Array,
                         tol_r: Array) -> Array:
     """The 16 floats of the ``scaled`` observation, float64."""
     q_unit = 2.0 * (q - instrument.lower) / (instrument.upper - instrument.lower) - 1.0
@@ -327,7 +328,7 @@ def step_scale(formulation: Formulation, m: Measurement) -> Array:
     return np.minimum(ratio, 1.0)
 
 
-def cancellation(formulation: Formulation, instrument: Instrument, q: Array, m: Measurement) -> Array:
+def cancellation(formulation: Formulation, instrument: Kinematics, q: Array, m: Measurement) -> Array:
     """``σ = ‖∇ρ‖ / (‖∇ρ_p‖ + ‖∇ρ_r‖)`` ``(N,)`` in [0, 1], in action space at the formulation's tolerance:
     how much of what the position and the orientation error each ask for survives their sum (a joint at
     a limit that the sum would push out held). 1 where both fall together; 0 at a trade-off optimum."""
@@ -337,7 +338,7 @@ def cancellation(formulation: Formulation, instrument: Instrument, q: Array, m: 
     return features[:, instrument.dof + 1]
 
 
-def step(formulation: Formulation, instrument: Instrument, q: Array, action: Array, m: Measurement) -> Array:
+def step(formulation: Formulation, instrument: Kinematics, q: Array, action: Array, m: Measurement) -> Array:
     """The next configuration ``(N, J)``: ``clamp(q + clip(a, -1, 1)·ε·s)``; never outside the limits.
 
     A non-finite action component moves nothing (it is treated as 0), so no command can become NaN.

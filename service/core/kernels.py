@@ -246,3 +246,15 @@ def errors_of(q: Array, target: Array, chain: Array) -> tuple[float, float]:
     """Position error (mm) and orientation error (deg) of ``q`` (J,) against ``target`` (4, 4), compiled
     (the numpy definition: :func:`service.solvers.result.pose_errors`, the same numbers)."""
     return measure_pose(q, target, chain, np.empty(6), np.empty((4, 4)), np.empty((q.shape[0], 4, 4)))
+
+
+@njit(cache=True, fastmath=False)
+def fk_rows(Q: Array, chains: Array) -> Array:
+    """Tip poses ``(N, 4, 4)`` of ``Q`` ``(N, J)``, row ``r`` on instrument ``chains[r]`` (``chains``
+    ``(N, C_ROWS, J)``, or ``(1, C_ROWS, J)`` for all rows): :func:`fk_frames` per row."""
+    n, dof = Q.shape
+    tips = np.empty((n, 4, 4))
+    frames = np.empty((dof, 4, 4))
+    for r in range(n):
+        fk_frames(Q[r].copy(), chains[r if chains.shape[0] > 1 else 0], tips[r], frames)
+    return tips

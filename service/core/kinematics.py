@@ -167,7 +167,7 @@ class Instrument:
         return before, current @ c.tool
 
     def fk(self, q: Array) -> Array:
-        """Tip pose ``tip2base``: ``(5,) -> (4, 4)``, batched ``(N, 5) -> (N, 4, 4)``.
+        """Tip pose ``tip2base``: ``(J,) -> (4, 4)``, batched ``(N, J) -> (N, 4, 4)``.
 
         :raises ValueError: on a wrong shape or a non-finite value.
         """
@@ -176,7 +176,7 @@ class Instrument:
         return tips[0] if q.ndim == 1 else tips
 
     def link_frames(self, q: Array) -> Array:
-        """Frame of every link after its joint, then the tip: ``(5,) -> (6, 4, 4)``, ``link_j2base``.
+        """Frame of every link after its joint, then the tip: ``(J,) -> (J + 1, 4, 4)``, ``link_j2base``.
 
         For viewers (Foxglove's 3D panel draws the chain from these).
         """
@@ -190,7 +190,7 @@ class Instrument:
         return self._frames(q)[1]
 
     def jacobian(self, q: Array) -> Array:
-        """Geometric Jacobian of the tip in the base frame: ``(5,) -> (6, 5)``, ``(N, 5) -> (N, 6, 5)``.
+        """Geometric Jacobian of the tip in the base frame: ``(J,) -> (6, J)``, ``(N, J) -> (N, 6, J)``.
 
         Rows 0-2 are the tip's linear velocity (mm per unit of q: mm/mm or mm/rad), rows 3-5 its
         angular velocity (rad per unit of q). A rolling joint turns about the same axis at two
@@ -233,7 +233,7 @@ class Instrument:
         return bool(result) if result.ndim == 0 else result
 
     def random_q(self, rng: np.random.Generator, n: int | None = None) -> Array:
-        """Uniform joint vectors inside the limits: ``(5,)`` or ``(n, 5)``."""
+        """Uniform joint vectors inside the limits: ``(J,)`` or ``(n, J)``."""
         size = (self.dof,) if n is None else (n, self.dof)
         return rng.uniform(self.lower, self.upper, size=size)
 

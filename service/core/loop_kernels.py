@@ -133,14 +133,16 @@ def _descent(q: Array, e: Array, J: Array, chain: Array, params: Array, s_p: flo
 
 
 @njit(cache=True, fastmath=False)
-def descent_batch(Q: Array, E: Array, chain: Array, params: Array, s_p: Array, s_r: Array) -> Array:
+def descent_batch(Q: Array, E: Array, chains: Array, params: Array, s_p: Array, s_r: Array) -> Array:
     """:func:`_descent` of each row of ``Q`` ``(N, J)`` with its pose error ``E`` ``(N, 6)`` and the error
-    scales ``s_p``, ``s_r`` ``(N,)`` (mm, deg): ``(N, J + 2)``."""
+    scales ``s_p``, ``s_r`` ``(N,)`` (mm, deg): ``(N, J + 2)``; row ``r`` on instrument ``chains[r]``
+    (``chains`` ``(N, C_ROWS, J)``, or ``(1, C_ROWS, J)`` for all rows)."""
     n, dof = Q.shape
     out = np.empty((n, dof + 2))
     tip = np.empty((4, 4))
     frames = np.empty((dof, 4, 4))
     for r in range(n):
+        chain = chains[r if chains.shape[0] > 1 else 0]
         q = Q[r].copy()
         fk_frames(q, chain, tip, frames)
         J = jacobian(q, tip, frames, chain)

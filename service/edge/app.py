@@ -16,11 +16,13 @@ import re
 import signal
 import threading
 import time
+from dataclasses import replace
 from importlib.metadata import PackageNotFoundError, version
 
 import numpy as np
 import zenoh
 
+from service.core.description import resolve_description
 from service.core.kinematics import Instrument
 from service.edge.config import InstrumentSettings, ServiceConfig, SettingsError
 from service.edge.foxglove import LiveViz
@@ -46,11 +48,12 @@ def _metadata(config: ServiceConfig, solvers: dict[str, PolicySolver]) -> dict[s
     first = next(iter(solvers.values()))
     meta = {
         "service_version": service_version(),
-        "instrument_description": first.instrument.description.canonical_json(),
+        "instrument_description": first.instrument.description.canonical_json(),  # the first one's, as before
         "instrument_sha256": first.instrument.description.sha256,
         "configuration": json.dumps(config.to_dict(), sort_keys=True),  # a settings file (endo-ik serve --settings)
     }
     for name, solver in solvers.items():
+        meta[f"instrument_description.{name}"] = solver.instrument.description.canonical_json()
         meta[f"model.{name}"] = solver.model_id
         meta[f"formulation.{name}"] = solver.formulation.to_json()
         sha = getattr(solver.policy, "info", None)
@@ -59,19 +62,18 @@ def _metadata(config: ServiceConfig, solvers: dict[str, PolicySolver]) -> dict[s
     return meta
 
 
-def load_instrument(config: ServiceConfig) -> Instrument:
-    """The configuration's instrument, with each instrument's ``home_q`` checked against it.
+def load_instrument(settings: InstrumentSettings) -> tuple[Instrument, InstrumentSettings]:
+    """One served instrument's kinematics from its description, and its settings resolved against it
+    (:meth:`~service.edge.config.InstrumentSettings.resolved`: ``home_q``, ``max_joint_speed``).
 
-    :raises SettingsError: for a ``home_q`` of the wrong length or outside the joint limits.
+    :raises SettingsError: naming the instrument, for a description that cannot be read or is not valid, or a
+        ``home_q`` / ``max_joint_speed`` that does not fit it.
     """
-    instrument = (Instrument.from_file(config.instrument_description) if config.instrument_description
-                  else Instrument.default())
-    for settings in config.instruments:
-        q = np.array(settings.home_q, dtype=np.float64)
-        if q.shape != (instrument.dof,) or not instrument.within_limits(q):
-            raise SettingsError(f"instrument {settings.name!r}: home_q: expected {instrument.dof} joint values "
-                                f"inside the limits (mm, then rad), got {list(settings.home_q)}")
-    return instrument
+    try:
+        instrument = Instrument.from_file(resolve_description(settings.description))
+    except (OSError, ValueError) as err:
+        raise SettingsError(f"instrument {settings.name!r}: {err}") from None
+    return instrument, settings.resolved(instrument)
 
 
 def zenoh_error_text(err: BaseException) -> str:
@@ -95,13 +97,14 @@ def load_solver(settings: InstrumentSettings, instrument: Instrument) -> PolicyS
 def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
     """Run until ``stop`` is set (or SIGINT/SIGTERM in the main thread); returns the exit code.
 
-    :raises SettingsError: before anything starts, for settings the instrument refuses (:func:`load_instrument`)
+    :raises SettingsError: before anything starts, for a description or settings it refuses (:func:`load_instrument`)
         or a Zenoh configuration Zenoh refuses (its file missing or malformed, say), a model that cannot be served
         (:func:`load_solver`), a Zenoh session that cannot open (a port in use), or a recordings folder that cannot
         be written; none of them leaves a file behind.
     """
     stop = stop or threading.Event()
-    instrument = load_instrument(config)
+    loaded = {i.name: load_instrument(i) for i in config.instruments}
+    config = replace(config, instruments=tuple(settings for _, settings in loaded.values()))
     init_log()
     try:
         zenoh_config = config.zenoh.build()
@@ -111,9 +114,10 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
-    solvers = {i.name: load_solver(i, instrument) for i in config.instruments}
-    for solver in solvers.values():  # compile (or load the compiled) kernels before anyone waits on them
-        solver.solve(instrument.fk(np.zeros(instrument.dof)), np.zeros(instrument.dof))
+    solvers = {name: load_solver(settings, instrument) for name, (instrument, settings) in loaded.items()}
+    for name, solver in solvers.items():  # compile (or load the compiled) kernels before anyone waits on them
+        home = np.array(loaded[name][1].home_q)
+        solver.solve(solver.instrument.fk(home), home)
     try:  # before the recorder: a start that fails here (a port in use) leaves no file behind
         session = zenoh.open(zenoh_config)
     except zenoh.ZError as err:

@@ -18,18 +18,21 @@ import math
 import os
 import types
 import typing
-from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
+from service.core.kinematics import Instrument
 from service.edge.identity import default_runtime_file
 from service.edge.zenoh_config import MODES, client_config, zenoh_config
 
 DEFAULT_PREFIX = "endo/ik"
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_INSTRUMENT = "left"
+PRISMATIC_SPEED = 50.0  # mm/s: how fast a joint state may say a prismatic joint moved (max_joint_speed's default)
+ROTATIONAL_SPEED = 6.0  # rad/s: the same for a rotational joint
 DEFAULT_RECORDINGS = Path("recordings")
 RECORDINGS_ENV = "ENDO_IK_RECORDINGS"  # the recordings folder when neither the file nor --recordings names one
 ZENOH_CONFIG_ENV = "ZENOH_CONFIG"  # Zenoh's own convention: its JSON5 file, when none is named
@@ -115,12 +118,17 @@ class RecorderConfig:
 class InstrumentSettings:
     """An instrument to serve.
 
-    :param name: instrument id in the keys. :param model: its ONNX policy (``None``: the shipped one).
+    :param name: instrument id in the keys.
+    :param description: its description file, or the name of a shipped one (``i2snake-5dof``, ``snake-6dof``);
+        ``None``: Table I (:func:`service.core.description.resolve_description`).
+    :param model: its ONNX policy (``None``: the shipped model whose family covers the description).
     :param polish: polish its reached solves and best efforts (the opt-in polish).
     :param near_position_mm, near_orientation_deg: a target this close to the current tip is commanded
         as its final q only (else the path's steps, then the final one).
-    :param home_q: the configuration assumed commanded before the first request (mm, then rad).
-    :param max_joint_speed: how fast each joint can move, mm/s for the prismatic q1, rad/s for the others:
+    :param home_q: the configuration assumed commanded before the first request (mm, then rad); empty:
+        every joint at 0 held inside its limits (the straight instrument).
+    :param max_joint_speed: how fast each joint can move, mm/s for a prismatic joint, rad/s for the others
+        (empty: :data:`PRISMATIC_SPEED` and :data:`ROTATIONAL_SPEED` per joint):
         a joint state that moved farther than this allows since the previous accepted one (or, for the
         first, since the start, from the last commanded q) is refused, not used as a start.
     :param joint_state_margin_s: added to the elapsed time of that bound (two states measured apart may
@@ -128,12 +136,13 @@ class InstrumentSettings:
     """
 
     name: str
+    description: Path | None = None
     model: Path | None = None
     polish: bool = False
     near_position_mm: float = 1.0
     near_orientation_deg: float = 1.0
-    home_q: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
-    max_joint_speed: tuple[float, ...] = (50.0, 6.0, 6.0, 6.0, 6.0)
+    home_q: tuple[float, ...] = ()
+    max_joint_speed: tuple[float, ...] = ()
     joint_state_margin_s: float = 0.02
 
     def __post_init__(self) -> None:
@@ -144,28 +153,50 @@ class InstrumentSettings:
                 raise SettingsError(f"instrument {self.name!r}: {name}: expected a finite number >= 0, got {value!r}")
         if not all(math.isfinite(v) for v in self.home_q):
             raise SettingsError(f"instrument {self.name!r}: home_q: expected finite numbers, got {list(self.home_q)}")
-        if len(self.max_joint_speed) != len(self.home_q) or not all(
-            math.isfinite(v) and v > 0 for v in self.max_joint_speed
-        ):
-            raise SettingsError(f"instrument {self.name!r}: max_joint_speed: expected {len(self.home_q)} finite "
-                                f"numbers > 0 (mm/s, then rad/s), got {list(self.max_joint_speed)}")
+        if not all(math.isfinite(v) and v > 0 for v in self.max_joint_speed):
+            raise SettingsError(f"instrument {self.name!r}: max_joint_speed: expected finite numbers > 0 "
+                                f"(mm/s, then rad/s), got {list(self.max_joint_speed)}")
         if not (math.isfinite(self.joint_state_margin_s) and self.joint_state_margin_s >= 0):
             raise SettingsError(f"instrument {self.name!r}: joint_state_margin_s: expected a finite number >= 0, "
                                 f"got {self.joint_state_margin_s!r}")
 
     @classmethod
     def parse(cls, text: str) -> InstrumentSettings:
-        """``NAME`` or ``NAME=MODEL.onnx`` (the command line's ``--instrument``)."""
-        name, _, model = text.partition("=")
-        _check_name(name, f"--instrument {text!r}: NAME or NAME=MODEL")
-        return cls(name, Path(model) if model else None)
+        """``NAME`` or ``NAME=DESCRIPTION`` (the command line's ``--instrument``: a description file or a shipped
+        description's name)."""
+        name, _, description = text.partition("=")
+        _check_name(name, f"--instrument {text!r}: NAME or NAME=DESCRIPTION")
+        if description.endswith(".onnx"):
+            raise SettingsError(f"--instrument {text!r}: NAME=DESCRIPTION takes an instrument description (JSON); "
+                                f"give its model with --model {name}={description}")
+        return cls(name, Path(description) if description else None)
+
+    def resolved(self, instrument: Instrument) -> InstrumentSettings:
+        """These settings for ``instrument``: ``home_q`` and ``max_joint_speed`` filled in where empty, and checked
+        (one value per joint, the home inside the limits).
+
+        :raises SettingsError: naming the instrument and the setting.
+        """
+        joint_types, lower, upper = instrument.joint_types, instrument.lower.tolist(), instrument.upper.tolist()
+        rest = tuple(min(max(0.0, lo), hi) for lo, hi in zip(lower, upper, strict=True))
+        home = self.home_q or rest
+        speed = self.max_joint_speed or tuple(PRISMATIC_SPEED if t == "prismatic" else ROTATIONAL_SPEED
+                                              for t in joint_types)
+        n = len(joint_types)
+        if len(home) != n or not all(lo <= v <= hi for v, lo, hi in zip(home, lower, upper, strict=True)):
+            raise SettingsError(f"instrument {self.name!r}: home_q: expected {n} joint values inside the limits "
+                                f"(mm, then rad), got {list(home)}")
+        if len(speed) != n:
+            raise SettingsError(f"instrument {self.name!r}: max_joint_speed: expected {n} values, one per joint "
+                                f"(mm/s, then rad/s), got {list(speed)}")
+        return replace(self, home_q=tuple(home), max_joint_speed=tuple(speed))
 
 
 @dataclass(frozen=True)
 class ServiceConfig:
     """Everything ``serve`` needs. :param prefix: the keys' prefix. :param instruments: what is served.
     :param zenoh: the session. :param recorder: the MCAP files. :param summary_seconds: log a summary per
-    instrument this often. :param instrument_description: the instrument JSON (``None``: the shipped one).
+    instrument this often.
     :param viz: Foxglove channels: ``final`` (per request), ``steps`` (every command) or ``off``.
     :param runtime_file: where the running service writes who it is, for ``endo-ik health --self``
         (:mod:`service.edge.identity`; default ``$ENDO_IK_RUNTIME_FILE``, else none)."""
@@ -175,7 +206,6 @@ class ServiceConfig:
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
     summary_seconds: float = 10.0
-    instrument_description: Path | None = None
     viz: str = "off"
     runtime_file: Path | None = field(default_factory=default_runtime_file)
 

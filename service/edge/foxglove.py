@@ -87,7 +87,7 @@ def derive(instrument: Instrument, name: str, target2base: Array | None, rid: An
            steps: list[tuple[int, Array, int]]) -> list[tuple[str, int, bytes]]:
     """Viewer messages of one request: ``(topic, log_time_ns, json bytes)``.
 
-    :param steps: ``(step index, q (5,), stamp_ns)`` of every joint command (or the result's q).
+    :param steps: ``(step index, q (J,), stamp_ns)`` of every joint command (or the result's q).
     """
     out: list[tuple[str, int, bytes]] = []
     if target2base is not None and steps:

@@ -66,8 +66,8 @@ class Clock:
 
 @dataclass(frozen=True)
 class InstrumentState:
-    """What the next solve may start from. :param last_commanded: ``(5,)`` the last q commanded (at start: home),
-    mm then rad. :param measured: ``(5,)`` the latest joint state the robot reported, or ``None``.
+    """What the next solve may start from. :param last_commanded: ``(J,)`` the last q commanded (at start: home),
+    mm then rad. :param measured: ``(J,)`` the latest joint state the robot reported, or ``None``.
     :param measured_ns: when ``measured`` was accepted (the handler's ``Clock.perf_ns``), or, before any was,
     when the service started: what the next joint state's speed bound counts from."""
 
@@ -87,7 +87,7 @@ class InstrumentState:
         return replace(self, last_commanded=np.array(q, dtype=np.float64))
 
 
-Sent = tuple[int, Array, int]  # a joint command sent: path index, q (5,), stamp_ns
+Sent = tuple[int, Array, int]  # a joint command sent: path index, q (J,), stamp_ns
 
 
 @dataclass(frozen=True)
@@ -99,8 +99,8 @@ class Outcome:
     :param head: the records before the commands' and the result's: ``start`` for a solve, ``rejected`` for
         a refusal (see :attr:`records`).
     :param count: what it adds to the counters.
-    :param commanded_q: ``(5,)`` the new last commanded q, or ``None`` when nothing moved.
-    :param path: ``(n, 5)`` the path the commands were taken from (``None`` when nothing moved).
+    :param commanded_q: ``(J,)`` the new last commanded q, or ``None`` when nothing moved.
+    :param path: ``(n, J)`` the path the commands were taken from (``None`` when nothing moved).
     :param target2base: ``(4, 4)`` the target, mm, when there was one.
     :param alarm: why a solution was withheld by the last line of defence (to log), else ``None``.
     :param result_recorded: whether the result is recorded too (not for a busy query: it was never a request).
@@ -128,7 +128,7 @@ class Outcome:
 
     @property
     def sent(self) -> list[Sent]:
-        """Each command's path index, q ``(5,)`` and stamp (for the viewer channels); built on demand."""
+        """Each command's path index, q ``(J,)`` and stamp (for the viewer channels); built on demand."""
         if self.path is None:
             return []
         path = self.path
@@ -146,7 +146,7 @@ class Outcome:
 
 
 def start_of(request: TargetRequest, state: InstrumentState) -> tuple[Array, str]:
-    """The start q ``(5,)`` and its source: the request's seed, else the measured joint state, else the last command."""
+    """The start q ``(J,)`` and its source: the request's seed, else the measured joint state, else the last command."""
     if request.seed is not None:
         return request.seed, "seed"
     if state.measured is not None:
@@ -155,7 +155,7 @@ def start_of(request: TargetRequest, state: InstrumentState) -> tuple[Array, str
 
 
 def joint_state_jump(q: Array, state: InstrumentState, now_ns: int, settings: InstrumentSettings) -> WireError | None:
-    """Why a measured ``q`` ``(5,)`` cannot be the instrument's, else ``None``: a joint moved farther than
+    """Why a measured ``q`` ``(J,)`` cannot be the instrument's, else ``None``: a joint moved farther than
     ``settings.max_joint_speed`` allows in the time since the previous accepted joint state (before any: from the
     last commanded q, since the start), plus ``joint_state_margin_s``. Times are the handler's ``perf_ns``."""
     first = state.measured is None
@@ -259,6 +259,9 @@ class RequestHandler:
     clock: Clock = Clock()
     require_recording: bool = False
 
+    def __post_init__(self) -> None:  # the home and speed bounds of this solver's instrument, filled in and checked
+        object.__setattr__(self, "settings", self.settings.resolved(self.solver.instrument))
+
     @cached_property
     def answerer(self) -> Answerer:
         """Who the results name (the solver, its model, the instrument: fixed for the handler's life)."""
@@ -340,7 +343,7 @@ class RequestHandler:
                        count=Count(rejected=1), result_recorded=False)
 
     def accept_joint_state(self, q: Array, state: InstrumentState) -> InstrumentState:
-        """The state with a decoded joint state ``q`` ``(5,)`` as the measured one, received now.
+        """The state with a decoded joint state ``q`` ``(J,)`` as the measured one, received now.
 
         :raises WireError: when ``q`` jumps farther than the instrument can move (:func:`joint_state_jump`):
             the state is unchanged and the node refuses it (:meth:`refuse_joint_state`).

@@ -50,7 +50,7 @@ class Answerer:
 
 def joint_commands(rid: str | int, rows: list[list[float]], steps: Iterable[int], stamp: Callable[[], int]
                    ) -> tuple[Message, ...]:
-    """The JointCommands of a path: for each index of ``steps``, the path row ``rows[k]`` (``(5,)`` mm then rad),
+    """The JointCommands of a path: for each index of ``steps``, the path row ``rows[k]`` (``(J,)`` mm then rad),
     ``final`` on the path's last row, stamped by ``stamp()`` (service time, ns) as it is built.
 
     One packer for the whole path (msgpack's ``packb`` makes one per call)."""

@@ -92,7 +92,8 @@ class InstrumentNode:
         self._busy = threading.Lock()  # one solve at a time, across both workers
         self._queries: deque[_Pending] = deque()
         self._stop = False
-        self._state = InstrumentState.home(settings, self.handler.clock.perf_ns())  # joint states' speed bound
+        # the joint states' speed bound counts from the start, from the home the handler resolved
+        self._state = InstrumentState.home(self.handler.settings, self.handler.clock.perf_ns())
         self._tally = Tally()
         self._entities: list[Any] = []
         self._workers = [threading.Thread(target=self._run_targets, name=f"targets-{self.name}", daemon=True),

@@ -223,6 +223,17 @@ def _finite(values: Any, field: str) -> Array:
         return check_finite_array(values, field, np.shape(values), batch=False)
 
 
+def _joint_values(values: Any, field: str, instrument: Instrument) -> Array:
+    """``values`` as one finite value per joint of ``instrument`` (the schema allows 1 to 8: any description's).
+
+    :raises WireError: naming ``field``, for another count than the instrument's joints, or a non-finite value.
+    """
+    if len(values) != instrument.dof:
+        raise WireError(field, f"expected {instrument.dof} joint values (one per joint of "
+                               f"{instrument.description.name!r}, mm then rad), got {len(values)}")
+    return _finite(values, field)
+
+
 @contextmanager
 def _as_wire_error() -> Iterator[None]:
     """A kinematics check's :class:`FieldError` as a :class:`WireError` with the same field and problem."""
@@ -246,7 +257,7 @@ class TargetRequest:
 
     :param id: echoed back.
     :param target2base: ``(4, 4)`` target tip pose, mm.
-    :param seed: ``(5,)`` start configuration, or ``None``.
+    :param seed: ``(J,)`` start configuration, or ``None``.
     :param tolerance: requested tolerance (either bound may be left out), or ``None`` (the model's).
     :param allow_approximate: command the best effort of an unreachable target.
     :param stamp_ns: sender's time, or ``None``.
@@ -309,7 +320,7 @@ def _target_request(message: dict[str, Any], instrument: Instrument, workspace: 
         )
     seed = None
     if "seed" in message:
-        seed = _finite(message["seed"], "seed")
+        seed = _joint_values(message["seed"], "seed", instrument)
         low = np.flatnonzero(seed < instrument.lower)
         high = np.flatnonzero(seed > instrument.upper)
         if low.size or high.size:
@@ -332,14 +343,14 @@ def _target_request(message: dict[str, Any], instrument: Instrument, workspace: 
 
 
 def decode_joint_state(payload: bytes, instrument: Instrument, encoding: str | None = None) -> Array:
-    """Bytes of a JointState (msgpack or JSON, as :func:`decode_target`) to q ``(5,)``, inside the limits
+    """Bytes of a JointState (msgpack or JSON, as :func:`decode_target`) to q ``(J,)``, inside the limits
     within 1e-6 (then clamped onto them).
 
     :raises WireError: as :func:`decode_target`.
     """
     message = decode_message(payload, encoding, name="joint_state")
     check_schema("joint_state", message)
-    q = _finite(message["q"], "q")
+    q = _joint_values(message["q"], "q", instrument)
     if not instrument.within_limits(q, tolerance=1e-6):
         raise WireError("q", f"{q.tolist()} outside the joint limits")
     return instrument.clamp(q)
@@ -360,7 +371,8 @@ class Workspace:
     def of(cls, instrument: Instrument, margin_mm: float = 20.0, samples: int = 20_000) -> Workspace:
         rng = np.random.default_rng(0)
         q = instrument.random_q(rng, samples)
-        corners = np.array(np.meshgrid(*zip(instrument.lower, instrument.upper, strict=True))).reshape(5, -1).T
+        grid = np.meshgrid(*zip(instrument.lower, instrument.upper, strict=True))
+        corners = np.array(grid).reshape(instrument.dof, -1).T
         p = instrument.fk(np.concatenate([q, corners]))[:, :3, 3]
         return cls(p.min(axis=0), p.max(axis=0), margin_mm)
 

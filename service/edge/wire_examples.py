@@ -40,7 +40,7 @@ BAD = [
     ("long id", pack(valid(id="x" * 300)), "id", ""),
     ("oversized payload", b"\x00" * 20000, "payload", "at most"),
     ("seed outside limits", pack(valid(seed=[5.0, 0.0, 0.95, 0.0, 0.0])), "seed[2]", "outside the joint limits"),
-    ("seed wrong length", pack(valid(seed=[5.0, 0.0])), "seed", "too short"),
+    ("seed wrong length", pack(valid(seed=[5.0, 0.0])), "seed", "expected 5 joint values"),
     ("NaN seed", pack(valid(seed=[5.0, 0.0, float("nan"), 0.0, 0.0])), "seed", "finite"),
     ("far outside workspace", pack(valid(position=[0.0, 0.0, 900.0])), "position", "outside the workspace"),
     ("negative tolerance", pack(valid(tolerance={"position_mm": -1.0})), "tolerance.position_mm", ""),

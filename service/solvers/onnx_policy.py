@@ -2,16 +2,21 @@
 
 This is the only module that imports onnxruntime. The model carries (``metadata_props``):
 
-- ``endo_ik.instrument_sha256``: the hash of the instrument description it was trained on;
+- ``endo_ik.family``: the instruments it serves (:class:`service.core.family.InstrumentFamily`, JSON): the
+  structure and a range for every parameter, those it was trained over;
+- ``endo_ik.instrument_sha256`` and ``endo_ik.instrument``: the family's nominal description (a model
+  made before families existed has only these, and serves that description alone);
 - ``endo_ik.formulation_version`` and ``endo_ik.formulation``: the observation and step (JSON);
 - ``endo_ik.train_config``, ``endo_ik.timesteps``, ``endo_ik.curriculum_switches``: how it was trained.
 
-The loader refuses a model whose instrument hash or formulation version does not match.
+The loader refuses a model for a description outside its family (naming the parameter, its value and
+the model's range) or with another formulation version.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -19,6 +24,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from service.core.description import parse_description
+from service.core.family import FamilyError, InstrumentFamily
 from service.core.formulation import FORMULATION_VERSION, Formulation
 from service.core.kinematics import Array, Instrument
 
@@ -27,7 +34,15 @@ SHIPPED_MODEL = "policy.onnx"
 
 
 class ModelMismatchError(ValueError):
-    """The model was made for another instrument or another observation/step definition."""
+    """The model was made for another instrument or another observation/step definition.
+
+    :ivar parameter: the description's parameter outside the model's family (``joints[2].a``, ``structure``),
+        or ``None`` when the mismatch is not the instrument's.
+    """
+
+    def __init__(self, message: str, parameter: str | None = None) -> None:
+        super().__init__(message)
+        self.parameter = parameter
 
 
 class UnreadableModel(ValueError):
@@ -36,6 +51,44 @@ class UnreadableModel(ValueError):
 
 def shipped_model_path() -> Path:
     return Path(str(resources.files("service").joinpath("data").joinpath(SHIPPED_MODEL)))
+
+
+def shipped_models() -> list[Path]:
+    """The models shipped with the package, Table I's first."""
+    first = shipped_model_path()
+    return [first, *sorted(p for p in first.parent.glob("*.onnx") if p != first)]
+
+
+def _session(data: bytes, where: str) -> ort.InferenceSession:
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    try:
+        return ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
+    except Exception as err:  # onnxruntime raises its own bare exception types for what it cannot load
+        raise UnreadableModel(f"{where}: onnxruntime cannot load it ({type(err).__name__}: {err})") from None
+
+
+def model_info(path: Path) -> ModelInfo:
+    """What the model at ``path`` says about itself (its metadata), without checking it against an instrument.
+
+    :raises UnreadableModel: when onnxruntime cannot load it, or it is not an endo-ik policy.
+    """
+    data = Path(path).read_bytes()
+    metadata = dict(_session(data, str(path)).get_modelmeta().custom_metadata_map)
+    if not ("endo_ik.family" in metadata or "endo_ik.instrument" in metadata):
+        raise UnreadableModel(f"{path}: not an endo-ik policy (no endo_ik.family in its metadata)")
+    return ModelInfo(hashlib.sha256(data).hexdigest(), metadata)
+
+
+def model_for(instrument: Instrument) -> Path:
+    """The shipped model to serve ``instrument`` with: the first whose family covers it, else Table I's (which
+    then says why it cannot)."""
+    for path in shipped_models():
+        if model_info(path).family.contains(instrument.description):
+            return path
+    return shipped_model_path()
 
 
 @dataclass(frozen=True)
@@ -53,9 +106,16 @@ class ModelInfo:
     def model_id(self) -> str:
         return f"policy-{self.sha256[:12]}"
 
+    @property
+    def family(self) -> InstrumentFamily:
+        """The instruments the model serves: its family, or (an older model) its one description."""
+        if "endo_ik.family" in self.metadata:
+            return InstrumentFamily.from_json(self.metadata["endo_ik.family"])
+        return InstrumentFamily.exact(parse_description(json.loads(self.metadata["endo_ik.instrument"])))
+
 
 class OnnxPolicy:
-    """``policy(obs (N, D) float32) -> actions (N, 5) float64`` on one CPU thread."""
+    """``policy(obs (N, D) float32) -> actions (N, J or J + 1) float64`` on one CPU thread."""
 
     def __init__(self, session: ort.InferenceSession, info: ModelInfo, formulation: Formulation) -> None:
         self.session, self.info, self.formulation = session, info, formulation
@@ -63,38 +123,46 @@ class OnnxPolicy:
         self._output = session.get_outputs()[0].name
 
     @classmethod
-    def load(cls, path: str | Path | None, instrument: Instrument) -> OnnxPolicy:
-        """Load a model file (``None``: the shipped one) for ``instrument``.
+    def load(cls, path: str | Path | None, instrument: Instrument, check_family: bool = True) -> OnnxPolicy:
+        """Load a model file (``None``: the shipped one for ``instrument``, :func:`model_for`) for ``instrument``.
 
         :raises ModelMismatchError: when the model was made for another instrument or formulation.
         :raises UnreadableModel: when onnxruntime cannot load the file.
         :raises FileNotFoundError: when the file does not exist.
+
+        ``check_family=False`` serves an instrument outside the model's family (its structure must still fit):
+        for studies of how far a model carries (``scripts/family_sweep.py``), never for the service.
         """
-        p = Path(path) if path is not None else shipped_model_path()
+        p = Path(path) if path is not None else model_for(instrument)
         if not p.is_file():
             raise FileNotFoundError(f"model: no such file {p}")
-        return cls.from_bytes(p.read_bytes(), instrument, str(p))
+        return cls.from_bytes(p.read_bytes(), instrument, str(p), check_family)
 
     @classmethod
-    def from_bytes(cls, data: bytes, instrument: Instrument, where: str = "model") -> OnnxPolicy:
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = 1
-        options.inter_op_num_threads = 1
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        try:
-            session = ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
-        except Exception as err:  # onnxruntime raises its own bare exception types for what it cannot load
-            raise UnreadableModel(f"{where}: onnxruntime cannot load it ({type(err).__name__}: {err})") from None
+    def from_bytes(cls, data: bytes, instrument: Instrument, where: str = "model",
+                   check_family: bool = True) -> OnnxPolicy:
+        session = _session(data, where)
         metadata = dict(session.get_modelmeta().custom_metadata_map)
         missing = [k for k in METADATA_KEYS if k not in metadata]
         if missing:
             raise ModelMismatchError(f"{where}: not an endo-ik policy, metadata lacks {missing}")
-        expected = instrument.description.sha256
-        if metadata["endo_ik.instrument_sha256"] != expected:
+        info = ModelInfo(hashlib.sha256(data).hexdigest(), metadata)
+        if not check_family:
+            pass
+        elif "endo_ik.family" in metadata or "endo_ik.instrument" in metadata:
+            family = info.family
+            try:
+                family.check(instrument.description)
+            except FamilyError as err:
+                raise ModelMismatchError(
+                    f"{where}: cannot serve {instrument.description.name!r}: {err}; the model serves the family "
+                    f"around {family.nominal.name!r} (`endo-ik model-info {where}` lists it); for another "
+                    "instrument, train a model: endo-ik train --instrument FILE", err.parameter) from None
+        elif metadata["endo_ik.instrument_sha256"] != instrument.description.sha256:
             raise ModelMismatchError(
-                f"{where}: trained for instrument {metadata['endo_ik.instrument_sha256'][:12]}…, "
-                f"asked to serve {instrument.description.name!r} ({expected[:12]}…); retrain or pass its description"
-            )
+                f"{where}: trained for instrument {metadata['endo_ik.instrument_sha256'][:12]}…, asked to serve "
+                f"{instrument.description.name!r} ({instrument.description.sha256[:12]}…); retrain or pass its "
+                "description", "sha256")
         if metadata["endo_ik.formulation_version"] != FORMULATION_VERSION:
             raise ModelMismatchError(
                 f"{where}: observation/step version {metadata['endo_ik.formulation_version']!r}, "
@@ -109,7 +177,7 @@ class OnnxPolicy:
         if width != formulation.action_size(instrument):
             raise ModelMismatchError(f"{where}: output width {width}, formulation needs "
                                      f"{formulation.action_size(instrument)}")
-        return cls(session, ModelInfo(hashlib.sha256(data).hexdigest(), metadata), formulation)
+        return cls(session, info, formulation)
 
     def __call__(self, observation: np.ndarray) -> Array:
         out = self.session.run([self._output], {self._input: observation})[0]

@@ -78,10 +78,17 @@ def _target(inst: Instrument, q: np.ndarray, rid: str) -> bytes:
     return pack({"id": rid, **pose_fields(inst.fk(q))})
 
 
+def _move_sigma(inst: Instrument, mm: float, rad: float) -> np.ndarray:
+    """Per-joint standard deviation of a small move: ``mm`` for prismatic joints, ``rad`` for the others."""
+    return np.array([mm if t == "prismatic" else rad for t in inst.joint_types])
+
+
 def bench_service(n: int = 300, connect: str | None = None, seed: int = 1, instrument_name: str = DEFAULT_INSTRUMENT,
-                  prefix: str = DEFAULT_PREFIX, serve_args: tuple[str, ...] = ()) -> dict[str, Any]:
-    """Measure; returns the numbers (µs) that :func:`service_table` prints."""
-    inst = Instrument.default()
+                  prefix: str = DEFAULT_PREFIX, serve_args: tuple[str, ...] = (),
+                  instrument: Instrument | None = None) -> dict[str, Any]:
+    """Measure; returns the numbers (µs) that :func:`service_table` prints. ``instrument``: the served
+    instrument's kinematics (default Table I), to make its targets."""
+    inst = instrument or Instrument.default()
     service = None
     tmp = tempfile.TemporaryDirectory()
     if connect is None:
@@ -120,7 +127,7 @@ def bench_service(n: int = 300, connect: str | None = None, seed: int = 1, instr
                 put_and_wait(q, f"{case}-warm")
                 for i in range(n):
                     if case == "teleoperation":  # a small move from where the instrument is
-                        q = inst.clamp(q + rng.normal(0, [0.2, 0.01, 0.01, 0.01, 0.01]))
+                        q = inst.clamp(q + rng.normal(0, _move_sigma(inst, 0.2, 0.01)))
                     else:
                         q = inst.random_q(rng)
                     dt, result = put_and_wait(q, f"{case}-{i}")
@@ -177,7 +184,7 @@ def machine_jitter(solver: Any, target2base: np.ndarray, q_start: np.ndarray, n:
 
 
 def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: int = 1000,
-                  passes: int = 3) -> dict[str, Any]:
+                  passes: int = 3, instrument: Instrument | None = None, model: Path | None = None) -> dict[str, Any]:
     """Every solver on the same seeded targets of the paper's protocol, one process, one request at a time.
 
     Each solver goes through the whole target list ``passes`` times; a target's time is the fastest of
@@ -191,9 +198,9 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
     from service.solvers.result import pose_errors
     from service.tools.evaluate import make_targets, run_solver
 
-    inst = Instrument.default()
+    inst = instrument or Instrument.default()
     targets = make_targets(inst, n, seed)
-    solvers = build_solvers("policy,policy+polish,gn,dls,lsq", inst)
+    solvers = build_solvers("policy,policy+polish,gn,dls,lsq", inst, model)
     out: dict[str, Any] = {"targets": n, "seed": seed, "solvers": {}}
     reach = targets.half == "reachable"
     out["passes"] = passes
@@ -219,7 +226,7 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
     # teleoperation: the instrument is at q, the target a few mm and degrees away
     rng = np.random.default_rng(seed + 1)
     q_now = inst.random_q(rng, teleop_n)
-    q_next = inst.clamp(q_now + rng.normal(0.0, [0.5, 0.02, 0.02, 0.02, 0.02], size=q_now.shape))
+    q_next = inst.clamp(q_now + rng.normal(0.0, _move_sigma(inst, 0.5, 0.02), size=q_now.shape))
     goals = inst.fk(q_next)
     moves = np.array([pose_errors(inst, a, g) for a, g in zip(q_now, goals, strict=True)])
     out["teleoperation"] = {"move_mm_median": float(np.median(moves[:, 0])),

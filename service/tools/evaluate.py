@@ -37,8 +37,8 @@ class TargetSet:
     """The protocol's targets.
 
     :param targets2base: target tip poses ``(n, 4, 4)``.
-    :param q_targets: the joint vectors they were made from ``(n, 5)`` (the second half scaled).
-    :param q_starts: start configurations ``(n, 5)``, inside the limits.
+    :param q_targets: the joint vectors they were made from ``(n, J)`` (the second half scaled).
+    :param q_starts: start configurations ``(n, J)``, inside the limits.
     :param half: ``"reachable"`` or ``"scaled"`` per target ``(n,)``.
     """
 

@@ -8,28 +8,30 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from service.core.description import parse_description
 from service.core.kinematics import Instrument
 from service.edge.foxglove import SCHEMAS, TOPICS, derive
 from service.edge.recorder import copy_records, read_complete_records
 from service.edge.wire import WireError, Workspace, decode_target
-from service.tools.replay import read_recording
+from service.tools.replay import read_recording, recorded_description
 
 
 def export_foxglove(src: Path, dst: Path) -> int:
     """Copy the recording ``src`` to ``dst`` with the viewer channels derived; returns messages added.
 
-    The instrument is the one the recording's metadata describes (else the shipped one).
+    Each instrument is the one the recording's metadata describes (else Table I).
     """
     schemas, channels, messages, metas, _ = read_complete_records(src)
     rec = read_recording(src)
-    described = rec.metadata.get("endo_ik", {}).get("instrument_description")
-    instrument = Instrument(parse_description(json.loads(described))) if described else Instrument.default()
-    workspace = Workspace.of(instrument)
+    served: dict[str, tuple[Instrument, Workspace]] = {}
     derived: list[tuple[str, int, int, bytes]] = []
     for req in rec.requests:
         if req.result is None or req.payload is None:
             continue
+        if req.instrument not in served:
+            described = recorded_description(rec.metadata, req.instrument)
+            inst = Instrument(described) if described is not None else Instrument.default()
+            served[req.instrument] = (inst, Workspace.of(inst))
+        instrument, workspace = served[req.instrument]
         try:
             target = decode_target(req.payload, instrument, workspace, req.encoding).target2base
         except WireError:

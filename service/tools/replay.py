@@ -28,6 +28,7 @@ import msgpack
 import numpy as np
 from mcap.records import Channel
 
+from service.core.description import InstrumentDescription, parse_description
 from service.core.formulation import Formulation, step_sizes
 from service.core.kinematics import Instrument, orientation_error_deg, position_error_mm
 from service.edge.recorder import read_complete_records
@@ -262,6 +263,7 @@ class Report:
     outcomes: list[Outcome]
     check_problems: list[dict[str, Any]]
     mode: str
+    instruments: list[str] = field(default_factory=list)  # which description replayed each instrument
 
     @property
     def joint_states(self) -> int:
@@ -281,7 +283,7 @@ class Report:
         return any(o.verdict == "changed" for o in self.outcomes) or bool(self.check_problems)
 
     def to_json(self) -> dict[str, Any]:
-        return {"mode": self.mode, "files": self.files, "summary": self.counts(),
+        return {"mode": self.mode, "files": self.files, "instruments": self.instruments, "summary": self.counts(),
                 "outcomes": [asdict(o) for o in self.outcomes], "check_problems": self.check_problems}
 
     def text(self) -> str:
@@ -293,6 +295,7 @@ class Report:
             states = _joint_states(f.get("joint_states", 0))
             lines.append(f"{f['file']}: {f['requests']} requests{', ' + states if states else ''}, "
                          f"recorded with {f['model']}{note}")
+        lines += [f"instrument {n}" for n in self.instruments]
         changed = [o for o in self.outcomes if o.verdict == "changed"]
         if changed:
             lines += ["", "| file | seq | instrument | id | verdict | how |", "|---|---|---|---|---|---|"]
@@ -330,20 +333,64 @@ def _formulation(meta: dict[str, dict[str, str]], instrument: str) -> Formulatio
     return Formulation.from_json(text) if text else None
 
 
-def replay(paths: Iterable[Path], solver: PolicySolver | None, tolerance: ReplayTolerance, check: bool,
-           progress: bool = False) -> Report:
-    """Replay (``solver`` given) or check (``check``) every request of every recording.
+def recorded_description(meta: dict[str, dict[str, str]], instrument: str) -> InstrumentDescription | None:
+    """The description the recording says instrument ``instrument`` was served with (``None``: it does not say)."""
+    endo = meta.get("endo_ik", {})
+    text = endo.get(f"instrument_description.{instrument}") or endo.get("instrument_description")
+    return parse_description(json.loads(text)) if text else None
+
+
+class ReplaySolvers:
+    """Which instrument and solver replay an instrument's requests: the description given, else the recorded
+    one (else Table I); the model given for that instrument (or for all), else the shipped model whose family
+    covers the description. Each choice is said once per instrument (:attr:`notes`).
+
+    :raises ModelMismatchError: (from :meth:`solver`) when the model cannot serve the description.
+    """
+
+    def __init__(self, instrument: Instrument | None = None, models: dict[str | None, Path] | None = None) -> None:
+        self.given, self.models = instrument, models or {}
+        self.notes: dict[str, str] = {}
+        self._solvers: dict[tuple[str, str | None], PolicySolver] = {}
+
+    def instrument(self, meta: dict[str, dict[str, str]], name: str) -> Instrument:
+        if self.given is not None:
+            self.notes.setdefault(name, f"{name}: the given description {self.given.description.name!r}")
+            return self.given
+        recorded = recorded_description(meta, name)
+        if recorded is None:
+            self.notes.setdefault(name, f"{name}: no recorded description, Table I's")
+            return Instrument.default()
+        self.notes.setdefault(name, f"{name}: the recorded description {recorded.name!r} "
+                                    f"(sha256 {recorded.sha256[:12]}…)")
+        return Instrument(recorded)
+
+    def solver(self, meta: dict[str, dict[str, str]], name: str) -> PolicySolver:
+        instrument = self.instrument(meta, name)
+        model = self.models.get(name, self.models.get(None))
+        key = (instrument.description.sha256, str(model) if model else None)
+        if key not in self._solvers:
+            self._solvers[key] = PolicySolver.load(model, instrument=instrument)
+        return self._solvers[key]
+
+
+def replay(paths: Iterable[Path], solver: PolicySolver | ReplaySolvers | None, tolerance: ReplayTolerance,
+           check: bool, progress: bool = False) -> Report:
+    """Replay (``solver`` given: one solver for every request, or :class:`ReplaySolvers` choosing per instrument)
+    or check (``check``: against each instrument's recorded description) every request of every recording.
 
     :raises UnreadableRecording: when a file cannot be read at all.
+    :raises ModelMismatchError: when a model cannot serve a recorded description.
     """
     from tqdm import tqdm
 
     recordings = [read_recording(Path(p)) for p in paths]
-    instrument = solver.instrument if solver is not None else Instrument.default()
-    workspace = Workspace.of(instrument)
+    chooser = solver if isinstance(solver, ReplaySolvers) else ReplaySolvers(
+        solver.instrument if solver is not None else None)
     outcomes: list[Outcome] = []
     problems: list[dict[str, Any]] = []
     files = []
+    workspaces: dict[str, Workspace] = {}
     total = sum(len(r.requests) for r in recordings)
     with tqdm(total=total, desc="replay", unit="req", disable=not progress) as bar:
         for rec in recordings:
@@ -355,15 +402,21 @@ def replay(paths: Iterable[Path], solver: PolicySolver | None, tolerance: Replay
                 bar.update(1)
                 if is_joint_state(req):
                     continue  # counted in its file's line and the summary
+                active = None if check else (
+                    solver if isinstance(solver, PolicySolver) else chooser.solver(rec.metadata, req.instrument))
+                instrument = active.instrument if active is not None else chooser.instrument(rec.metadata,
+                                                                                             req.instrument)
+                sha = instrument.description.sha256
+                workspace = workspaces.setdefault(sha, Workspace.of(instrument))
                 if check:
                     rid = req.result.get("id") if req.result else None
                     for p in check_request(req, instrument, workspace, _formulation(rec.metadata, req.instrument)):
                         problems.append({"file": req.file, "sequence": req.sequence, "id": rid, "problem": p})
                     outcomes.append(Outcome(req.file, req.sequence, req.instrument, rid, "checked"))
                 else:
-                    assert solver is not None
-                    outcomes.append(replay_request(req, solver, workspace, tolerance))
-    return Report(files, outcomes, problems, "check" if check else "replay")
+                    assert active is not None
+                    outcomes.append(replay_request(req, active, workspace, tolerance))
+    return Report(files, outcomes, problems, "check" if check else "replay", list(chooser.notes.values()))
 
 
 def write_json(report: Report, path: Path) -> None:
