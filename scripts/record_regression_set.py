@@ -3,7 +3,8 @@
     python scripts/record_regression_set.py [--out recordings/regression]
 
 The session (fixed seed): reachable targets by put and by query, from the last command, a seed and a
-measured joint state; unreachable targets with and without allow_approximate; every kind of bad input
+measured joint state; unreachable targets with and without allow_approximate; master poses off the
+instrument's set; a request of every goal kind (position, position priority, pose); every kind of bad input
 of service/wire_examples.py; a teleoperation stream of 300 small moves put as fast as possible (the
 service conflates it: drops are recorded). When a model is retrained, run this again and read
 `endo-ik replay` of the old set against the new model: that diff is what a reviewer reads.
@@ -22,6 +23,7 @@ import numpy as np
 import zenoh
 
 from service.core.kinematics import Instrument
+from service.core.rotations import matrix_from_rotvec
 from service.edge.config import DEFAULT_INSTRUMENT, DEFAULT_PREFIX
 from service.edge.wire import ENCODING, pack, pose_fields
 from service.edge.wire_examples import BAD
@@ -66,6 +68,15 @@ def session_script(session: zenoh.Session, key: str) -> dict[str, int]:
         solve(target(f"far-{i}", INST.random_q(rng) * 1.2))
     for i in range(5):
         solve(target(f"far-approx-{i}", INST.random_q(rng) * 1.2, allow_approximate=True))
+    for i in range(3):  # master poses off the instrument's set: a pose goal's best effort, split into components
+        q_off = INST.random_q(rng)
+        T = INST.fk(q_off)
+        T[:3, :3] = T[:3, :3] @ matrix_from_rotvec(np.radians(3.0 * (i + 1)) * np.array([1.0, 0.0, 0.0]))
+        solve(pack({"id": f"off-set-{i}", **pose_fields(T), "seed": q_off.tolist(), "allow_approximate": True}))
+    # every goal kind: the shipped model solves pose goals only, so these are refused by name
+    solve(pack({"id": "goal-position", "position": INST.fk(INST.random_q(rng))[:3, 3].tolist()}))
+    solve(target("goal-priority", INST.random_q(rng), priority="position"))
+    solve(target("goal-pose", INST.random_q(rng), priority="pose"))
     for _name, payload, _field, _fragment in BAD:
         solve(payload)
     session.put(f"{key}/target", BAD[0][1], encoding=ENCODING)

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from service.core.description import resolve_description, shipped_descriptions
+from service.core.goals import GOALS
 from service.core.kinematics import Instrument
 from service.edge.config import (
     DEFAULT_INSTRUMENT,
@@ -78,6 +79,19 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         solvers = build_solvers(args.solvers, instrument, args.model)
     except (ValueError, OSError) as err:
         raise CommandError(str(err)) from None
+    if args.goal != "pose":
+        import json
+
+        from service.tools.goals_eval import evaluate_goal, goal_table
+
+        summary = evaluate_goal(solvers, args.goal, args.targets, args.seed)
+        print(goal_table(summary), end="")
+        if args.out is not None:
+            args.out.mkdir(parents=True, exist_ok=True)
+            (args.out / f"eval_{args.goal}.md").write_text(goal_table(summary))
+            (args.out / f"eval_{args.goal}.json").write_text(json.dumps(summary, indent=2) + "\n")
+            print(f"wrote {args.out / f'eval_{args.goal}.md'}, {args.out / f'eval_{args.goal}.json'}")
+        return 0
     summary = evaluate(solvers, args.targets, args.seed, args.out, progress=not args.no_progress)
     print(markdown_table(summary))
     if args.out is not None:
@@ -175,12 +189,19 @@ def _cmd_client(args: argparse.Namespace) -> int:
 
     request: dict = {"id": args.id or f"cli-{time.time_ns()}"}
     if args.matrix is not None:
+        if args.goal == "position":
+            raise CommandError("--goal position: give --position X Y Z (a matrix holds an orientation)")
         request["matrix"] = [args.matrix[i:i + 4] for i in range(0, 16, 4)]
     elif args.position is not None:
         request["position"] = args.position
-        request["orientation"] = args.orientation or [0.0, 0.0, 1.0, 0.0]
+        if args.goal != "position":
+            request["orientation"] = args.orientation or [0.0, 0.0, 1.0, 0.0]
+        elif args.orientation is not None:
+            raise CommandError("--goal position: a position goal has no orientation (leave --orientation out)")
     else:
         raise CommandError("give --position X Y Z [--orientation QX QY QZ QW] or --matrix (16 numbers, rows)")
+    if args.goal == "position_priority":
+        request["priority"] = "position"
     if args.seed is not None:
         request["seed"] = args.seed
     if args.allow_approximate:
@@ -461,6 +482,9 @@ def build_parser() -> argparse.ArgumentParser:
     cl.add_argument("--matrix", type=float, nargs=16, help="4x4 pose, rows, mm")
     cl.add_argument("--seed", type=float, nargs="+", metavar="Q",
                     help="start configuration, one value per joint: mm, then rad")
+    cl.add_argument("--goal", default="pose", choices=GOALS,
+                    help="pose (default); position: the position alone (no orientation sent); position_priority: "
+                         "the position first, then the orientation (priority: position)")
     cl.add_argument("--id", default=None)
     cl.add_argument("--allow-approximate", action="store_true", help="command an unreachable target's best effort")
     cl.add_argument("--query", action="store_true", help="use the solve queryable instead of a put on target")
@@ -534,6 +558,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "instrument)")
     ev.add_argument("--instrument", default=None, metavar="DESCRIPTION",
                     help="instrument description: a JSON file or a shipped one's name (default: Table I)")
+    ev.add_argument("--goal", default="pose", choices=GOALS,
+                    help="pose: the paper's protocol (default); position: random reachable positions, the joint "
+                         "motion against the minimal-displacement optimum; position_priority: master poses 1-10° "
+                         "off the instrument's set, the orientation against the bounded optimum at the position")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     ev.set_defaults(func=_cmd_eval)
 

@@ -86,18 +86,22 @@ def test_the_shipped_instrument_descriptions_validate_and_bad_ones_do_not(tmp_pa
 
 def _recorded_messages(path: Path) -> list[tuple[str, object]]:
     """``(schema name, message)`` of every record a reader should find valid: all but the bytes of requests that
-    were refused (bad input, recorded as received)."""
-    rows, refused, requests = [], set(), []
+    were refused (bad input, recorded as received) or never read (dropped by conflation: no result says what
+    they held)."""
+    rows, refused, answered, requests = [], set(), set(), []
     with path.open("rb") as f:
         for schema, channel, message in make_reader(f).iter_messages():
             if channel.topic.endswith("/request"):  # read once its result says it was not refused
                 requests.append((message.sequence, schema.name, channel.message_encoding, message.data))
                 continue
             body = _body(channel.message_encoding, message.data)
-            if channel.topic.endswith("/result") and body["status"] == "rejected":
-                refused.add(message.sequence)
+            if channel.topic.endswith("/result"):
+                answered.add(message.sequence)
+                if body["status"] == "rejected":
+                    refused.add(message.sequence)
             rows.append((schema.name, body))
-    rows += [(name, _body(encoding, data)) for sequence, name, encoding, data in requests if sequence not in refused]
+    rows += [(name, _body(encoding, data)) for sequence, name, encoding, data in requests
+             if sequence in answered and sequence not in refused]
     return rows
 
 

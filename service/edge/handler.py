@@ -16,6 +16,7 @@ from typing import Protocol
 
 import numpy as np
 
+from service.core.goals import limited_by, orientation_parts_deg
 from service.core.kinematics import Array, Instrument
 from service.edge.config import InstrumentSettings
 from service.edge.counters import Count
@@ -51,6 +52,7 @@ class ServedSolver(Protocol):
     model_id: str
     instrument: Instrument
     tolerance: Tolerance
+    goals: tuple[str, ...]
 
     def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult: ...
 
@@ -278,7 +280,7 @@ class RequestHandler:
         if self.require_recording and recording is not None and not recording.ok:
             return self.unrecorded(payload, key, recording, received_ns)
         try:
-            request = decode_target(payload, self.solver.instrument, self.workspace, encoding)
+            request = decode_target(payload, self.solver.instrument, self.workspace, encoding, self.solver.goals)
         except WireError as err:
             return self.reject(payload, err, key, encoding)
         return self.handle(request, source, received_ns, state)
@@ -296,11 +298,19 @@ class RequestHandler:
         # Python floats, one conversion for the whole path
         commands = joint_commands(request.id, r.path.tolist(), steps, self.clock.wall_ns) if steps else ()
         commanded = bool(commands)
+        # a position goal has no orientation to be off from, a failed solve no usable q: their parts are null
+        oriented = request.goal != "position"
+        pointing, roll = orientation_parts_deg(self.solver.instrument.fk(r.q), request.target2base) \
+            if oriented and r.status != "failed" else (None, None)
         result = ik_result(
             self.answerer, rid=request.id, status=r.status, q=floats(r.q), q_start=floats(q_start),
             start_source=start_source, position_error_mm=r.position_error_mm,
-            orientation_error_deg=r.orientation_error_deg, steps=r.steps, commanded=commanded, solve_time_us=solve_us,
+            orientation_error_deg=r.orientation_error_deg if oriented else None, steps=r.steps, commanded=commanded,
+            solve_time_us=solve_us,
             solver=r.solver, message=verdict_message(r, commanded), stamp_ns=self.clock.wall_ns(),
+            goal=request.goal, pointing_error_deg=pointing, roll_error_deg=roll,
+            limited_by=limited_by(request.goal, r.position_error_mm, r.orientation_error_deg, tol.position_mm,
+                                  tol.orientation_deg) if r.status == "unreachable" else None,
         )
         return Outcome(
             result, commands, (start,), Count(requests=1, verdict=r.status, commands=len(commands), solve_us=solve_us),

@@ -65,13 +65,18 @@ def joint_commands(rid: str | int, rows: list[list[float]], steps: Iterable[int]
 
 def ik_result(
     who: Answerer, *, rid: str | int, status: str, q: list[float], q_start: list[float], start_source: str,
-    position_error_mm: float, orientation_error_deg: float, steps: int, commanded: bool, solve_time_us: float,
-    solver: str, message: str, stamp_ns: int,
+    position_error_mm: float, orientation_error_deg: float | None, steps: int, commanded: bool, solve_time_us: float,
+    solver: str, message: str, stamp_ns: int, goal: str = "pose", pointing_error_deg: float | None = None,
+    roll_error_deg: float | None = None, limited_by: str | None = None,
 ) -> Message:
-    """The IKResult of a solved request (``status`` reached, unreachable or failed); q's in mm then rad."""
+    """The IKResult of a solved request (``status`` reached, unreachable or failed); q's in mm then rad; the
+    orientation error split into pointing and roll (:func:`service.core.goals.orientation_parts_deg`), and for
+    an unreachable answer the component that limited it."""
     return Message.of({
         "id": rid, "status": status, "q": q, "q_start": q_start, "start_source": start_source,
-        "position_error_mm": position_error_mm, "orientation_error_deg": orientation_error_deg, "steps": steps,
+        "position_error_mm": position_error_mm, "orientation_error_deg": orientation_error_deg,
+        "pointing_error_deg": pointing_error_deg, "roll_error_deg": roll_error_deg, "goal": goal,
+        "limited_by": limited_by, "steps": steps,
         "commanded": commanded, "solve_time_us": solve_time_us, "solver": solver, "model": who.model,
         "instrument": who.instrument, "message": message, "stamp_ns": stamp_ns,
     })

@@ -31,6 +31,7 @@ import msgpack
 import numpy as np
 from jsonschema import Draft202012Validator
 
+from service.core.goals import GOALS, Goal
 from service.core.kinematics import Array, FieldError, Instrument, check_finite_array, check_transform
 from service.core.rotations import matrix_from_quaternion, quaternion_from_matrix
 
@@ -261,6 +262,8 @@ class TargetRequest:
     :param tolerance: requested tolerance (either bound may be left out), or ``None`` (the model's).
     :param allow_approximate: command the best effort of an unreachable target.
     :param stamp_ns: sender's time, or ``None``.
+    :param goal: what the target asks (:mod:`service.core.goals`): ``pose``, ``position`` (its orientation
+        is the identity and unused) or ``position_priority``.
     """
 
     id: str | int
@@ -269,6 +272,7 @@ class TargetRequest:
     tolerance: RequestedTolerance | None
     allow_approximate: bool
     stamp_ns: int | None
+    goal: Goal = "pose"
 
 
 def request_id_of(message: Any) -> str | int | None:
@@ -283,34 +287,53 @@ def request_id_of(message: Any) -> str | int | None:
 
 
 def decode_target(payload: bytes, instrument: Instrument, workspace: Workspace,
-                  encoding: str | None = None) -> TargetRequest:
+                  encoding: str | None = None, goals: tuple[str, ...] = GOALS) -> TargetRequest:
     """Bytes of a TargetPose to a :class:`TargetRequest`.
 
     :param encoding: the sample's Zenoh encoding, or a format (:func:`decode_message`); ``None``: by content.
+    :param goals: the goals the solver serves (:attr:`~service.solvers.policy.PolicySolver.goals`); a request
+        for another is refused.
     :raises WireError: naming the first problem: size, msgpack or JSON, schema, finiteness, quaternion norm,
-        rotation properness, seed limits, workspace.
+        rotation properness, a goal the solver does not serve, seed limits, workspace.
     """
     message = decode_message(payload, encoding)
     check_schema("target_pose", message)
     # Finite but huge numbers (1e308) overflow in the norms below: the checks then refuse them, quietly.
     with np.errstate(over="ignore", invalid="ignore"):
-        return _target_request(message, instrument, workspace)
+        return _target_request(message, instrument, workspace, goals)
 
 
-def _target_request(message: dict[str, Any], instrument: Instrument, workspace: Workspace) -> TargetRequest:
+def goal_of(message: dict[str, Any]) -> Goal:
+    """The goal a valid TargetPose asks for (:mod:`service.core.goals`): a position without an orientation is
+    a position goal; ``"priority": "position"`` makes a full pose position-first; else a pose."""
+    if "matrix" not in message and "orientation" not in message:
+        return "position"
+    return "position_priority" if message.get("priority") == "position" else "pose"
+
+
+def _target_request(message: dict[str, Any], instrument: Instrument, workspace: Workspace,
+                    goals: tuple[str, ...]) -> TargetRequest:
     if "matrix" in message:
         with _as_wire_error():  # finite, orthonormal, determinant +1, last row 0 0 0 1
             T = check_transform(message["matrix"], "matrix", batch=False, atol=ROTATION_TOL)
     else:
         position = _finite(message["position"], "position")
-        quat = _finite(message["orientation"], "orientation")
-        norm = float(np.linalg.norm(quat))
-        if abs(norm - 1.0) > QUATERNION_NORM_TOL:
-            raise WireError("orientation",
-                            f"quaternion [qx, qy, qz, qw] has norm {norm:.9g}, expected 1 within {QUATERNION_NORM_TOL}")
-        T = np.eye(4)
-        T[:3, :3] = matrix_from_quaternion(quat / norm)
+        T = np.eye(4)  # a position goal's orientation is the identity: no solver reads it
+        if "orientation" in message:
+            quat = _finite(message["orientation"], "orientation")
+            norm = float(np.linalg.norm(quat))
+            if abs(norm - 1.0) > QUATERNION_NORM_TOL:
+                raise WireError("orientation", f"quaternion [qx, qy, qz, qw] has norm {norm:.9g}, expected 1 "
+                                               f"within {QUATERNION_NORM_TOL}")
+            T[:3, :3] = matrix_from_quaternion(quat / norm)
         T[:3, 3] = position
+    goal = goal_of(message)
+    if goal not in goals:
+        field = "orientation" if goal == "position" else "priority"
+        what = {"position": "a position goal (a target without an orientation)",
+                "position_priority": "a pose with the position first (priority: position)"}.get(goal, goal)
+        raise WireError(field, f"{what}: the served model solves {', '.join(goals)} goals only (its metadata "
+                               "endo_ik.goals); give a full pose, or serve a model trained for this goal")
     outside = workspace.distance_outside_mm(T[:3, 3])
     if outside > workspace.margin_mm:
         raise WireError(
@@ -338,7 +361,7 @@ def _target_request(message: dict[str, Any], instrument: Instrument, workspace: 
     stamp = message.get("stamp_ns")
     return TargetRequest(
         id=message["id"], target2base=T, seed=seed, tolerance=tolerance,
-        allow_approximate=bool(message.get("allow_approximate", False)), stamp_ns=stamp,
+        allow_approximate=bool(message.get("allow_approximate", False)), stamp_ns=stamp, goal=goal,
     )
 
 

@@ -14,10 +14,13 @@ policy's path whose steps are bounded. It is a peer for ``endo-ik eval`` and ``e
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from service.core.goal_kernels import position_goal, position_priority
+from service.core.goals import GOALS, Goal
 from service.core.kernels import chain_array, errors_of
 from service.core.kinematics import Array, Instrument
 from service.core.polish_kernel import polish
@@ -58,15 +61,53 @@ class GaussNewtonSolver:
     def tolerance(self) -> Tolerance:
         return self.config.tolerance
 
-    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
-        """Solve for ``target2base`` ``(4, 4)`` from ``q_start`` ``(J,)``; ``steps`` counts iterations."""
+    goals: tuple[Goal, ...] = GOALS
+    restarts = 4  # a goal below a pose, stuck against the limits: from the middle of the range, then seeded draws
+
+    def _starts(self, start: Array, goal: Goal) -> Iterator[Array]:
+        """The request's start, then (for the goals below a pose only) restarts, as TRAC-IK does: the position
+        can be stuck against the limits where a pose's six constraints are not."""
+        yield start
+        if goal == "pose":
+            return
+        inst = self.instrument
+        yield 0.5 * (inst.lower + inst.upper)
+        rng = np.random.default_rng(0)
+        for _ in range(self.restarts - 1):
+            yield inst.random_q(rng)
+
+    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None,
+              goal: Goal = "pose") -> SolveResult:
+        """Solve for ``target2base`` ``(4, 4)`` from ``q_start`` ``(J,)``; ``steps`` counts iterations.
+
+        ``goal`` (:mod:`service.core.goals`): ``pose`` (DLS's weighting), ``position`` (the least joint motion,
+        joints scaled by their range, that puts the position within the tolerance) or ``position_priority``
+        (that, then the orientation as close as it gets with the position held).
+        """
         c, tol = self.config, tolerance or self.config.tolerance
         target = np.ascontiguousarray(target2base, dtype=np.float64)
         start = self.instrument.clamp(np.asarray(q_start, dtype=np.float64))
         start_errors = errors_of(start, target, self.chain)
-        q = start.copy()
-        iterations = polish(q, target, self.chain, c.weight_mm_per_rad, 2.0, c.damping, c.max_iterations,
-                            tol.position_mm, math.radians(tol.orientation_deg))
-        errors = errors_of(q, target, self.chain)
+        stop_rad = math.radians(tol.orientation_deg)
+        iterations = 0
+        best_q, best_errors = start, start_errors
+        for attempt, q0 in enumerate(self._starts(start, goal)):
+            q = q0.copy()
+            if goal == "position":
+                iterations += position_goal(q, target, self.chain, c.damping, c.max_iterations, tol.position_mm)
+            elif goal == "position_priority":  # the position first, then the orientation with it held
+                iterations += position_goal(q, target, self.chain, c.damping, c.max_iterations,
+                                            0.5 * tol.position_mm)
+                iterations += position_priority(q, target, self.chain, c.damping, c.max_iterations,
+                                                tol.position_mm, stop_rad)
+            else:
+                iterations += polish(q, target, self.chain, c.weight_mm_per_rad, 2.0, c.damping, c.max_iterations,
+                                     tol.position_mm, stop_rad)
+            errors = errors_of(q, target, self.chain)
+            if attempt == 0 or errors[0] < best_errors[0]:
+                best_q, best_errors = q, errors
+            if best_errors[0] <= tol.position_mm:
+                break
+        q, errors = best_q, best_errors
         return finish(self.instrument, self.name, np.stack([start, q]), target2base, tol, int(iterations),
-                      start_errors, errors)
+                      start_errors, errors, goal)

@@ -107,6 +107,11 @@ class ModelInfo:
         return f"policy-{self.sha256[:12]}"
 
     @property
+    def goals(self) -> tuple[str, ...]:
+        """The goals the model solves (:mod:`service.core.goals`; metadata ``endo_ik.goals``, else ``pose``)."""
+        return tuple(json.loads(self.metadata.get("endo_ik.goals", '["pose"]')))
+
+    @property
     def family(self) -> InstrumentFamily:
         """The instruments the model serves: its family, or (an older model) its one description."""
         if "endo_ik.family" in self.metadata:

@@ -36,6 +36,7 @@ class PolicySolver:
     :param policy: ``obs (N, D) float32 -> action (N, J or J + 1)``, deterministic.
     :param formulation: the observation and step the policy was trained with.
     :param model_id: names the model in results.
+    :param goals: the goals the model solves (its metadata ``endo_ik.goals``; a model without it: ``pose``).
 
     The policy is always shown the tolerance it finished training at (it converges fastest there; a
     looser one in its observation was measured to slow it down); a request's own tolerance decides
@@ -47,9 +48,10 @@ class PolicySolver:
     def __init__(
         self, policy: Callable[[np.ndarray], Array], formulation: Formulation,
         instrument: Instrument | None = None, model_id: str = "policy",
-        fused: FusedLoop | None = None, polish: Polisher | None = None,
+        fused: FusedLoop | None = None, polish: Polisher | None = None, goals: tuple[str, ...] = ("pose",),
     ) -> None:
         self.policy, self.formulation = policy, formulation
+        self.goals = goals  # what the model solves (service.core.goals); a request for another is refused
         self.instrument = instrument or Instrument.default()
         self.model_id = model_id
         self.tolerance = Tolerance(formulation.goal_size_mm, formulation.goal_rot_deg)
@@ -70,7 +72,7 @@ class PolicySolver:
         model = OnnxPolicy.load(path, instrument)
         loop = FusedLoop(instrument, model.formulation, model.session) if fused else None
         polisher = Polisher(instrument, polish) if polish is not None else None
-        return cls(model, model.formulation, instrument, model.info.model_id, loop, polisher)
+        return cls(model, model.formulation, instrument, model.info.model_id, loop, polisher, model.info.goals)
 
     def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
         tolerance = tolerance or self.tolerance

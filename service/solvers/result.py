@@ -15,6 +15,7 @@ from typing import Literal, Protocol
 
 import numpy as np
 
+from service.core.goals import Goal, goal_met
 from service.core.kinematics import Array, Instrument, pose_error
 
 Status = Literal["reached", "unreachable", "failed"]
@@ -57,6 +58,7 @@ class SolveResult:
         requested start clamped to the limits, ``path[0]``), mm.
     :param start_orientation_error_deg: tip orientation error there, degrees.
     :param info: solver-specific numbers (the polish's: the policy's own errors, its iterations).
+    :param goal: the goal solved (:mod:`service.core.goals`); ``reached`` is judged by it.
     """
 
     status: Status
@@ -69,6 +71,7 @@ class SolveResult:
     start_position_error_mm: float
     start_orientation_error_deg: float
     info: dict[str, float] = field(default_factory=dict)
+    goal: Goal = "pose"
 
 
 class Solver(Protocol):
@@ -87,7 +90,7 @@ class Solver(Protocol):
 
 def finish(
     instrument: Instrument, name: str, path: Array, target2base: Array, tolerance: Tolerance, steps: int,
-    start_errors: tuple[float, float], errors: tuple[float, float] | None = None,
+    start_errors: tuple[float, float], errors: tuple[float, float] | None = None, goal: Goal = "pose",
 ) -> SolveResult:
     """The :class:`SolveResult` for a path ``(n, J)`` whose first row is the (clamped) start and last row the
     answer: errors measured, status decided.
@@ -100,11 +103,13 @@ def finish(
     start_pos, start_ori = float(start_errors[0]), float(start_errors[1])
     if not np.all(np.isfinite(path)):
         start = path[:1].copy()
-        return SolveResult("failed", start[0].copy(), start, steps, start_pos, start_ori, name, start_pos, start_ori)
+        return SolveResult("failed", start[0].copy(), start, steps, start_pos, start_ori, name, start_pos, start_ori,
+                           goal=goal)
     q = path[-1]
     pos, ori = errors if errors is not None else pose_errors(instrument, q, target2base)
-    status: Status = "reached" if tolerance.holds(pos, ori) else "unreachable"
-    return SolveResult(status, q.copy(), path, steps, pos, ori, name, start_pos, start_ori)
+    met = goal_met(goal, pos, ori, tolerance.position_mm, tolerance.orientation_deg)
+    status: Status = "reached" if met else "unreachable"
+    return SolveResult(status, q.copy(), path, steps, pos, ori, name, start_pos, start_ori, goal=goal)
 
 
 def pose_errors(instrument: Instrument, q: Array, target2base: Array) -> tuple[float, float]:

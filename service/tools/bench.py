@@ -240,6 +240,28 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
             times.append((time.perf_counter_ns() - t0) / 1e3)
             ok += r.status == "reached"
         out["teleoperation"]["solvers"][solver.name] = {"time_us": _percentiles(times), "reached": ok / teleop_n}
+    # the goals below a pose: each solver that serves one, on the same targets (service.tools.goals_eval)
+    from service.tools.goals_eval import TOLERANCE, make_goal_targets
+
+    out["goals"] = {}
+    for goal in ("position", "position_priority"):
+        gt = make_goal_targets(inst, goal, min(teleop_n, 500), seed)
+        per_goal: dict[str, Any] = {}
+        for solver in solvers:
+            served = getattr(solver, "goals", ("pose",))
+            if goal not in served:
+                per_goal[solver.name] = {"served": False, "goals": list(served)}
+                continue
+            peer: Any = solver  # a solver that lists the goal takes it (service.solvers.gauss_newton)
+            peer.solve(gt.targets2base[0], gt.q_starts[0], TOLERANCE, goal=goal)
+            times, ok = [], 0
+            for g, q0 in zip(gt.targets2base, gt.q_starts, strict=True):
+                t0 = time.perf_counter_ns()
+                r = peer.solve(g, q0, TOLERANCE, goal=goal)
+                times.append((time.perf_counter_ns() - t0) / 1e3)
+                ok += r.position_error_mm <= TOLERANCE.position_mm
+            per_goal[solver.name] = {"served": True, "time_us": _percentiles(times), "position_within": ok / len(times)}
+        out["goals"][goal] = per_goal
     # batch throughput
     policy = solvers[0]
     assert hasattr(policy, "solve_batch")
@@ -298,6 +320,16 @@ def solvers_table(r: dict[str, Any]) -> str:
     for name, s in tele["solvers"].items():
         t = s["time_us"]
         lines.append(f"| {name} | {t['p50']:.0f} / {t['p99']:.0f} / {t['max']:.0f} | {100 * s['reached']:.1f} % |")
+    for goal, per_goal in r.get("goals", {}).items():
+        lines += ["", f"Goal `{goal}` (`endo-ik eval --goal {goal}`'s targets, tolerance 0.01 mm):", "",
+                  "| solver | time µs p50 / p99 / max | position within 0.01 mm |", "|---|---|---|"]
+        for name, s in per_goal.items():
+            if not s["served"]:
+                lines.append(f"| {name} | not served: it solves {', '.join(s['goals'])} goals only | |")
+                continue
+            t = s["time_us"]
+            lines.append(f"| {name} | {t['p50']:.0f} / {t['p99']:.0f} / {t['max']:.0f} | "
+                         f"{100 * s['position_within']:.1f} % |")
     b = r["batch"]
     lines += ["", f"Throughput (solves per second, {b['n']:.0f} targets):", "", "| how | reachable | mixed halves |",
               "|---|---|---|",

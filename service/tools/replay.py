@@ -30,6 +30,7 @@ from mcap.records import Channel
 
 from service.core.description import InstrumentDescription, parse_description
 from service.core.formulation import Formulation, step_sizes
+from service.core.goals import goal_met, orientation_parts_deg
 from service.core.kinematics import Instrument, orientation_error_deg, position_error_mm
 from service.edge.recorder import read_complete_records
 from service.edge.wire import JSON, MSGPACK, WireError, Workspace, decode_target
@@ -162,7 +163,7 @@ def replay_request(req: Request, solver: PolicySolver, workspace: Workspace, tol
         return base
     old = req.result
     try:
-        request = decode_target(req.payload, solver.instrument, workspace, req.encoding)
+        request = decode_target(req.payload, solver.instrument, workspace, req.encoding, solver.goals)
     except WireError as err:
         if old["status"] != "rejected":
             base.verdict, base.detail = "changed", f"now rejected ({err}); recorded {old['status']}"
@@ -232,13 +233,22 @@ def check_request(req: Request, instrument: Instrument, workspace: Workspace,
         return problems
     T = instrument.fk(q)
     pos = float(position_error_mm(T, request.target2base))
-    rot = float(orientation_error_deg(T, request.target2base))
-    if abs(pos - res["position_error_mm"]) > 1e-9 or abs(rot - res["orientation_error_deg"]) > 1e-9:
-        problems.append(f"reported errors {res['position_error_mm']:.6g} mm, {res['orientation_error_deg']:.6g}° "
+    oriented = request.goal != "position"  # a position goal reports no orientation figures
+    rot = float(orientation_error_deg(T, request.target2base)) if oriented else 0.0
+    if abs(pos - res["position_error_mm"]) > 1e-9 or (oriented and abs(rot - res["orientation_error_deg"]) > 1e-9):
+        problems.append(f"reported errors {res['position_error_mm']:.6g} mm, {res['orientation_error_deg']}° "
                         f"but q gives {pos:.6g} mm, {rot:.6g}°")
+    if oriented and res.get("pointing_error_deg") is not None:
+        parts = orientation_parts_deg(T, request.target2base)
+        said = (res["pointing_error_deg"], res["roll_error_deg"])
+        if max(abs(a - b) for a, b in zip(parts, said, strict=True)) > 1e-9:
+            problems.append(f"reported pointing and roll {said[0]:.6g}°, {said[1]:.6g}° but q gives "
+                            f"{parts[0]:.6g}°, {parts[1]:.6g}°")
+    if res.get("goal", "pose") != request.goal:
+        problems.append(f"the result says goal {res.get('goal')!r}, the request asks {request.goal!r}")
     if res["status"] == "reached" and req.start is not None:
         t = req.start["tolerance"]
-        if pos > t["position_mm"] or rot > t["orientation_deg"]:
+        if not goal_met(request.goal, pos, rot, t["position_mm"], t["orientation_deg"]):
             problems.append(f"reached but {pos:.3g} mm, {rot:.3g}° exceed the tolerance {t}")
     if res.get("commanded"):
         if not req.commands:
