@@ -140,12 +140,14 @@ def test_gauss_newton_with_position_priority_holds_the_position_and_turns_as_clo
 def test_eval_compares_goal_peers_and_lists_a_policy_that_does_not_serve_the_goal(tmp_path, capsys):
     from service.cli import main
 
-    assert main(["eval", "--goal", "position", "--solvers", "policy,gn", "--targets", "60", "--out",
+    assert main(["eval", "--goal", "position", "--solvers", "policy,gn,lsq,dls", "--targets", "30", "--out",
                  str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "| policy | not served: it solves pose goals only" in out and "| gn | 100.00 % |" in out
+    assert "| lsq | 100.00 % |" in out and "| dls | not served" in out
     summary = json.loads((tmp_path / "eval_position.json").read_text())
     assert summary["solvers"]["gn"]["reference"]["median_ratio"] <= 1.1
+    assert summary["solvers"]["lsq"]["reference"]["median_ratio"] <= 1.1
 
 
 def test_the_client_asks_each_goal_and_shows_the_refusal(service, capsys):

@@ -138,3 +138,14 @@ def test_replay_solves_with_a_given_description_and_says_so(tmp_path, capsys):
     # Table I instead of the recorded recalibration: the same request, another instrument: it differs
     assert main(["replay", "--no-progress", "--instrument", "i2snake-5dof", *files]) == 1
     assert "REGRESSION" in capsys.readouterr().out
+
+
+def test_bench_and_warm_up_take_an_instrument_by_description(capsys):
+    from service.tools.bench import bench_solvers
+
+    r = bench_solvers(n=8, teleop_n=4, batch_n=4, passes=1, instrument=SNAKE)
+    assert r["solvers"]["policy"]["reachable"]["success_0.1mm_0.1deg"] == 1.0
+    assert r["solvers"]["gn"]["reachable"]["limit_violations"] == 0
+    assert main(["warm-up", "--instrument", "snake-6dof"]) == 0
+    out = capsys.readouterr().out
+    assert "on snake-6dof: reached" in out and model_info(shipped_models()[1]).model_id in out

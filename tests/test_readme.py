@@ -51,10 +51,10 @@ SKIPPED = {
     "endo-ik eval --solvers policy,gn,dls --targets 10000 --seed 1 --out results/eval":
         "about a minute of measurement (tests/test_evaluate.py runs the protocol on a few targets)",
     "endo-ik bench all --out results/bench": "minutes of measurement (tests/test_bench.py runs it small)",
-    "endo-ik eval --goal position --solvers policy,gn --targets 2000 --out results/goals":
-        "about 40 s of measurement (tests/test_goals.py runs it on 60 targets)",
-    "endo-ik eval --goal position_priority --solvers policy,gn --targets 2000 --out results/goals":
-        "about 35 s of measurement (tests/test_goals.py measures the peer against the optimum)",
+    "endo-ik eval --goal position --solvers policy,gn,lsq --targets 500 --out results/goals":
+        "about two minutes of measurement (tests/test_goals.py runs it on 60 targets)",
+    "endo-ik eval --goal position_priority --solvers policy,gn,lsq --targets 500 --out results/goals":
+        "about two minutes of measurement (tests/test_goals.py measures the peers against the optimum)",
     "endo-ik serve --instrument left=left-recalibrated.json":
         "a second service in the foreground (tests/test_instruments.py serves recalibrated descriptions)",
     "endo-ik train --config shipped --instrument service/data/snake6.json --name snake6 --export my_snake6.onnx":

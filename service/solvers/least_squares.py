@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from scipy.optimize import least_squares
 
+from service.core.goals import GOALS, Goal
 from service.core.kinematics import Array, Instrument, pose_error
 from service.solvers.result import SolveResult, Tolerance, finish, pose_errors
 
@@ -14,7 +17,7 @@ class LeastSquaresSolver:
 
     The residual is the 6-vector pose error, the rotation part weighted by ``orientation_weight``
     (mm per rad, as :class:`service.solver.DLSConfig`); the analytic Jacobian is not passed, scipy
-    differentiates numerically (the generic use).
+    differentiates numerically (the generic use). It solves the goals below a pose too (:meth:`solve`).
     """
 
     name = "lsq"
@@ -26,16 +29,43 @@ class LeastSquaresSolver:
         self.weights = np.array([1.0, 1.0, 1.0] + [orientation_weight] * 3)
         self.max_nfev = max_nfev
 
-    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+    goals: tuple[Goal, ...] = GOALS
+    displacement_weight = 1e-3  # position goal: the residual's share for the scaled joint motion from the start
+    position_weight = 1e3  # position priority's second stage: the position held by a stiff residual (per mm)
+
+    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None,
+              goal: Goal = "pose") -> SolveResult:
+        """``goal`` (:mod:`service.core.goals`): ``pose`` (DLS's residual); ``position`` (the position error,
+        then ``displacement_weight`` × the range-scaled motion from the start: the least motion among the
+        answers); ``position_priority`` (that, then the weighted orientation with the position held by
+        ``position_weight``)."""
         inst = self.instrument
         lower, upper = inst.lower, inst.upper
         x0 = np.clip(np.asarray(q_start, dtype=np.float64), lower, upper)
+        scale = upper - lower
 
-        def residual(q: Array) -> Array:
+        def run(residual: Callable[[Array], Array], start: Array) -> tuple[Array, int]:
+            sol = least_squares(residual, start, bounds=(lower, upper), method="trf", xtol=1e-12, ftol=1e-12,
+                                gtol=1e-12, max_nfev=self.max_nfev)
+            return np.clip(sol.x, lower, upper), int(sol.nfev)
+
+        def pose_residual(q: Array) -> Array:
             return pose_error(inst.fk_batch(q[None]), target2base)[0] * self.weights
 
-        sol = least_squares(residual, x0, bounds=(lower, upper), method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12,
-                            max_nfev=self.max_nfev)
-        path = np.stack([x0, np.clip(sol.x, lower, upper)])
-        return finish(inst, self.name, path, target2base, tolerance or self.tolerance, int(sol.nfev),
-                      pose_errors(inst, x0, target2base))
+        def position_residual(q: Array) -> Array:
+            e = pose_error(inst.fk_batch(q[None]), target2base)[0]
+            return np.concatenate([e[:3], self.displacement_weight * (q - x0) / scale])
+
+        def held_residual(q: Array) -> Array:
+            e = pose_error(inst.fk_batch(q[None]), target2base)[0]
+            return np.concatenate([self.position_weight * e[:3], self.weights[3:] * e[3:]])
+
+        if goal == "pose":
+            q, nfev = run(pose_residual, x0)
+        else:
+            q, nfev = run(position_residual, x0)
+            if goal == "position_priority":
+                q, more = run(held_residual, q)
+                nfev += more
+        return finish(inst, self.name, np.stack([x0, q]), target2base, tolerance or self.tolerance, nfev,
+                      pose_errors(inst, x0, target2base), goal=goal)

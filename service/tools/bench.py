@@ -245,7 +245,7 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
 
     out["goals"] = {}
     for goal in ("position", "position_priority"):
-        gt = make_goal_targets(inst, goal, min(teleop_n, 500), seed)
+        gt = make_goal_targets(inst, goal, min(teleop_n, 200), seed)  # lsq takes ~0.1 s a goal solve
         per_goal: dict[str, Any] = {}
         for solver in solvers:
             served = getattr(solver, "goals", ("pose",))
