@@ -240,11 +240,11 @@ def tmpfs(tmp_path):
 def fill(folder: Path) -> Path:
     """A ballast file that takes every free byte of ``folder``'s file system."""
     ballast = folder / "ballast"
-    with ballast.open("wb") as f:
+    # unbuffered: a write the disk cannot take whole leaves nothing behind for close() to flush (and fail on)
+    with ballast.open("wb", buffering=0) as f:
         try:
             while True:
                 f.write(bytes(64 * 1024))
-                f.flush()
         except OSError as err:
             assert err.errno == errno.ENOSPC
     return ballast
