@@ -144,7 +144,7 @@ def test_eval_compares_goal_peers_and_lists_a_policy_that_does_not_serve_the_goa
                  str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "| policy | not served: it solves pose goals only" in out and "| gn | 100.00 % |" in out
-    assert "| lsq | 100.00 % |" in out and "| dls | not served" in out
+    assert "| lsq | 100.00 % |" in out and "| dls |" in out and "| dls | not served" not in out
     summary = json.loads((tmp_path / "eval_position.json").read_text())
     assert summary["solvers"]["gn"]["reference"]["median_ratio"] <= 1.1
     assert summary["solvers"]["lsq"]["reference"]["median_ratio"] <= 1.1

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from service.core.goals import Goal
 from service.core.kinematics import Array, Instrument, pose_error
 from service.solvers.result import SolveResult, Tolerance, error_norms, finish
 
@@ -59,10 +60,18 @@ class DLSSolver:
     def tolerance(self) -> Tolerance:
         return self.config.tolerance
 
-    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+    goals: tuple[Goal, ...] = ("pose", "position")  # the position goal: the angular rows weigh nothing
+
+    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None,
+              goal: Goal = "pose") -> SolveResult:
+        """``goal`` ``pose`` (Eq. 3) or ``position`` (the same iteration with the angular rows weighted 0: the
+        position alone, in Eq. 3's minimum-norm steps, unscaled joints)."""
+        if goal not in self.goals:
+            raise ValueError(f"goal: DLS solves {', '.join(self.goals)} goals, not {goal!r}")
         inst, cfg = self.instrument, self.config
         tolerance = tolerance or cfg.tolerance
-        weights = np.array([1.0, 1.0, 1.0, cfg.orientation_weight, cfg.orientation_weight, cfg.orientation_weight])
+        w_rot = cfg.orientation_weight if goal == "pose" else 0.0
+        weights = np.array([1.0, 1.0, 1.0, w_rot, w_rot, w_rot])
         damping = cfg.damping**2 * np.eye(6)
         tol_pos, tol_rot = tolerance.position_mm, np.radians(tolerance.orientation_deg)
         q = inst.clamp(np.asarray(q_start, dtype=np.float64))
@@ -82,7 +91,7 @@ class DLSSolver:
                 since_progress += 1
             if cost < best_cost:
                 best_index, best_cost = iteration, cost
-            if (pos <= tol_pos and rot <= tol_rot) or since_progress >= cfg.stall_iterations:
+            if (pos <= tol_pos and (rot <= tol_rot or goal == "position")) or since_progress >= cfg.stall_iterations:
                 break
             if iteration == cfg.max_iterations or not np.isfinite(cost):
                 break
@@ -91,4 +100,4 @@ class DLSSolver:
             q = inst.clamp(q + dq)
             path.append(q)
         best = np.array(path[: best_index + 1])
-        return finish(inst, self.name, best, target2base, tolerance, len(path) - 1, start_errors)
+        return finish(inst, self.name, best, target2base, tolerance, len(path) - 1, start_errors, goal=goal)

@@ -110,7 +110,7 @@ def evaluate_goal(solvers: list[Any], goal: Goal, n: int, seed: int, reference_n
     targets = make_goal_targets(inst, goal, n, seed)
     out: dict[str, Any] = {"goal": goal, "targets": n, "seed": seed, "reference_targets": min(reference_n, n),
                            "solvers": {}}
-    answers: dict[str, Array] = {}
+    answers: dict[str, tuple[Array, Array]] = {}
     for solver in solvers:
         if goal not in getattr(solver, "goals", ("pose",)):
             out["solvers"][solver.name] = {"served": False, "goals": list(getattr(solver, "goals", ("pose",)))}
@@ -125,8 +125,8 @@ def evaluate_goal(solvers: list[Any], goal: Goal, n: int, seed: int, reference_n
             pos.append(r.position_error_mm)
             ori.append(r.orientation_error_deg)
             assert inst.within_limits(r.path).all()
-        answers[solver.name] = np.array(qs)
         pos_a = np.array(pos)
+        answers[solver.name] = (np.array(qs), pos_a)
         entry: dict[str, Any] = {"served": True, "position_within_0.01mm": float(np.mean(pos_a <= 0.01)),
                                  "time_us_p50": float(np.percentile(t_us, 50)),
                                  "time_us_p99": float(np.percentile(t_us, 99))}
@@ -138,10 +138,12 @@ def evaluate_goal(solvers: list[Any], goal: Goal, n: int, seed: int, reference_n
             entry["orientation_error_deg_p95"] = float(np.percentile(ori, 95))
         out["solvers"][solver.name] = entry
     m = out["reference_targets"]
-    for name, qs_a in answers.items():
+    for name, (qs_a, pos_a) in answers.items():
         entry = out["solvers"][name]
         ratios = []
         for i in range(m):
+            if pos_a[i] > TOLERANCE.position_mm:  # compared where it met the position: a miss moves less
+                continue
             if goal == "position":
                 opt = minimal_motion(inst, targets.targets2base[i], targets.q_starts[i],
                                      [targets.q_starts[i], targets.q_targets[i], qs_a[i]])
@@ -153,7 +155,7 @@ def evaluate_goal(solvers: list[Any], goal: Goal, n: int, seed: int, reference_n
                 ratios.append((mine, opt))
         if ratios:
             mine_a, opt_a = np.array(ratios).T
-            entry["reference"] = {"targets": len(ratios), "solver_median": float(np.median(mine_a)),
+            entry["reference"] = {"targets": len(ratios), "solver_median": float(np.median(mine_a)),  # its hits
                                   "optimum_median": float(np.median(opt_a)),
                                   "median_ratio": float(np.median(mine_a) / max(np.median(opt_a), 1e-300))}
     return out
@@ -162,7 +164,8 @@ def evaluate_goal(solvers: list[Any], goal: Goal, n: int, seed: int, reference_n
 def goal_table(summary: dict[str, Any]) -> str:
     goal = summary["goal"]
     lines = [f"Goal `{goal}`: {summary['targets']} targets, seed {summary['seed']}; the optimum on the first "
-             f"{summary['reference_targets']} (scipy SLSQP, module docstring).", ""]
+             f"{summary['reference_targets']} (scipy SLSQP, module docstring), compared where the solver met the "
+             "position.", ""]
     m = summary["reference_targets"]
     if goal == "position":
         lines += [f"| solver | within 0.01 mm | joint motion median (scaled) | first {m}: solver / optimum median | "
