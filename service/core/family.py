@@ -63,10 +63,12 @@ class Spread:
             raise ValueError(f"spread.theta_rad: expected a finite number >= 0, got {self.theta_rad!r}")
 
 
-def _unit(parameter: str, joint_type: str | None) -> str:
+def _unit(parameter: str, structure: tuple[str, ...]) -> str:
+    """``mm`` or ``rad`` for a parameter of :func:`parameters` on a chain of joint types ``structure``."""
     leaf = parameter.rsplit(".", 1)[-1]
     if leaf in ("lower", "upper"):
-        return "mm" if joint_type == "prismatic" else "rad"
+        joint = int(parameter[len("joints["):parameter.index("]")])
+        return "mm" if structure[joint] == "prismatic" else "rad"
     return "rad" if leaf in ("alpha", "theta", "theta_off") else "mm"
 
 
@@ -122,10 +124,7 @@ class InstrumentFamily:
 
     def rows(self) -> list[tuple[str, float, float, str]]:
         """``(parameter, low, high, unit)`` base to tip, for people."""
-        types = self.structure
-        return [(name, *self.ranges[name], _unit(name, types[int(name[7:name.index("]")])]
-                                           if name.startswith("joints[") else None))
-                for name in parameters(self.nominal)]
+        return [(name, *self.ranges[name], _unit(name, self.structure)) for name in parameters(self.nominal)]
 
     def check(self, description: InstrumentDescription) -> None:
         """Pass when ``description`` is inside the family.
@@ -136,13 +135,11 @@ class InstrumentFamily:
             got = ", ".join(j.type for j in description.joints)
             raise FamilyError("structure", f"structure: the model serves {len(self.structure)} joints "
                               f"({', '.join(self.structure)}), the description has {description.dof} ({got})")
-        types = [j.type for j in description.joints]
         for name, value in parameters(description).items():
             lo, hi = self.ranges[name]
             slack = _SLACK * max(1.0, abs(lo), abs(hi))
             if not lo - slack <= value <= hi + slack:
-                joint_type = types[int(name[7:name.index("]")])] if name.startswith("joints[") else None
-                unit = _unit(name, joint_type)
+                unit = _unit(name, self.structure)
                 span = f"{lo:.6g}" if lo == hi else f"[{lo:.6g}, {hi:.6g}]"
                 raise FamilyError(name, f"{name} = {value:.6g} {unit} is outside the model's range {span} {unit}")
 

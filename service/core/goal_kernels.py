@@ -48,6 +48,15 @@ def _work(q: Array, chain: Array) -> tuple[Array, Array, Array, Array, Array]:
 
 
 @njit(cache=True, fastmath=False)
+def _measure_trial(q: Array, dq: Array, step: float, scale: Array, trial: Array, target: Array, chain: Array,
+                   e: Array, tip: Array, frames: Array) -> None:
+    """``trial = clamp(q + step·dq·scale)`` (``dq`` in range-scaled joints), then its pose error into ``e``."""
+    for j in range(q.shape[0]):
+        trial[j] = min(max(q[j] + step * dq[j] * scale[j], chain[C_LOWER, j]), chain[C_UPPER, j])
+    measure_pose(trial, target, chain, e, tip, frames)
+
+
+@njit(cache=True, fastmath=False)
 def position_goal(q: Array, target: Array, chain: Array, damping: float, max_iterations: int,
                   stop_mm: float) -> int:
     """Move ``q`` (J,) in place until the tip position is within ``stop_mm`` of ``target``'s (4, 4), each step
@@ -73,9 +82,7 @@ def position_goal(q: Array, target: Array, chain: Array, damping: float, max_ite
         improved = False
         new_pos = pos
         for _try in range(12):
-            for j in range(dof):
-                trial[j] = min(max(q[j] + step * dq[j] * scale[j], chain[C_LOWER, j]), chain[C_UPPER, j])
-            measure_pose(trial, target, chain, e, tip, frames)
+            _measure_trial(q, dq, step, scale, trial, target, chain, e, tip, frames)
             new_pos = math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2)
             if new_pos < pos:
                 improved = True
@@ -130,9 +137,7 @@ def position_priority(q: Array, target: Array, chain: Array, damping: float, max
         improved = False
         new_excess, new_rot = excess, rot
         for _try in range(12):
-            for j in range(dof):
-                trial[j] = min(max(q[j] + step * dq[j] * scale[j], chain[C_LOWER, j]), chain[C_UPPER, j])
-            measure_pose(trial, target, chain, e, tip, frames)
+            _measure_trial(q, dq, step, scale, trial, target, chain, e, tip, frames)
             new_excess = max(math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2) - hold, 0.0)
             new_rot = math.sqrt(e[3] ** 2 + e[4] ** 2 + e[5] ** 2)
             if new_excess < excess or (new_excess == 0.0 and excess == 0.0 and new_rot < rot * (1.0 - 1e-12)):

@@ -156,7 +156,8 @@ def start_of(request: TargetRequest, state: InstrumentState) -> tuple[Array, str
     return state.last_commanded.copy(), "last_command"
 
 
-def joint_state_jump(q: Array, state: InstrumentState, now_ns: int, settings: InstrumentSettings) -> WireError | None:
+def joint_state_jump(q: Array, state: InstrumentState, now_ns: int, settings: InstrumentSettings,
+                     joint_types: tuple[str, ...]) -> WireError | None:
     """Why a measured ``q`` ``(J,)`` cannot be the instrument's, else ``None``: a joint moved farther than
     ``settings.max_joint_speed`` allows in the time since the previous accepted joint state (before any: from the
     last commanded q, since the start), plus ``joint_state_margin_s``. Times are the handler's ``perf_ns``."""
@@ -170,7 +171,7 @@ def joint_state_jump(q: Array, state: InstrumentState, now_ns: int, settings: In
     if over.size == 0:
         return None
     j = int(over[0])
-    unit = "mm" if j == 0 else "rad"
+    unit = "mm" if joint_types[j] == "prismatic" else "rad"
     since = "the last commanded q, since the start" if first else "the previous joint state"
     return WireError(f"q[{j}]", f"moved {moved[j]:.4g} {unit} from {since} in {elapsed_s * 1e3:.4g} ms; the joint "
                                 f"moves at most {allowed[j]:.4g} {unit} in that time ({speed[j]:g} {unit}/s, "
@@ -359,7 +360,7 @@ class RequestHandler:
             the state is unchanged and the node refuses it (:meth:`refuse_joint_state`).
         """
         now_ns = self.clock.perf_ns()
-        err = joint_state_jump(q, state, now_ns, self.settings)
+        err = joint_state_jump(q, state, now_ns, self.settings, self.solver.instrument.joint_types)
         if err is not None:
             raise err
         return state.with_measured(q, now_ns)
