@@ -121,6 +121,11 @@ def serve_config(args: argparse.Namespace) -> ServiceConfig:
     names = [i.name for i in instruments]
     models = dict(_named_model(text, names) for text in args.model)
     instruments = tuple(_given(i, model=models.get(i.name)) for i in instruments)
+    goal_models: dict[str, tuple[Path, ...]] = {}
+    for text in args.goal_model:
+        name, path = _named_model(text, names, "--goal-model")
+        goal_models[name] = (*goal_models.get(name, ()), path)
+    instruments = tuple(_given(i, goal_models=goal_models.get(i.name)) for i in instruments)
     home_q = tuple(args.home_q) if args.home_q else None
     instruments = tuple(_given(i, near_position_mm=args.near_position_mm,
                                near_orientation_deg=args.near_orientation_deg, home_q=home_q) for i in instruments)
@@ -142,7 +147,7 @@ def serve_config(args: argparse.Namespace) -> ServiceConfig:
                   runtime_file=args.runtime_file)
 
 
-def _named_model(text: str, names: Sequence[str]) -> tuple[str, Path]:
+def _named_model(text: str, names: Sequence[str], option: str = "--model") -> tuple[str, Path]:
     """``--model NAME=MODEL`` (or ``MODEL`` when one instrument is served) as ``(NAME, MODEL)``.
 
     :raises SettingsError: for a name that is not served.
@@ -150,10 +155,10 @@ def _named_model(text: str, names: Sequence[str]) -> tuple[str, Path]:
     name, sep, model = text.partition("=")
     if not sep:
         if len(names) != 1:
-            raise SettingsError(f"--model {text!r}: serving {', '.join(names)}: give NAME=MODEL")
+            raise SettingsError(f"{option} {text!r}: serving {', '.join(names)}: give NAME=MODEL")
         return names[0], Path(text)
     if name not in names:
-        raise SettingsError(f"--model {text!r}: no instrument {name!r} is served (serving {', '.join(names)})")
+        raise SettingsError(f"{option} {text!r}: no instrument {name!r} is served (serving {', '.join(names)})")
     return name, Path(model)
 
 
@@ -266,7 +271,9 @@ def _cmd_warm_up(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as err:
         raise CommandError(str(err)) from None
     q = np.zeros(instrument.dof)
-    result = solver.solve(instrument.fk(instrument.clamp(q + 0.1)), q)
+    results = [solver.solve(instrument.fk(instrument.clamp(q + 0.1)), q, goal=goal)  # every goal's kernels
+               for goal in solver.goals]
+    result = results[0]
     print(f"warm-up: {solver.model_id} on {instrument.description.name}: {result.status} in {result.steps} steps; "
           f"kernels compiled or loaded from their cache in {time.perf_counter() - began:.1f} s")
     return 0
@@ -285,10 +292,11 @@ def _cmd_model_info(args: argparse.Namespace) -> int:
             raise CommandError(str(err)) from None
         if args.json:
             print(json.dumps({"model": str(path), "model_id": info.model_id, "sha256": info.sha256,
-                              "family": json.loads(info.family.to_json())}, indent=2))
+                              "goals": list(info.goals), "family": json.loads(info.family.to_json())}, indent=2))
             continue
         family = info.family
-        print(f"{path}: {info.model_id}, serves the family around {family.nominal.name!r}: "
+        print(f"{path}: {info.model_id}, solves {', '.join(info.goals)} goals, serves the family around "
+              f"{family.nominal.name!r}: "
               f"{len(family.structure)} joints ({', '.join(family.structure)}); spread: lengths "
               f"±{family.spread.lengths:.0%}, limits ±{family.spread.limits:.0%}, θ ±{family.spread.theta_rad:g} rad")
         for name, lo, hi, unit in family.rows():
@@ -378,7 +386,8 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     for text in args.model:
         name, sep, model = text.partition("=")
         models[name if sep else None] = Path(model if sep else text)
-    solvers = ReplaySolvers(_instrument(args.instrument) if args.instrument else None, models)
+    solvers = ReplaySolvers(_instrument(args.instrument) if args.instrument else None, models,
+                            args.goal_model or None)
     tol = ReplayTolerance(q=args.tol_q, position_mm=args.tol_position_mm, orientation_deg=args.tol_orientation_deg,
                           steps=args.tol_steps)
     try:
@@ -415,6 +424,9 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--model", action="append", default=[], metavar="NAME=MODEL",
                     help="the ONNX policy of instrument NAME (default: the shipped model whose family covers its "
                          "description); repeatable")
+    sv.add_argument("--goal-model", action="append", default=[], metavar="NAME=MODEL",
+                    help="an ONNX policy for the goals below a pose (position, position priority) of instrument NAME "
+                         "(default: the shipped one whose family covers its description); repeatable")
     sv.add_argument("--prefix", default=None, help=f"key prefix (default {d.prefix})")
     sv.add_argument("--listen", action="append", metavar="ENDPOINT",
                     help=f"Zenoh listen endpoint (repeatable; default {DEFAULT_LISTEN}, or with --config the file's)")
@@ -533,6 +545,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--model", action="append", default=[], metavar="[NAME=]MODEL",
                     help="ONNX policy for every instrument, or NAME=MODEL for one (repeatable; default: the shipped "
                          "model whose family covers each instrument's description)")
+    rp.add_argument("--goal-model", action="append", default=[], type=Path, metavar="MODEL",
+                    help="ONNX policy for the goals below a pose (repeatable; default: the shipped ones whose family "
+                         "covers each instrument's description)")
     rp.add_argument("--instrument", default=None, metavar="DESCRIPTION",
                     help="solve and check with this description (a file or a shipped one's name) instead of the "
                          "recorded one")

@@ -19,9 +19,9 @@ def test_the_solver_bench_measures_every_solver_and_the_machines_jitter():
     assert "fastest of 2 passes" in table and "| policy | reachable |" in table and "The machine's own jitter" in table
     assert "p50 / GN p50" in table and "| gn | reachable |" in table
     for goal in ("position", "position_priority"):  # each goal kind beside its numerical peer
-        assert r["goals"][goal]["gn"]["served"] and r["goals"][goal]["gn"]["position_within"] == 1.0
-        assert not r["goals"][goal]["policy"]["served"]
-    assert "Goal `position_priority`" in table and "| policy | not served: it solves pose goals only | |" in table
+        for name in ("gn", "policy"):
+            assert r["goals"][goal][name]["served"] and r["goals"][goal][name]["position_within"] == 1.0
+    assert "Goal `position_priority`" in table
 
 
 def test_the_service_bench_compares_target_to_result_with_the_bare_round_trip():

@@ -1,23 +1,29 @@
-"""Goals below a full pose: the residual split, the wire, the service's refusal of a goal its model lacks, and
-the compiled numerical peer for the position goal and position priority."""
+"""Goals below a full pose: the residual split, the wire, the position policy (the position goal, position
+priority) in-process and over Zenoh, the refusal of a goal no served model solves, and the compiled numerical
+peer for both goals."""
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from service.core.formulation import step_sizes
 from service.core.goals import goal_met, limited_by, orientation_parts_deg
 from service.core.kinematics import Instrument
 from service.core.rotations import matrix_from_rotvec
 from service.edge.wire import Workspace, decode_target, pack, pose_fields
 from service.edge.wire_examples import valid
 from service.solvers.gauss_newton import GaussNewtonSolver
+from service.solvers.onnx_policy import goal_models_for
+from service.solvers.policy import PolicySolver
 from service.solvers.result import Tolerance
 from service.tools.goals_eval import best_orientation_at_position, make_goal_targets, minimal_motion
 from tests.zenoh_helpers import client, query, start_service, stop_service
 
+ROOT = Path(__file__).parents[1]
 INST = Instrument.default()
 WORKSPACE = Workspace.of(INST)
 
@@ -74,33 +80,128 @@ def service(tmp_path_factory):
     stop_service(svc)
 
 
-def test_the_service_refuses_a_goal_its_model_lacks_by_name_and_reports_every_component(service):
+@pytest.fixture(scope="module")
+def pose_only(tmp_path_factory):
+    """The service with its pose model alone (a settings file with no goal models)."""
+    tmp = tmp_path_factory.mktemp("pose_only")
+    settings = tmp / "settings.json"
+    settings.write_text(json.dumps({"instruments": [{"name": "left", "goal_models": []}]}))
+    svc = start_service(tmp, "--settings", str(settings))
+    yield svc
+    stop_service(svc)
+
+
+@pytest.fixture(scope="module")
+def policy():
+    return PolicySolver.load(None, INST)
+
+
+def test_the_shipped_models_serve_every_goal_each_goal_by_its_own_model(policy):
+    position_model = PolicySolver.load(goal_models_for(INST)[0], INST, goal_models=())
+    assert policy.goals == ("pose", "position", "position_priority")
+    assert position_model.own_goals == ("position", "position_priority")
+    assert position_model.formulation.goal == "position" and policy.formulation.goal == "pose"
+    assert policy.model_for("pose") == policy.model_id
+    assert policy.model_for("position") == policy.model_for("position_priority") == position_model.model_id
+    assert PolicySolver.load(None, INST, goal_models=()).goals == ("pose",)
+
+
+def test_the_position_policy_reaches_position_goals_with_close_to_the_least_joint_motion(policy):
+    """The issue's bar on random reachable positions from random starts: >= 99.9 % within 0.01 mm (here every
+    one of 400), the median range-scaled motion within 1.1x the minimal-displacement optimum."""
+    targets = make_goal_targets(INST, "position", 400, seed=21)
+    ratios = []
+    for i in range(400):
+        r = policy.solve(targets.targets2base[i], targets.q_starts[i], Tolerance(0.01, 0.01), goal="position")
+        assert r.status == "reached" and r.position_error_mm <= 0.01 and r.goal == "position"
+        assert INST.within_limits(r.path).all()
+        assert np.max(np.abs(np.diff(r.path, axis=0)) / step_sizes(policy.formulation, INST)) <= 1 + 1e-9
+        if i < 30:
+            opt = minimal_motion(INST, targets.targets2base[i], targets.q_starts[i],
+                                 [targets.q_starts[i], targets.q_targets[i], r.q])
+            ratios.append(float(np.linalg.norm((r.q - targets.q_starts[i]) / (INST.upper - INST.lower))) / opt)
+    assert np.median(ratios) <= 1.1
+
+
+def test_position_priority_holds_the_position_and_turns_as_close_as_the_optimum(policy):
+    targets = make_goal_targets(INST, "position_priority", 300, seed=22)
+    mine, best = [], []
+    for i in range(300):
+        r = policy.solve(targets.targets2base[i], targets.q_starts[i], Tolerance(0.01, 0.01),
+                         goal="position_priority")
+        assert r.status == "reached" and r.position_error_mm <= 0.01 and INST.within_limits(r.path).all()
+        if i < 40:
+            best.append(best_orientation_at_position(INST, targets.targets2base[i], [targets.q_targets[i], r.q]))
+            mine.append(r.orientation_error_deg)
+    assert np.median(mine) <= 1.02 * np.median(best)
+
+
+def test_the_position_loop_fused_is_the_plain_loop_bit_for_bit():
+    fused = PolicySolver.load(goal_models_for(INST)[0], INST, goal_models=())
+    plain = PolicySolver.load(goal_models_for(INST)[0], INST, fused=False, goal_models=())
+    for goal in ("position", "position_priority"):
+        targets = make_goal_targets(INST, goal, 100, seed=23)
+        for i in range(100):
+            a = fused.solve(targets.targets2base[i], targets.q_starts[i], goal=goal)
+            b = plain.solve(targets.targets2base[i], targets.q_starts[i], goal=goal)
+            assert np.array_equal(a.path, b.path) and a.status == b.status and a.steps == b.steps
+            assert (a.position_error_mm, a.orientation_error_deg) == (b.position_error_mm, b.orientation_error_deg)
+
+
+def test_the_position_policy_does_not_see_the_orientation():
+    """Its loop measures the position alone: two targets at one position with different orientations give it
+    the same path; the result still reports the orientation error it ended with."""
+    solver = PolicySolver.load(goal_models_for(INST)[0], INST, goal_models=())
+    q, start = np.array([12.0, 0.2, -0.3, 0.1, 0.0]), np.array([5.0, -0.2, 0.2, -0.3, 0.4])
+    a, b = INST.fk(q), _turned(INST.fk(q), [0.3, -0.2, 0.5])
+    ra, rb = solver.solve(a, start, goal="position"), solver.solve(b, start, goal="position")
+    assert np.array_equal(ra.path, rb.path) and ra.orientation_error_deg != rb.orientation_error_deg
+
+
+def test_the_service_solves_every_goal_by_its_model_and_reports_every_component(service, policy):
     q = np.array([10.0, 0.3, -0.2, 0.4, 0.1])
     with client(service.port) as (session, _, _):
+        ok, r = query(session, "endo/ik/left/solve", pack({"id": "pos", "position": INST.fk(q)[:3, 3].tolist()}))
+        assert ok and r["status"] == "reached" and r["goal"] == "position" and r["commanded"]
+        assert r["position_error_mm"] <= 0.01 and r["orientation_error_deg"] is None and r["pointing_error_deg"] is None
+        assert r["model"] == policy.model_for("position") != policy.model_id
+        # a master pose 5° off the instrument's set about the tool's x axis
+        off = _turned(INST.fk(q), [np.radians(5.0), 0.0, 0.0])
+        ok, r = query(session, "endo/ik/left/solve", pack({"id": "pri", **pose_fields(off), "seed": q.tolist(),
+                                                           "priority": "position"}))
+        assert ok and r["status"] == "reached" and r["goal"] == "position_priority" and r["commanded"]
+        assert r["position_error_mm"] <= 0.01 and r["limited_by"] is None
+        tip = INST.fk(np.array(r["q"]))
+        assert (r["pointing_error_deg"], r["roll_error_deg"]) == pytest.approx(orientation_parts_deg(tip, off))
+        best = best_orientation_at_position(INST, off, [q, np.array(r["q"])])
+        assert r["orientation_error_deg"] <= 1.02 * best
+        ok, r = query(session, "endo/ik/left/solve", pack({"id": "off", **pose_fields(off), "seed": q.tolist()}))
+        assert ok and r["status"] == "unreachable" and r["goal"] == "pose" and not r["commanded"]
+        assert r["limited_by"] in ("position", "orientation") and r["model"] == policy.model_id
+        assert r["position_error_mm"] > 0.01  # the pose goal trades the position away: what priority avoids
+        ok, r = query(session, "endo/ik/left/solve", pack({"id": "on", **pose_fields(INST.fk(q))}))
+        assert ok and r["status"] == "reached" and r["limited_by"] is None and r["pointing_error_deg"] < 0.01
+
+
+def test_a_service_without_goal_models_refuses_those_goals_by_name(pose_only):
+    q = np.array([10.0, 0.3, -0.2, 0.4, 0.1])
+    with client(pose_only.port) as (session, _, _):
         ok, r = query(session, "endo/ik/left/solve", pack({"id": "pos", "position": INST.fk(q)[:3, 3].tolist()}))
         assert not ok and r["status"] == "rejected" and r["message"].startswith("orientation: a position goal")
         assert "solves pose goals only" in r["message"]
         ok, r = query(session, "endo/ik/left/solve", pack({"id": "pri", **pose_fields(INST.fk(q)),
                                                            "priority": "position"}))
         assert not ok and r["message"].startswith("priority: a pose with the position first")
-        # a master pose 5° off the instrument's set about the tool's x axis: a pose goal's best effort
-        off = _turned(INST.fk(q), [np.radians(5.0), 0.0, 0.0])
-        ok, r = query(session, "endo/ik/left/solve", pack({"id": "off", **pose_fields(off), "seed": q.tolist()}))
-        assert ok and r["status"] == "unreachable" and r["goal"] == "pose" and r["limited_by"] in ("position",
-                                                                                                 "orientation")
-        tip = INST.fk(np.array(r["q"]))
-        assert (r["pointing_error_deg"], r["roll_error_deg"]) == pytest.approx(orientation_parts_deg(tip, off))
-        ok, r = query(session, "endo/ik/left/solve", pack({"id": "on", **pose_fields(INST.fk(q))}))
-        assert ok and r["status"] == "reached" and r["limited_by"] is None and r["pointing_error_deg"] < 0.01
 
 
-def test_a_recording_with_every_goal_kind_checks_clean(service, capsys):
+def test_a_recording_with_every_goal_kind_replays_identical_and_checks_clean(service, capsys):
     from service.cli import main
 
     files = [str(p) for p in service.recordings.glob("*.mcap")]
     assert main(["replay", "--check", "--no-progress", *files]) == 0
     assert main(["replay", "--no-progress", *files]) == 0
-    assert "0 changed" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "0 changed" in out
 
 
 def test_gauss_newton_reaches_position_goals_with_close_to_the_least_joint_motion():
@@ -137,28 +238,47 @@ def test_gauss_newton_with_position_priority_holds_the_position_and_turns_as_clo
     assert np.median(mine) <= 1.02 * np.median(best)
 
 
-def test_eval_compares_goal_peers_and_lists_a_policy_that_does_not_serve_the_goal(tmp_path, capsys):
+def test_eval_compares_the_policy_with_its_goal_peers(tmp_path, capsys):
     from service.cli import main
 
     assert main(["eval", "--goal", "position", "--solvers", "policy,gn,lsq,dls", "--targets", "30", "--out",
                  str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "| policy | not served: it solves pose goals only" in out and "| gn | 100.00 % |" in out
+    assert "| policy | 100.00 % |" in out and "| gn | 100.00 % |" in out
     assert "| lsq | 100.00 % |" in out and "| dls |" in out and "| dls | not served" not in out
     summary = json.loads((tmp_path / "eval_position.json").read_text())
+    assert summary["solvers"]["policy"]["reference"]["median_ratio"] <= 1.1
     assert summary["solvers"]["gn"]["reference"]["median_ratio"] <= 1.1
     assert summary["solvers"]["lsq"]["reference"]["median_ratio"] <= 1.1
 
 
-def test_the_client_asks_each_goal_and_shows_the_refusal(service, capsys):
+def test_the_client_asks_each_goal(service, pose_only, capsys):
     from service.cli import main
 
     connect = ["--connect", f"tcp/127.0.0.1:{service.port}", "--query", "--position", "0", "0", "56.5"]
-    assert main(["client", *connect, "--goal", "position"]) == 1
+    assert main(["client", *connect, "--goal", "position"]) == 0
+    assert '"goal": "position"' in capsys.readouterr().out
+    assert main(["client", *connect, "--goal", "position_priority"]) == 0
+    assert '"goal": "position_priority"' in capsys.readouterr().out
+    refused = ["--connect", f"tcp/127.0.0.1:{pose_only.port}", "--query", "--position", "0", "0", "56.5"]
+    assert main(["client", *refused, "--goal", "position"]) == 1
     assert "orientation: a position goal" in capsys.readouterr().out
-    assert main(["client", *connect, "--goal", "position_priority"]) == 1
-    assert "priority: a pose with the position first" in capsys.readouterr().out
     assert main(["client", *connect]) == 0
     out = capsys.readouterr().out
     assert '"goal": "pose"' in out and '"pointing_error_deg"' in out
     assert main(["client", *connect, "--goal", "position", "--orientation", "0", "0", "1", "0"]) == 2
+
+
+def test_the_teleoperation_example_follows_a_master_off_the_set_with_the_position_first(tmp_path, capsys):
+    """scripts/teleop.py, small: every master pose's position met over Zenoh, commanded; the recording replays
+    identical and checks clean (its exit code says both)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("teleop", ROOT / "scripts" / "teleop.py")
+    assert spec is not None and spec.loader is not None
+    teleop = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(teleop)
+    assert teleop.main(["--targets", "30", "--out", str(tmp_path)]) == 0
+    text = (tmp_path / "teleop.md").read_text()
+    assert "| position within 0.01 mm (%) | 100 |" in text and "| commanded (%) | 100 |" in text
+    assert "'changed'" not in text and "check: {'requests': 60" in text

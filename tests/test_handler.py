@@ -11,6 +11,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from service.core.goals import Goal
 from service.core.kinematics import Array, Instrument
 from service.edge.config import InstrumentSettings
 from service.edge.counters import Count, Counters, Tally
@@ -295,9 +296,14 @@ class CraftedSolver:
     model_id: str = "crafted-model"
     instrument: Instrument = INST
     tolerance: Tolerance = field(default_factory=Tolerance)
+    goals: tuple[Goal, ...] = ("pose",)
 
-    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None,
+              goal: Goal = "pose") -> SolveResult:
         return self.result
+
+    def model_for(self, goal: Goal) -> str:
+        return self.model_id
 
 
 def crafted(path: Array) -> SolveResult:

@@ -15,7 +15,7 @@ from service.core.description import load_description
 from service.core.family import InstrumentFamily, Spread
 from service.core.kinematics import Instrument
 from service.edge.wire import pack, pose_fields
-from service.solvers.onnx_policy import model_info, shipped_models
+from service.solvers.onnx_policy import model_info, shipped_model_path, shipped_models
 from tests.zenoh_helpers import client, query, start_service, stop_service
 
 SNAKE = Instrument.from_file("snake-6dof")
@@ -148,4 +148,4 @@ def test_bench_and_warm_up_take_an_instrument_by_description(capsys):
     assert r["solvers"]["gn"]["reachable"]["limit_violations"] == 0
     assert main(["warm-up", "--instrument", "snake-6dof"]) == 0
     out = capsys.readouterr().out
-    assert "on snake-6dof: reached" in out and model_info(shipped_models()[1]).model_id in out
+    assert "on snake-6dof: reached" in out and model_info(shipped_model_path().parent / "snake6.onnx").model_id in out

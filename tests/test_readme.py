@@ -51,10 +51,14 @@ SKIPPED = {
     "endo-ik eval --solvers policy,gn,dls --targets 10000 --seed 1 --out results/eval":
         "about a minute of measurement (tests/test_evaluate.py runs the protocol on a few targets)",
     "endo-ik bench all --out results/bench": "minutes of measurement (tests/test_bench.py runs it small)",
-    "endo-ik eval --goal position --solvers policy,gn,lsq --targets 500 --out results/goals":
+    "endo-ik eval --goal position --solvers policy,gn,lsq,dls --targets 500 --out results/goals":
         "about two minutes of measurement (tests/test_goals.py runs it on 60 targets)",
-    "endo-ik eval --goal position_priority --solvers policy,gn,lsq --targets 500 --out results/goals":
+    "endo-ik eval --goal position_priority --solvers policy,gn,lsq,dls --targets 500 --out results/goals":
         "about two minutes of measurement (tests/test_goals.py measures the peers against the optimum)",
+    "endo-ik serve --goal-model left=my_position.onnx":
+        "a second service in the foreground, with a model of your own (tests/test_goals.py serves goal models)",
+    "python scripts/teleop.py --targets 500 --out results/teleop":
+        "minutes of measurement over Zenoh (tests/test_goals.py runs it on 30 master poses)",
     "endo-ik serve --instrument left=left-recalibrated.json":
         "a second service in the foreground (tests/test_instruments.py serves recalibrated descriptions)",
     "endo-ik train --config shipped --instrument service/data/snake6.json --name snake6 --export my_snake6.onnx":
@@ -83,6 +87,7 @@ EXPECTED: dict[str, tuple[int, tuple[str, ...]]] = {
     "endo-ik client --position -7.4923 -5.2385 56.8988 --orientation 0.144254039 -0.031966349 -0.988893118 "
     "0.016103584": (0, ('"status": "reached"', '"final": true', '"commanded": true')),
     "endo-ik client --query --position 0 0 56.5": (0, ('"status": "reached"', '"start_source": "last_command"')),
+    "endo-ik client --query --position 0 0 56.5 --goal position": (0, ('"goal": "position"', '"status": "reached"')),
     "endo-ik health": (0, ("healthy: ", '"instrument": "left"')),
     "endo-ik replay recordings/regression/session.mcap": (0, ("0 changed", "OK: everything matches")),
     "endo-ik replay recordings/regression/session.mcap --model tests/data/early_policy.onnx --json diff.json":

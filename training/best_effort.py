@@ -32,7 +32,8 @@ def best_effort_optimum(
     :param starts: ``(k, 5)`` start configurations inside the limits.
     """
     s_p, s_r = error_scales(formulation, goal_size_mm, goal_rot_deg)
-    scale = np.array([1 / float(s_p)] * 3 + [np.degrees(1.0) / float(s_r)] * 3)
+    orientation = 0.0 if formulation.goal == "position" else np.degrees(1.0) / float(s_r)  # not measured: 0
+    scale = np.array([1 / float(s_p)] * 3 + [orientation] * 3)
     half_power = (formulation.best_effort_norm - 2.0) / 2.0
 
     def residual(q: Array) -> Array:

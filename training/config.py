@@ -1,7 +1,8 @@
 """Training configuration: every parameter in one place, loaded from a JSON file.
 
-Two presets ship in ``training/configs/``: ``paper.json`` (section II.C.8 taken literally) and
-``shipped.json`` (the configuration of the shipped model). A file names only what it changes from
+Three presets ship in ``training/configs/``: ``paper.json`` (section II.C.8 taken literally),
+``shipped.json`` (the configuration of the shipped pose model) and ``position.json`` (the shipped
+position model: ``shipped`` with the position goal and the displacement cost). A file names only what it changes from
 the defaults below; unknown keys are refused.
 """
 
@@ -31,6 +32,8 @@ class RewardConfig:
     :param progress_weight: weight of the decrease of ``log(relative error)`` over the step.
     :param progress_floor: relative error below which no further progress is rewarded.
     :param reach_bonus: reward on the step that completes the reach.
+    :param displacement_cost: weight of the change of the range-scaled distance from the episode's start
+        (summed over an episode: the final displacement; the position goal's least motion).
     :param best_effort_reference: for a target past the limits, measure progress towards the best
         achievable error (found at reset by bounded least squares, never observed by the policy)
         rather than towards zero.
@@ -45,6 +48,7 @@ class RewardConfig:
     progress_floor: float = 0.1
     reach_bonus: float = 1.0
     best_effort_reference: bool = False
+    displacement_cost: float = 0.0
 
 
 @dataclass(frozen=True)

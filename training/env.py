@@ -16,12 +16,16 @@ on :mod:`service.formulation` (the observation and step the service uses).
 - *Action*: ``a ∈ [-1, 1]⁵``; ``q ← clamp(q + a·ε·s)`` (:func:`service.formulation.step`).
 - *Observation*: :func:`service.formulation.observe` (13 floats ``paper``, 16 ``scaled``, 22 ``descent``).
 - *Reward*: ``progress_weight·(log ρ_prev − log ρ) + reach_bonus·[reached] − (position_cost_weight·e_p
-  + rot_cost_factor·e_r + time_cost + angle_cost·Σq_rot² + moving_cost_factor·‖Δq‖)`` with
+  + rot_cost_factor·e_r + time_cost + angle_cost·Σq_rot² + moving_cost_factor·‖Δq‖ + displacement_cost·Δd)``
+  (``d`` the range-scaled distance from the episode's start: over an episode the term sums to the final
+  displacement, what a position goal keeps least) with
   ``e_p`` in mm, ``e_r`` in degrees, ``ρ = max(relative_error − ρ*, progress_floor)`` (the tolerance-relative
   error of :func:`service.formulation.relative_error`, ``hypot(e_p/goal_size, e_r/goal_rot)`` by default)
   where ``ρ*`` is 0, or with ``best_effort_reference`` and a target past the limits the lowest
   achievable value (:mod:`training.best_effort`; the policy does not observe it).
   Each term is in ``info["reward_terms"]``.
+- *Goal*: the formulation's (``pose``, or ``position``: the orientation error is not measured at all,
+  :func:`service.formulation.measure`; the target's orientation is then irrelevant).
 - *Episode end*: terminated when on goal (both errors within the current tolerance) for
   ``on_goal_num`` consecutive steps; truncated after ``max_steps`` steps.
 """
@@ -42,7 +46,8 @@ from service.core.kinematics import Array, Instrument
 from training.best_effort import best_relative_error
 from training.config import TrainConfig
 
-REWARD_TERMS = ("progress", "reach_bonus", "position_cost", "rotation_cost", "time_cost", "angle_cost", "moving_cost")
+REWARD_TERMS = ("progress", "reach_bonus", "position_cost", "rotation_cost", "time_cost", "angle_cost", "moving_cost",
+                "displacement_cost")
 
 
 class EnvBatch:
@@ -64,11 +69,12 @@ class EnvBatch:
         self.rngs = [np.random.default_rng(i) for i in range(n)]
         dof = self.instrument.dof
         self.q = np.zeros((n, dof))
+        self.q_start = np.zeros((n, dof))  # each episode's start: the displacement cost measures from it
         self.target2base = np.tile(np.eye(4), (n, 1, 1))
         self.reachable = np.ones(n, dtype=bool)
         self.on_goal_count = np.zeros(n, dtype=np.int64)
         self.steps = np.zeros(n, dtype=np.int64)
-        self.m: Measurement = measure(self.kin, self.q, self.target2base)
+        self.m: Measurement = measure(self.kin, self.q, self.target2base, self.form.goal)
         self.rho = np.ones(n)
         self.rho_best = np.zeros(n)  # best achievable relative error, 0 for a reachable target
         self._rotational = np.array([t != "prismatic" for t in self.instrument.joint_types])
@@ -99,6 +105,7 @@ class EnvBatch:
             self.target2base[i] = inst.fk(q_target)
             self.reachable[i] = not unreachable
             self.q[i] = inst.random_q(rng)
+            self.q_start[i] = self.q[i]
             self.rho_best[i] = 0.0
             if unreachable and self.config.reward.best_effort_reference:
                 starts = inst.clamp(q_target)[None]  # the clamped target: as good as more starts, and cheaper
@@ -107,8 +114,13 @@ class EnvBatch:
                 )
         self.on_goal_count[idx] = 0
         self.steps[idx] = 0
-        self.m = measure(self.kin, self.q, self.target2base)
+        self.m = measure(self.kin, self.q, self.target2base, self.form.goal)
         self.rho = self._rho(self.m)
+
+    def _displacement(self, q: Array) -> Array:
+        """``‖(q − q_start) / (upper − lower)‖`` ``(n,)``: how far from the episode's start, joints scaled by their
+        range (the position goal's measure of motion, :mod:`service.core.goals`)."""
+        return np.linalg.norm((q - self.q_start) / (self.kin.upper - self.kin.lower), axis=1)
 
     def observations(self) -> Array:
         return observe(self.form, self.kin, self.q, self.m, self.goal_size_mm, self.goal_rot_deg)
@@ -117,7 +129,7 @@ class EnvBatch:
         """Advance every environment one step: rewards, terminated, truncated ``(n,)`` and reward terms."""
         inst, rc = self.kin, self.config.reward
         q_new = step(self.form, inst, self.q, actions, self.m)
-        m = measure(inst, q_new, self.target2base)
+        m = measure(inst, q_new, self.target2base, self.form.goal)
         self.on_goal_count = update_on_goal(self.on_goal_count, m.on_goal(self.goal_size_mm, self.goal_rot_deg))
         self.steps += 1
         terminated = self.on_goal_count >= self.form.on_goal_num
@@ -131,6 +143,7 @@ class EnvBatch:
             "time_cost": -rc.time_cost * np.ones(self.n),
             "angle_cost": -rc.angle_cost * np.sum(np.where(self._rotational, q_new, 0.0) ** 2, axis=1),
             "moving_cost": -rc.moving_cost_factor * np.linalg.norm(q_new - self.q, axis=1),
+            "displacement_cost": -rc.displacement_cost * (self._displacement(q_new) - self._displacement(self.q)),
         }
         reward = np.sum([terms[k] for k in REWARD_TERMS], axis=0)
         self.q, self.m, self.rho = q_new, m, rho

@@ -102,6 +102,7 @@ def export(model_zip: Path, out: Path, run_dir: Path | None = None, parity_n: in
         "endo_ik.family": family.to_json(),
         "endo_ik.formulation_version": FORMULATION_VERSION,
         "endo_ik.formulation": formulation.to_json(),
+        "endo_ik.goals": json.dumps(list(formulation.goals)),
         "endo_ik.train_config": config.to_json(),
         "endo_ik.timesteps": str(summary.get("timesteps", model.num_timesteps)),
         "endo_ik.curriculum_switches": json.dumps(summary.get("switches", [])),

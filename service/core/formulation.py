@@ -71,6 +71,7 @@ from typing import Any, Literal
 import numpy as np
 
 from service.core import libm
+from service.core.goals import Goal
 from service.core.instrument_batch import InstrumentBatch, kernel_chains
 from service.core.kernels import (
     OBS_DESCENT,
@@ -80,6 +81,7 @@ from service.core.kernels import (
     P_CANCELLATION,
     P_GAIN,
     P_GAIN_MIN,
+    P_GOAL,
     P_NORM,
     P_OBSERVATION,
     P_ON_GOAL_NUM,
@@ -101,6 +103,11 @@ from service.core.loop_kernels import descent_batch
 
 FORMULATION_VERSION = "endo-ik-formulation/1"
 ObservationKind = Literal["paper", "scaled", "descent"]
+PolicyGoal = Literal["pose", "position"]  # what a policy is trained to meet (Formulation.goal)
+POLICY_GOALS: tuple[PolicyGoal, ...] = ("pose", "position")
+# the request goals each serves: position priority is the position policy, then the orientation at that position
+SERVED_GOALS: dict[str, tuple[Goal, ...]] = {"pose": ("pose",), "position": ("position", "position_priority")}
+GOAL_CODE = {"pose": 0.0, "position": 1.0}  # the kernels' P_GOAL
 Kinematics = Instrument | InstrumentBatch  # one instrument, or one per row (the training environments)
 
 
@@ -139,6 +146,10 @@ class Formulation:
         descent's cancellation (:func:`cancellation`): 1 where moving lowers both errors together, 0 at
         a best effort's trade-off, where the position and the orientation error pull apart. Needs the
         ``descent`` observation and ``best_effort_mm_per_deg``.
+    :param goal: what the policy is trained to meet: ``pose`` (position and orientation) or ``position``
+        (the position alone: the orientation error is not measured, so neither the observation, the step
+        scale, the reach check nor the best-effort pick sees it; :func:`measure`). A ``position`` model
+        serves the position goal and, with the orientation finish, position priority (:data:`SERVED_GOALS`).
     """
 
     observation: ObservationKind = "scaled"
@@ -156,8 +167,11 @@ class Formulation:
     best_effort_norm: float = 2.0
     best_effort_mm_per_deg: float | None = None
     cancellation_scale: float | None = None
+    goal: PolicyGoal = "pose"
 
     def __post_init__(self) -> None:
+        if self.goal not in POLICY_GOALS:
+            raise ValueError(f"goal: expected one of {POLICY_GOALS}, got {self.goal!r}")
         if self.observation not in OBSERVATION_KINDS:
             raise ValueError(f"observation: expected one of {OBSERVATION_KINDS}, got {self.observation!r}")
         for name in ("step_size_rad", "trans_step_size_mm", "step_scale_position_mm", "step_scale_orientation_deg",
@@ -191,7 +205,15 @@ class Formulation:
         return replace(self, goal_size_mm=goal_size_mm, goal_rot_deg=goal_rot_deg)
 
     def to_json(self) -> str:
-        return json.dumps({"version": FORMULATION_VERSION, **asdict(self)}, sort_keys=True)
+        fields_ = asdict(self)
+        if self.goal == "pose":  # the default, left out: a pose model's formulation reads as it did before goals
+            del fields_["goal"]
+        return json.dumps({"version": FORMULATION_VERSION, **fields_}, sort_keys=True)
+
+    @property
+    def goals(self) -> tuple[Goal, ...]:
+        """The request goals a model of this formulation serves (:mod:`service.core.goals`)."""
+        return SERVED_GOALS[self.goal]
 
     @classmethod
     def from_json(cls, text: str) -> Formulation:
@@ -224,6 +246,7 @@ def step_params(formulation: Formulation, instrument: Kinematics) -> Array:
     params[P_ON_GOAL_NUM], params[P_NORM] = float(f.on_goal_num), f.best_effort_norm
     params[P_CANCELLATION] = f.cancellation_scale or 0.0
     params[P_OBSERVATION] = OBSERVATION_CODE[f.observation]
+    params[P_GOAL] = GOAL_CODE[f.goal]
     params[P_STEP:] = step_sizes(f, instrument)
     return params
 
@@ -271,9 +294,12 @@ class Measurement:
         return (self.position_mm <= goal_size_mm) & (self.orientation_deg <= goal_rot_deg)
 
 
-def measure(instrument: Kinematics, q: Array, target2base: Array) -> Measurement:
-    """Pose errors of ``q`` ``(N, J)`` against ``target2base`` ``(N, 4, 4)`` (or one ``(4, 4)`` for all)."""
+def measure(instrument: Kinematics, q: Array, target2base: Array, goal: PolicyGoal = "pose") -> Measurement:
+    """Pose errors of ``q`` ``(N, J)`` against ``target2base`` ``(N, 4, 4)`` (or one ``(4, 4)`` for all), as
+    the policy of ``goal`` sees them: for ``position`` the orientation rows are 0 (not measured)."""
     error = pose_error(instrument.fk_batch(q), target2base)
+    if goal == "position":
+        error[:, 3:] = 0.0
     return Measurement(error, np.linalg.norm(error[:, :3], axis=1), np.degrees(np.linalg.norm(error[:, 3:], axis=1)))
 
 

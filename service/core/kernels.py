@@ -55,7 +55,8 @@ P_ON_GOAL_NUM = 5  # on_goal_num
 P_NORM = 6  # best_effort_norm k of the relative error
 P_CANCELLATION = 7  # cancellation_scale σ₀ (0.0: none)
 P_OBSERVATION = 8  # OBS_PAPER, OBS_SCALED or OBS_DESCENT
-P_STEP = 9  # P_STEP + j: joint j's largest step (mm or rad), formulation.step_sizes
+P_GOAL = 9  # formulation.goal: 0.0 pose, 1.0 position (the orientation rows of the error not measured)
+P_STEP = 10  # P_STEP + j: joint j's largest step (mm or rad), formulation.step_sizes
 
 # The tolerances of one request (formulation.tolerance_array), T_SIZE floats.
 T_REACH_MM = 0  # the reach tolerance: when the loop stops and whether the result is reached

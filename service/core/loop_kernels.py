@@ -23,6 +23,7 @@ from service.core.kernels import (
     P_CANCELLATION,
     P_GAIN,
     P_GAIN_MIN,
+    P_GOAL,
     P_NORM,
     P_OBSERVATION,
     P_ON_GOAL_NUM,
@@ -166,6 +167,18 @@ def _descent_of(q: Array, e: Array, tip: Array, frames: Array, chain: Array, par
 
 
 @njit(cache=True, fastmath=False)
+def _measure(q: Array, target: Array, chain: Array, params: Array, e: Array, tip: Array,
+             frames: Array) -> tuple[float, float]:
+    """:func:`measure_pose` as the policy of the formulation's goal sees it (``formulation.measure``): for a
+    position policy the orientation rows of ``e`` are 0 and its norm 0."""
+    pos, rot = measure_pose(q, target, chain, e, tip, frames)
+    if params[P_GOAL] == 1.0:
+        e[3] = e[4] = e[5] = 0.0
+        rot = 0.0
+    return pos, rot
+
+
+@njit(cache=True, fastmath=False)
 def _relative(pos: float, rot: float, tols: Array, norm: float) -> float:
     """:func:`service.core.formulation.relative_error` of one configuration, the same operations."""
     x, y = pos / tols[T_SCALE_MM], rot / tols[T_SCALE_DEG]
@@ -192,7 +205,7 @@ def start(q: Array, target: Array, chain: Array, params: Array, tols: Array, e: 
     reset ``state`` (S_SIZE,); ``e`` (6,) is the pose error buffer :func:`advance` goes on with."""
     tip = np.empty((4, 4))
     frames = np.empty((q.shape[0], 4, 4))
-    pos, rot = measure_pose(q, target, chain, e, tip, frames)
+    pos, rot = _measure(q, target, chain, params, e, tip, frames)
     _next_observation(q, e, pos, rot, tip, frames, chain, params, tols, obs, state)
     state[S_COUNT] = 0.0
     state[S_BEST_RHO] = _relative(pos, rot, tols, params[P_NORM])
@@ -229,7 +242,7 @@ def advance(k: int, q: Array, action: F32, target: Array, chain: Array, params: 
         q[j] = min(max(qj, chain[C_LOWER, j]), chain[C_UPPER, j])
     tip = np.empty((4, 4))
     frames = np.empty((dof, 4, 4))
-    pos, rot = measure_pose(q, target, chain, e, tip, frames)
+    pos, rot = _measure(q, target, chain, params, e, tip, frames)
     state[S_POS], state[S_ROT] = pos, rot
     for j in range(dof):
         path[k, j] = q[j]

@@ -59,6 +59,9 @@ def _metadata(config: ServiceConfig, solvers: dict[str, PolicySolver]) -> dict[s
         sha = getattr(solver.policy, "info", None)
         if sha is not None:
             meta[f"model_sha256.{name}"] = sha.sha256
+        for goal, other in solver.goal_models.items():  # the models of the goals below a pose, each named
+            meta[f"model.{name}.{goal}"] = other.model_id
+            meta[f"formulation.{name}.{goal}"] = other.formulation.to_json()
     return meta
 
 
@@ -89,7 +92,7 @@ def load_solver(settings: InstrumentSettings, instrument: Instrument) -> PolicyS
     """
     try:
         return PolicySolver.load(settings.model, instrument=instrument,
-                                 polish=PolishConfig() if settings.polish else None)
+                                 polish=PolishConfig() if settings.polish else None, goal_models=settings.goal_models)
     except (ValueError, OSError) as err:  # ModelMismatchError and UnreadableModel are ValueErrors
         raise SettingsError(f"instrument {settings.name!r}: {err}") from None
 
@@ -117,7 +120,8 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
     solvers = {name: load_solver(settings, instrument) for name, (instrument, settings) in loaded.items()}
     for name, solver in solvers.items():  # compile (or load the compiled) kernels before anyone waits on them
         home = np.array(loaded[name][1].home_q)
-        solver.solve(solver.instrument.fk(home), home)
+        for goal in solver.goals:  # each goal's model and finish
+            solver.solve(solver.instrument.fk(home), home, goal=goal)
     try:  # before the recorder: a start that fails here (a port in use) leaves no file behind
         session = zenoh.open(zenoh_config)
     except zenoh.ZError as err:

@@ -122,6 +122,9 @@ class InstrumentSettings:
     :param description: its description file, or the name of a shipped one (``i2snake-5dof``, ``snake-6dof``);
         ``None``: Table I (:func:`service.core.description.resolve_description`).
     :param model: its ONNX policy (``None``: the shipped model whose family covers the description).
+    :param goal_models: models for the goals its model lacks (a position model beside a pose model,
+        :mod:`service.core.goals`); ``None``: the shipped ones whose family covers the description; empty: none
+        (requests for those goals are then rejected).
     :param polish: polish its reached solves and best efforts (the opt-in polish).
     :param near_position_mm, near_orientation_deg: a target this close to the current tip is commanded
         as its final q only (else the path's steps, then the final one).
@@ -138,6 +141,7 @@ class InstrumentSettings:
     name: str
     description: Path | None = None
     model: Path | None = None
+    goal_models: tuple[Path, ...] | None = None
     polish: bool = False
     near_position_mm: float = 1.0
     near_orientation_deg: float = 1.0

@@ -16,7 +16,7 @@ from typing import Protocol
 
 import numpy as np
 
-from service.core.goals import limited_by, orientation_parts_deg
+from service.core.goals import Goal, limited_by, orientation_parts_deg
 from service.core.kinematics import Array, Instrument
 from service.edge.config import InstrumentSettings
 from service.edge.counters import Count
@@ -52,9 +52,15 @@ class ServedSolver(Protocol):
     model_id: str
     instrument: Instrument
     tolerance: Tolerance
-    goals: tuple[str, ...]
+    @property
+    def goals(self) -> tuple[Goal, ...]: ...
 
-    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult: ...
+    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None,
+              goal: Goal = "pose") -> SolveResult: ...
+
+    def model_for(self, goal: Goal) -> str:
+        """The id of the model that solves ``goal``."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -291,7 +297,7 @@ class RequestHandler:
         q_start, start_source = start_of(request, state)
         tol = merged_tolerance(self.solver.tolerance, request.tolerance)
         t0 = self.clock.perf_ns()
-        r = self.solver.solve(request.target2base, q_start, tolerance=tol)
+        r = self.solver.solve(request.target2base, q_start, tolerance=tol, goal=request.goal)
         solve_us = (self.clock.perf_ns() - t0) / 1e3
         start = start_record(request.id, floats(q_start), start_source, tol.position_mm, tol.orientation_deg,
                              request.allow_approximate, source, received_ns)
@@ -303,8 +309,10 @@ class RequestHandler:
         oriented = request.goal != "position"
         pointing, roll = orientation_parts_deg(self.solver.instrument.fk(r.q), request.target2base) \
             if oriented and r.status != "failed" else (None, None)
+        answerer = self.answerer if request.goal == "pose" else \
+            replace(self.answerer, model=self.solver.model_for(request.goal))
         result = ik_result(
-            self.answerer, rid=request.id, status=r.status, q=floats(r.q), q_start=floats(q_start),
+            answerer, rid=request.id, status=r.status, q=floats(r.q), q_start=floats(q_start),
             start_source=start_source, position_error_mm=r.position_error_mm,
             orientation_error_deg=r.orientation_error_deg if oriented else None, steps=r.steps, commanded=commanded,
             solve_time_us=solve_us,

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.core.goals import Goal
+from service.core.goals import GOALS, Goal
 from service.core.kinematics import Array, Instrument, pose_error
 from service.solvers.result import SolveResult, Tolerance, error_norms, finish
 
@@ -60,16 +60,19 @@ class DLSSolver:
     def tolerance(self) -> Tolerance:
         return self.config.tolerance
 
-    goals: tuple[Goal, ...] = ("pose", "position")  # the position goal: the angular rows weigh nothing
+    goals: tuple[Goal, ...] = GOALS  # position: the angular rows weigh nothing; priority: task-priority DLS
 
     def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None,
               goal: Goal = "pose") -> SolveResult:
-        """``goal`` ``pose`` (Eq. 3) or ``position`` (the same iteration with the angular rows weighted 0: the
-        position alone, in Eq. 3's minimum-norm steps, unscaled joints)."""
+        """``goal`` ``pose`` (Eq. 3), ``position`` (the same iteration with the angular rows weighted 0: the
+        position alone, in Eq. 3's minimum-norm steps, unscaled joints) or ``position_priority``
+        (:meth:`_priority`)."""
         if goal not in self.goals:
             raise ValueError(f"goal: DLS solves {', '.join(self.goals)} goals, not {goal!r}")
         inst, cfg = self.instrument, self.config
         tolerance = tolerance or cfg.tolerance
+        if goal == "position_priority":
+            return self._priority(target2base, q_start, tolerance)
         w_rot = cfg.orientation_weight if goal == "pose" else 0.0
         weights = np.array([1.0, 1.0, 1.0, w_rot, w_rot, w_rot])
         damping = cfg.damping**2 * np.eye(6)
@@ -101,3 +104,45 @@ class DLSSolver:
             path.append(q)
         best = np.array(path[: best_index + 1])
         return finish(inst, self.name, best, target2base, tolerance, len(path) - 1, start_errors, goal=goal)
+
+    def _priority(self, target2base: Array, q_start: Array, tolerance: Tolerance) -> SolveResult:
+        """Task-priority damped least squares (Nakamura; Chiaverini's damped form): each step the position's DLS
+        step, plus the orientation's in the null space of the position's Jacobian,
+        ``Δq = J_p⁺e_p + N·(J_r N)⁺(e_r − J_r J_p⁺e_p)``, ``N = I − J_p⁺J_p``, both inverses damped (λ in mm, and
+        λ over ``orientation_weight`` in rad), then ``q ← clamp(q + Δq)``. The best configuration seen: the
+        least orientation error among those with the position within the tolerance, else the least position
+        error; it stops once both are within the tolerance or after ``stall_iterations`` without progress."""
+        inst, cfg = self.instrument, self.config
+        tol_pos, tol_rot = tolerance.position_mm, np.radians(tolerance.orientation_deg)
+        lam_p, lam_r = cfg.damping**2 * np.eye(3), (cfg.damping / cfg.orientation_weight) ** 2 * np.eye(3)
+        q = inst.clamp(np.asarray(q_start, dtype=np.float64))
+        path = [q]
+        best_index, best_key, since_progress = 0, (np.inf, np.inf), 0
+        start_errors = (np.nan, np.nan)
+        for iteration in range(cfg.max_iterations + 1):
+            tips, jacs = inst.fk_and_jacobian(q[None])
+            e = pose_error(tips[0], target2base)
+            pos, rot = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
+            if iteration == 0:
+                start_errors = error_norms(e)
+            key = (0.0, rot) if pos <= tol_pos else (pos, np.inf)
+            progress = key[0] < best_key[0] * (1.0 - cfg.stall_relative) or (
+                key[0] == best_key[0] and key[1] < best_key[1] * (1.0 - cfg.stall_relative))
+            since_progress = 0 if progress else since_progress + 1
+            if key < best_key:
+                best_index, best_key = iteration, key
+            if (pos <= tol_pos and rot <= tol_rot) or since_progress >= cfg.stall_iterations:
+                break
+            if iteration == cfg.max_iterations or not np.isfinite(pos + rot):
+                break
+            jp, jr = jacs[0][:3], jacs[0][3:]
+            jp_pinv = jp.T @ np.linalg.inv(jp @ jp.T + lam_p)
+            d1 = jp_pinv @ e[:3]
+            null = np.eye(inst.dof) - jp_pinv @ jp
+            jrn = jr @ null
+            d2 = jrn.T @ np.linalg.solve(jrn @ jrn.T + lam_r, e[3:] - jr @ d1)
+            q = inst.clamp(q + d1 + null @ d2)
+            path.append(q)
+        best = np.array(path[: best_index + 1])
+        return finish(inst, self.name, best, target2base, tolerance, len(path) - 1, start_errors,
+                      goal="position_priority")

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.core.goal_kernels import position_goal, position_priority
+from service.core.goal_kernels import LEAST_MOTION_ITERATIONS, least_motion, position_goal, position_priority
 from service.core.goals import GOALS, Goal
 from service.core.kernels import chain_array, errors_of
 from service.core.kinematics import Array, Instrument
@@ -93,8 +93,10 @@ class GaussNewtonSolver:
         best_q, best_errors = start, start_errors
         for attempt, q0 in enumerate(self._starts(start, goal)):
             q = q0.copy()
-            if goal == "position":
+            if goal == "position":  # the position reached, then as little motion from the start as it allows
                 iterations += position_goal(q, target, self.chain, c.damping, c.max_iterations, tol.position_mm)
+                iterations += least_motion(q, start, target, self.chain, c.damping, LEAST_MOTION_ITERATIONS,
+                                           tol.position_mm)
             elif goal == "position_priority":  # the position first, then the orientation with it held
                 iterations += position_goal(q, target, self.chain, c.damping, c.max_iterations,
                                             0.5 * tol.position_mm)

@@ -83,12 +83,24 @@ def model_info(path: Path) -> ModelInfo:
 
 
 def model_for(instrument: Instrument) -> Path:
-    """The shipped model to serve ``instrument`` with: the first whose family covers it, else Table I's (which
-    then says why it cannot)."""
+    """The shipped pose model to serve ``instrument`` with: the first whose family covers it, else Table I's
+    (which then says why it cannot)."""
     for path in shipped_models():
-        if model_info(path).family.contains(instrument.description):
+        info = model_info(path)
+        if "pose" in info.goals and info.family.contains(instrument.description):
             return path
     return shipped_model_path()
+
+
+def goal_models_for(instrument: Instrument) -> list[Path]:
+    """The shipped models for the goals below a pose (:mod:`service.core.goals`) whose family covers
+    ``instrument``; none for an instrument no such model covers (its position goals are then refused)."""
+    found = []
+    for path in shipped_models():
+        info = model_info(path)
+        if "pose" not in info.goals and info.family.contains(instrument.description):
+            found.append(path)
+    return found
 
 
 @dataclass(frozen=True)
@@ -108,8 +120,11 @@ class ModelInfo:
 
     @property
     def goals(self) -> tuple[str, ...]:
-        """The goals the model solves (:mod:`service.core.goals`; metadata ``endo_ik.goals``, else ``pose``)."""
-        return tuple(json.loads(self.metadata.get("endo_ik.goals", '["pose"]')))
+        """The goals the model solves (:mod:`service.core.goals`): its metadata ``endo_ik.goals``, else those of its
+        formulation's goal (a model made before goals existed: ``pose``)."""
+        if "endo_ik.goals" in self.metadata:
+            return tuple(json.loads(self.metadata["endo_ik.goals"]))
+        return Formulation.from_json(self.metadata["endo_ik.formulation"]).goals
 
     @property
     def family(self) -> InstrumentFamily:

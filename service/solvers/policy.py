@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -19,7 +20,9 @@ from service.core.formulation import (
     tolerance_array,
     update_on_goal,
 )
-from service.core.kernels import T_REACH_DEG, T_REACH_MM, T_SHOWN_DEG, T_SHOWN_MM
+from service.core.goal_kernels import LEAST_MOTION_ITERATIONS, least_motion, position_priority
+from service.core.goals import Goal
+from service.core.kernels import T_REACH_DEG, T_REACH_MM, T_SHOWN_DEG, T_SHOWN_MM, chain_array, errors_of
 from service.core.kinematics import Array, Instrument
 from service.solvers.fused import FusedLoop
 from service.solvers.polish import PolishConfig, Polisher
@@ -51,45 +54,118 @@ class PolicySolver:
         fused: FusedLoop | None = None, polish: Polisher | None = None, goals: tuple[str, ...] = ("pose",),
     ) -> None:
         self.policy, self.formulation = policy, formulation
-        self.goals = goals  # what the model solves (service.core.goals); a request for another is refused
         self.instrument = instrument or Instrument.default()
         self.model_id = model_id
         self.tolerance = Tolerance(formulation.goal_size_mm, formulation.goal_rot_deg)
         self.fused, self.polisher = fused, polish
         self.name = "policy+polish" if polish is not None else "policy"
+        self.own_goals: tuple[Goal, ...] = tuple(goals)  # type: ignore[arg-type]
+        self.goal_models: dict[Goal, PolicySolver] = {}  # the goals it lacks, served by another model
+        self.chain = chain_array(self.instrument)
+        self.finish_config = PolishConfig(max_iterations=100)  # the goal finishes' damping and cap
 
     @classmethod
     def load(cls, path: str | Path | None = None, instrument: Instrument | None = None, fused: bool = True,
-             polish: PolishConfig | None = None) -> PolicySolver:
+             polish: PolishConfig | None = None, goal_models: Sequence[str | Path] | None = None) -> PolicySolver:
         """The ONNX policy at ``path`` (default: the shipped model) for ``instrument`` (default: Table I).
 
         :param fused: run the compiled loop (:mod:`service.solvers.fused`, the service's path); else the plain one.
         :param polish: polish reached configurations (opt-in; results then say ``policy+polish``).
+        :param goal_models: models for the goals the first lacks (:meth:`with_goal_models`); default the shipped
+            ones whose family covers ``instrument`` (:func:`~service.solvers.onnx_policy.goal_models_for`).
         """
-        from service.solvers.onnx_policy import OnnxPolicy
+        from service.solvers.onnx_policy import OnnxPolicy, goal_models_for
 
         instrument = instrument or Instrument.default()
         model = OnnxPolicy.load(path, instrument)
         loop = FusedLoop(instrument, model.formulation, model.session) if fused else None
         polisher = Polisher(instrument, polish) if polish is not None else None
-        return cls(model, model.formulation, instrument, model.info.model_id, loop, polisher, model.info.goals)
+        solver = cls(model, model.formulation, instrument, model.info.model_id, loop, polisher, model.info.goals)
+        others = goal_models_for(instrument) if goal_models is None else [Path(p) for p in goal_models]
+        return solver.with_goal_models([cls.load(p, instrument, fused, goal_models=()) for p in others])
 
-    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+    @property
+    def goals(self) -> tuple[Goal, ...]:
+        """The goals it solves: its model's, then those of the models it serves them with (:meth:`with_goal_models`)."""
+        return (*self.own_goals, *(g for g in self.goal_models if g not in self.own_goals))
+
+    def with_goal_models(self, others: list[PolicySolver]) -> PolicySolver:
+        """Serve, beside this model's goals, each goal of ``others`` that it lacks with the first that has it
+        (a position model beside the pose model: :data:`service.core.formulation.SERVED_GOALS`)."""
+        for other in others:
+            for goal in other.own_goals:
+                if goal not in self.own_goals and goal not in self.goal_models:
+                    self.goal_models[goal] = other
+        return self
+
+    def model_for(self, goal: Goal) -> str:
+        """The id of the model that solves ``goal``."""
+        return self.model_id if goal in self.own_goals else self.goal_models[goal].model_id
+
+    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None,
+              goal: Goal = "pose") -> SolveResult:
+        """Solve ``goal`` (:mod:`service.core.goals`) for ``target2base`` ``(4, 4)`` from ``q_start`` ``(J,)``.
+
+        A pose: the loop, then the opt-in polish. A position: the position model's loop (it does not see the
+        orientation), then its least-motion finish. Position priority: that loop, then the orientation finish
+        (the orientation as close as the instrument allows with the position held). A finish goes on from the
+        policy's answer in steps no larger than the policy's; ``info`` keeps the policy's own errors.
+
+        :raises ValueError: for a goal neither its model nor one beside it solves (the decoder refuses those first).
+        """
+        if goal not in self.own_goals:
+            if goal not in self.goal_models:
+                raise ValueError(f"goal {goal!r}: model {self.model_id} solves {', '.join(self.goals)} only")
+            return self.goal_models[goal].solve(target2base, q_start, tolerance, goal)
         tolerance = tolerance or self.tolerance
         if self.fused is None:
-            result = self.solve_reference(target2base, q_start, tolerance)
+            result = self.solve_reference(target2base, q_start, tolerance, goal)
         else:
             q0 = self.instrument.clamp(np.asarray(q_start, dtype=np.float64))
             tols = tolerance_array(self.formulation, tolerance.position_mm, tolerance.orientation_deg)
             path, steps, errors, start_errors = self.fused.run(target2base, q0, tols)
-            result = finish(self.instrument, "policy", path, target2base, tolerance, steps, start_errors, errors)
-        if self.polisher is None or result.status == "failed":
+            if self.formulation.goal != "pose":  # the loop's errors lack the orientation it does not measure
+                errors, start_errors = self._errors(path[-1], target2base), self._errors(path[0], target2base)
+            result = finish(self.instrument, "policy", path, target2base, tolerance, steps, start_errors, errors,
+                            goal)
+        if result.status == "failed":
+            return result
+        if goal != "pose":
+            return self._finished(result, target2base, tolerance, goal)
+        if self.polisher is None:
             return result
         cap = self.polisher.config.max_iterations if result.status == "reached" else \
             self.polisher.config.best_effort_iterations
         if cap <= 0:
             return result
         return self._polished(result, target2base, tolerance, cap)
+
+    def _finished(self, r: SolveResult, target2base: Array, tolerance: Tolerance, goal: Goal) -> SolveResult:
+        """The position model's answer finished for ``goal``: the least motion from the start (position), the
+        orientation at the position (position priority), with the position held within the tolerance."""
+        q = np.array(r.q, dtype=np.float64)
+        target = np.ascontiguousarray(target2base, dtype=np.float64)
+        f = self.finish_config
+        if goal == "position":
+            n = least_motion(q, np.ascontiguousarray(r.path[0]), target, self.chain, f.damping, LEAST_MOTION_ITERATIONS,
+                             tolerance.position_mm)
+        else:
+            n = position_priority(q, target, self.chain, f.damping, f.max_iterations, tolerance.position_mm,
+                                  math.radians(f.stop_deg))
+        motion = float(np.linalg.norm((r.q - r.path[0]) / (self.instrument.upper - self.instrument.lower)))
+        return self._extended(r, q, target2base, tolerance,
+                              {"finish_iterations": float(n), "policy_joint_motion": motion}, goal)
+
+    def _extended(self, r: SolveResult, q: Array, target2base: Array, tolerance: Tolerance, info: dict[str, float],
+                  goal: Goal = "pose") -> SolveResult:
+        """``r``'s path gone on to ``q`` in steps no larger than the policy's; ``info`` with the policy's errors."""
+        moves = int(np.ceil(np.max(np.abs(q - r.q) / step_sizes(self.formulation, self.instrument))))
+        segment = self.instrument.clamp(r.q + np.linspace(0.0, 1.0, max(moves, 1) + 1)[1:, None] * (q - r.q))
+        segment[-1] = q
+        done = finish(self.instrument, self.name, np.vstack([r.path, segment]), target2base, tolerance, r.steps,
+                      (r.start_position_error_mm, r.start_orientation_error_deg), self._errors(q, target2base), goal)
+        return replace(done, info={"policy_position_error_mm": r.position_error_mm,
+                                   "policy_orientation_error_deg": r.orientation_error_deg, **info})
 
     def _polished(self, r: SolveResult, target2base: Array, tolerance: Tolerance, cap: int) -> SolveResult:
         """``r`` polished; the path goes on from the policy's answer in steps no larger than the policy's."""
@@ -99,21 +175,15 @@ class PolicySolver:
             s_p, s_r = error_scales(self.formulation, self.formulation.goal_size_mm, self.formulation.goal_rot_deg)
             measure = (float(s_p) / float(s_r) * float(np.degrees(1.0)), self.formulation.best_effort_norm)
         q, iterations = self.polisher(target2base, r.q, cap, measure)
-        moves = int(np.ceil(np.max(np.abs(q - r.q) / step_sizes(self.formulation, self.instrument))))
-        segment = self.instrument.clamp(r.q + np.linspace(0.0, 1.0, max(moves, 1) + 1)[1:, None] * (q - r.q))
-        segment[-1] = q
-        polished = finish(self.instrument, self.name, np.vstack([r.path, segment]), target2base, tolerance, r.steps,
-                          (r.start_position_error_mm, r.start_orientation_error_deg))
-        info = {"policy_position_error_mm": r.position_error_mm,
-                "policy_orientation_error_deg": r.orientation_error_deg, "polish_iterations": float(iterations)}
-        return replace(polished, info=info)
+        return self._extended(r, q, target2base, tolerance, {"polish_iterations": float(iterations)})
 
-    def solve_reference(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+    def solve_reference(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None,
+                        goal: Goal = "pose") -> SolveResult:
         """The plain loop (numpy and onnxruntime per stage): the definition the fused loop keeps."""
-        return self.solve_batch(np.asarray(target2base)[None], np.asarray(q_start)[None], tolerance)[0]
+        return self.solve_batch(np.asarray(target2base)[None], np.asarray(q_start)[None], tolerance, goal)[0]
 
     def solve_batch(
-        self, targets2base: Array, q_starts: Array, tolerance: Tolerance | None = None
+        self, targets2base: Array, q_starts: Array, tolerance: Tolerance | None = None, goal: Goal = "pose"
     ) -> list[SolveResult]:
         """Solve ``N`` targets ``(N, 4, 4)`` from ``q_starts`` ``(N, J)`` in lockstep: one policy call per step.
 
@@ -126,7 +196,7 @@ class PolicySolver:
         seen_p, seen_r = float(tols[T_SHOWN_MM]), float(tols[T_SHOWN_DEG])
         n = len(targets2base)
         q = inst.clamp(np.asarray(q_starts, dtype=np.float64))
-        m = measure(inst, q, targets2base)
+        m = measure(inst, q, targets2base, form.goal)
         start_errors = [error_norms(m.error[i]) for i in range(n)]
         paths = np.empty((form.max_steps + 1, n, inst.dof))
         paths[0] = q
@@ -138,7 +208,7 @@ class PolicySolver:
         for k in range(1, form.max_steps + 1):
             action = self.policy(observe(form, inst, q, m, seen_p, seen_r))
             q = np.where(active[:, None], step(form, inst, q, action, m), q)
-            m = measure(inst, q, targets2base)
+            m = measure(inst, q, targets2base, form.goal)
             paths[k] = q
             count = np.where(active, update_on_goal(count, m.on_goal(tol_p, tol_r)), count)
             rho = relative_error(form, m, tol_p, tol_r)
@@ -150,5 +220,14 @@ class PolicySolver:
             active &= ~reached
             if not active.any():
                 break
+        ends: list[tuple[float, float] | None] = [None] * n
+        if form.goal != "pose":  # the loop's errors lack the orientation it does not measure
+            start_errors = [self._errors(paths[0, i], targets2base[i]) for i in range(n)]
+            ends = [self._errors(paths[best_index[i], i], targets2base[i]) for i in range(n)]
         return [finish(inst, "policy", paths[: best_index[i] + 1, i], targets2base[i], tolerance, int(steps[i]),
-                       start_errors[i]) for i in range(n)]
+                       start_errors[i], ends[i], goal=goal) for i in range(n)]
+
+    def _errors(self, q: Array, target2base: Array) -> tuple[float, float]:
+        """Position (mm) and orientation (deg) error of ``q``, compiled (:func:`~service.core.kernels.errors_of`)."""
+        return errors_of(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(target2base,
+                                                                                          dtype=np.float64), self.chain)

@@ -80,10 +80,12 @@ class Solver(Protocol):
     name: str
     instrument: Instrument
 
-    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None) -> SolveResult:
+    def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None,
+              goal: Goal = "pose") -> SolveResult:
         """Solve for the tip pose ``target2base`` ``(4, 4)`` from ``q_start`` ``(J,)`` inside the limits.
 
-        ``tolerance`` (default: the solver's own) decides when to stop and whether the result is ``reached``.
+        ``tolerance`` (default: the solver's own) decides when to stop and whether the result is ``reached``;
+        ``goal`` (:mod:`service.core.goals`, one of the solver's ``goals``) what it must meet.
         """
         ...
 

@@ -116,7 +116,7 @@ def evaluate_goal(solvers: list[Any], goal: Goal, n: int, seed: int, reference_n
             out["solvers"][solver.name] = {"served": False, "goals": list(getattr(solver, "goals", ("pose",)))}
             continue
         solver.solve(targets.targets2base[0], targets.q_starts[0], TOLERANCE, goal=goal)  # warm: compiled kernels
-        qs, t_us, pos, ori = [], [], [], []
+        qs, t_us, pos, ori, alone = [], [], [], [], []
         for i in range(n):
             t0 = time.perf_counter_ns()
             r = solver.solve(targets.targets2base[i], targets.q_starts[i], TOLERANCE, goal=goal)
@@ -124,6 +124,8 @@ def evaluate_goal(solvers: list[Any], goal: Goal, n: int, seed: int, reference_n
             qs.append(r.q)
             pos.append(r.position_error_mm)
             ori.append(r.orientation_error_deg)
+            alone.append((r.info.get("policy_position_error_mm", np.nan), r.info.get("policy_joint_motion", np.nan),
+                          r.info.get("policy_orientation_error_deg", np.nan)))
             assert inst.within_limits(r.path).all()
         pos_a = np.array(pos)
         answers[solver.name] = (np.array(qs), pos_a)
@@ -136,6 +138,11 @@ def evaluate_goal(solvers: list[Any], goal: Goal, n: int, seed: int, reference_n
         else:
             entry["orientation_error_deg_median"] = float(np.median(ori))
             entry["orientation_error_deg_p95"] = float(np.percentile(ori, 95))
+        a = np.array(alone)
+        if np.isfinite(a[:, 0]).all():  # a policy with a finish: what the policy's own answer was
+            entry["policy_alone"] = {"position_within_0.01mm": float(np.mean(a[:, 0] <= 0.01)),
+                                     "joint_motion_median": float(np.median(a[:, 1])),
+                                     "orientation_error_deg_median": float(np.median(a[:, 2]))}
         out["solvers"][solver.name] = entry
     m = out["reference_targets"]
     for name, (qs_a, pos_a) in answers.items():
@@ -173,7 +180,14 @@ def goal_table(summary: dict[str, Any]) -> str:
     else:
         lines += [f"| solver | position within 0.01 mm | orientation error ° median / p95 | first {m}: solver / "
                   "optimum median at that position | ratio | time µs p50 / p99 |", "|---|---|---|---|---|---|"]
+    notes = []
     for name, e in summary["solvers"].items():
+        if e.get("policy_alone"):
+            a = e["policy_alone"]
+            figure = (f"joint motion median {a['joint_motion_median']:.4g}" if goal == "position" else
+                      f"orientation error median {a['orientation_error_deg_median']:.4g}°")
+            notes.append(f"{name}: the policy's own answer, before its finish: "
+                         f"{100 * a['position_within_0.01mm']:.2f} % within 0.01 mm, {figure}.")
         if not e["served"]:
             lines.append(f"| {name} | not served: it solves {', '.join(e['goals'])} goals only | | | | |")
             continue
@@ -188,4 +202,6 @@ def goal_table(summary: dict[str, Any]) -> str:
             lines.append(f"| {name} | {100 * e['position_within_0.01mm']:.2f} % | "
                          f"{e['orientation_error_deg_median']:.4g} / {e['orientation_error_deg_p95']:.4g} | {opt} | "
                          f"{ratio} | {times} |")
+    if notes:
+        lines += ["", *notes]
     return "\n".join(lines) + "\n"

@@ -181,11 +181,13 @@ def replay_request(req: Request, solver: PolicySolver, workspace: Workspace, tol
         return base
     q_start = np.array(req.start["q_start"], dtype=np.float64)
     t = req.start["tolerance"]
-    r = solver.solve(request.target2base, q_start, tolerance=Tolerance(t["position_mm"], t["orientation_deg"]))
+    r = solver.solve(request.target2base, q_start, tolerance=Tolerance(t["position_mm"], t["orientation_deg"]),
+                     goal=request.goal)
     old_q = np.array(old["q"], dtype=np.float64)
     dq = float(np.max(np.abs(r.q - old_q)))
     dpos = abs(r.position_error_mm - _num(old["position_error_mm"]))
-    drot = abs(r.orientation_error_deg - _num(old["orientation_error_deg"]))
+    # a position goal's result reports no orientation error: there is none to compare
+    drot = 0.0 if request.goal == "position" else abs(r.orientation_error_deg - _num(old["orientation_error_deg"]))
     dsteps = r.steps - int(old["steps"])
     if r.status == old["status"] and dq == 0.0 and dpos == 0.0 and drot == 0.0 and dsteps == 0:
         base.verdict = "identical"
@@ -353,13 +355,15 @@ def recorded_description(meta: dict[str, dict[str, str]], instrument: str) -> In
 class ReplaySolvers:
     """Which instrument and solver replay an instrument's requests: the description given, else the recorded
     one (else Table I); the model given for that instrument (or for all), else the shipped model whose family
-    covers the description. Each choice is said once per instrument (:attr:`notes`).
+    covers the description; the goal models given (for the goals below a pose), else the shipped ones whose
+    family covers it. Each choice is said once per instrument (:attr:`notes`).
 
     :raises ModelMismatchError: (from :meth:`solver`) when the model cannot serve the description.
     """
 
-    def __init__(self, instrument: Instrument | None = None, models: dict[str | None, Path] | None = None) -> None:
-        self.given, self.models = instrument, models or {}
+    def __init__(self, instrument: Instrument | None = None, models: dict[str | None, Path] | None = None,
+                 goal_models: list[Path] | None = None) -> None:
+        self.given, self.models, self.goal_models = instrument, models or {}, goal_models
         self.notes: dict[str, str] = {}
         self._solvers: dict[tuple[str, str | None], PolicySolver] = {}
 
@@ -380,7 +384,7 @@ class ReplaySolvers:
         model = self.models.get(name, self.models.get(None))
         key = (instrument.description.sha256, str(model) if model else None)
         if key not in self._solvers:
-            self._solvers[key] = PolicySolver.load(model, instrument=instrument)
+            self._solvers[key] = PolicySolver.load(model, instrument=instrument, goal_models=self.goal_models)
         return self._solvers[key]
 
 
