@@ -15,7 +15,10 @@ def test_the_solver_bench_measures_every_solver_and_the_machines_jitter():
     assert r["solvers"]["policy"]["reachable"]["success_0.1mm_0.1deg"] == 1.0
     assert r["solvers"]["gn"]["reachable"]["success_0.1mm_0.1deg"] == 1.0
     assert r["machine_jitter"]["n"] == 1000
+    step = r["policy_step"]  # a policy step in parts: the onnxruntime call and the kernel are each a share of it
+    assert 0 < step["onnxruntime_us"] < step["per_step_us"] and 0 < step["kernel_us"] < step["per_step_us"]
     table = solvers_table(r)
+    assert "A policy step's cost: the onnxruntime call" in table and "p50 / p99 / p99.9 / max" in table
     assert "fastest of 2 passes" in table and "| policy | reachable |" in table and "The machine's own jitter" in table
     assert "p50 / GN p50" in table and "| gn | reachable |" in table
     for goal in ("position", "position_priority"):  # each goal kind beside its numerical peer

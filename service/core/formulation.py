@@ -4,7 +4,7 @@ Everything here is batched over a leading dimension ``N`` and pure numpy. A mode
 :class:`Formulation` it was trained with (ONNX metadata), and the service rebuilds it from there,
 so a policy is always served with the observation and step it learned.
 
-Three observation layouts exist, shown for the 5-joint instrument (with ``J`` joints, ``q`` takes ``J``
+Four observation layouts exist, shown for the 5-joint instrument (with ``J`` joints, ``q`` takes ``J``
 entries and everything after it moves along; the descent direction takes ``J``: :meth:`Formulation.observation_width`):
 
 ``paper`` (13 floats, section II.C.6, taken literally)
@@ -50,10 +50,25 @@ entries and everything after it moves along; the descent direction takes ``J``: 
     :func:`descent_features` (over :mod:`service.core.kernels`); a best effort is a stationary point of ``ρ``
     inside the limits, and this is the observation that says how far from one the policy is.
 
+``newton`` (27 floats: ``descent``, then the Newton action; the fast preset's)
+    ====== ================================================ =====================
+    index  value                                            range
+    ====== ================================================ =====================
+    0-21   as ``descent``
+    22-26  the damped Gauss-Newton step of the pose error   [-4, 4]
+           (DLS's 10 mm/rad weighting; the position alone
+           for a position policy) as the action that takes
+           it: ``Δq / (ε·s)``, clipped to four full steps
+    ====== ================================================ =====================
+
+    A policy that copies it takes a Newton step; the same kernel computes it for both paths.
+
 The step: ``q ← clamp(q + clip(a, -1, 1)·ε·s·g)`` with ``ε`` the per-joint step size (``step_size_rad``
 for rotational joints, ``trans_step_size_mm`` for the prismatic one) and ``s = 1`` (paper) or,
 with ``adaptive_step``, ``s = min(1, max(e_p / step_scale_position_mm, e_r / step_scale_orientation_deg))``:
-the step shrinks in proportion to the remaining error and never exceeds ``ε`` (the velocity limit).
+the step shrinks in proportion to the remaining error and never exceeds ``ε``. ``ε`` bounds a command too,
+unless ``command_step_rad`` / ``command_trans_step_mm`` are smaller: then a policy step is commanded as
+interpolated moves within them (:func:`command_steps`, the fast preset's 0.5 rad steps as 0.05 rad moves).
 With ``gain_action`` the action has one more component ``a_g`` and ``g = gain_min^((1 − a_g)/2)`` (from
 ``gain_min`` at ``a_g = −1`` to 1 at ``a_g = 1``): the policy may slow down where the error cannot shrink
 (an unreachable target's best effort); otherwise ``g = 1``. With ``cancellation_scale`` ``σ₀``, ``s`` is
@@ -75,6 +90,7 @@ from service.core.goals import Goal
 from service.core.instrument_batch import InstrumentBatch, kernel_chains
 from service.core.kernels import (
     OBS_DESCENT,
+    OBS_NEWTON,
     OBS_PAPER,
     OBS_SCALED,
     P_ADAPTIVE,
@@ -102,7 +118,7 @@ from service.core.kinematics import Array, Instrument, pose_error
 from service.core.loop_kernels import descent_batch
 
 FORMULATION_VERSION = "endo-ik-formulation/1"
-ObservationKind = Literal["paper", "scaled", "descent"]
+ObservationKind = Literal["paper", "scaled", "descent", "newton"]
 PolicyGoal = Literal["pose", "position"]  # what a policy is trained to meet (Formulation.goal)
 POLICY_GOALS: tuple[PolicyGoal, ...] = ("pose", "position")
 # the request goals each serves: position priority is the position policy, then the orientation at that position
@@ -112,12 +128,14 @@ Kinematics = Instrument | InstrumentBatch  # one instrument, or one per row (the
 
 
 def _observation_width(kind: str, dof: int) -> int:
-    """``J + 8`` (paper), ``J + 11`` (scaled), ``2·J + 12`` (descent: ``scaled``, then ``J + 1`` descent features)."""
-    return {"paper": dof + 8, "scaled": dof + 11, "descent": 2 * dof + 12}[kind]
+    """``J + 8`` (paper), ``J + 11`` (scaled), ``2·J + 12`` (descent: ``scaled``, then ``J + 1`` descent features),
+    ``3·J + 12`` (newton: ``descent``, then the ``J`` floats of the Newton action)."""
+    return {"paper": dof + 8, "scaled": dof + 11, "descent": 2 * dof + 12, "newton": 3 * dof + 12}[kind]
 
 
-OBSERVATION_KINDS = ("paper", "scaled", "descent")
-OBSERVATION_CODE = {"paper": OBS_PAPER, "scaled": OBS_SCALED, "descent": OBS_DESCENT}  # the kernels' kind
+OBSERVATION_KINDS = ("paper", "scaled", "descent", "newton")
+OBSERVATION_CODE = {"paper": OBS_PAPER, "scaled": OBS_SCALED, "descent": OBS_DESCENT,
+                    "newton": OBS_NEWTON}  # the kernels' kind
 _LOG_FLOOR = 1e-9  # below any error the float64 kinematics resolves, keeps log10 finite
 
 
@@ -146,6 +164,10 @@ class Formulation:
         descent's cancellation (:func:`cancellation`): 1 where moving lowers both errors together, 0 at
         a best effort's trade-off, where the position and the orientation error pull apart. Needs the
         ``descent`` observation and ``best_effort_mm_per_deg``.
+    :param command_step_rad: the largest move of a rotational joint between two commanded path points, rad:
+        a policy step larger than it is commanded as that many interpolated points (:func:`command_steps`);
+        ``None``: the policy step (``step_size_rad``) is the bound.
+    :param command_trans_step_mm: the same for the prismatic joint, mm (``None``: ``trans_step_size_mm``).
     :param goal: what the policy is trained to meet: ``pose`` (position and orientation) or ``position``
         (the position alone: the orientation error is not measured, so neither the observation, the step
         scale, the reach check nor the best-effort pick sees it; :func:`measure`). A ``position`` model
@@ -168,6 +190,8 @@ class Formulation:
     best_effort_mm_per_deg: float | None = None
     cancellation_scale: float | None = None
     goal: PolicyGoal = "pose"
+    command_step_rad: float | None = None
+    command_trans_step_mm: float | None = None
 
     def __post_init__(self) -> None:
         if self.goal not in POLICY_GOALS:
@@ -190,8 +214,13 @@ class Formulation:
         if c is not None:
             if not (np.isfinite(c) and c > 0):
                 raise ValueError(f"cancellation_scale: expected a positive finite number or null, got {c!r}")
-            if self.observation != "descent" or w is None:
-                raise ValueError("cancellation_scale: needs observation 'descent' and best_effort_mm_per_deg")
+            if self.observation not in ("descent", "newton") or w is None:
+                raise ValueError("cancellation_scale: needs observation 'descent' or 'newton' and "
+                                 "best_effort_mm_per_deg")
+        for name in ("command_step_rad", "command_trans_step_mm"):
+            value = getattr(self, name)
+            if value is not None and not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: expected a positive finite number or null, got {value!r}")
 
     def observation_width(self, instrument: Instrument) -> int:
         """The observation's width for ``instrument``'s ``J`` joints (13, 16, 22 at ``J = 5``)."""
@@ -236,6 +265,15 @@ def step_sizes(formulation: Formulation, instrument: Kinematics) -> Array:
     ])
 
 
+def command_steps(formulation: Formulation, instrument: Kinematics) -> Array:
+    """The largest move per joint ``(J,)`` between two commanded path points: the command bounds, else the
+    policy's step sizes (:func:`step_sizes`)."""
+    f = formulation
+    rot = f.step_size_rad if f.command_step_rad is None else f.command_step_rad
+    trans = f.trans_step_size_mm if f.command_trans_step_mm is None else f.command_trans_step_mm
+    return np.array([trans if kind == "prismatic" else rot for kind in instrument.joint_types])
+
+
 def step_params(formulation: Formulation, instrument: Kinematics) -> Array:
     """The formulation's step and observation for the compiled kernels, ``(P_STEP + J,)`` float64, laid out
     by :mod:`service.core.kernels`' ``P_*`` indices (the step sizes of :func:`step_sizes` last)."""
@@ -268,7 +306,8 @@ def tolerance_array(formulation: Formulation, position_mm: float, orientation_de
 
 def descent_features(instrument: Kinematics, formulation: Formulation, q: Array, error: Array, s_p: Array,
                      s_r: Array) -> Array:
-    """The ``descent`` observation's last ``J + 1`` floats, then the cancellation σ, ``(N, J + 2)``, for ``q``
+    """The ``descent`` observation's last ``J + 1`` floats, then the cancellation σ, ``(N, J + 2)`` (then, for a
+    ``newton`` observation, its ``J`` Newton floats: ``(N, 2·J + 2)``), for ``q``
     ``(N, J)`` and its pose error ``(N, 6)``, with the error scales ``s_p``, ``s_r`` ``(N,)`` (mm, deg;
     :func:`error_scales`)."""
     return descent_batch(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(error, dtype=np.float64),
@@ -319,10 +358,13 @@ def observe(
         obs = np.concatenate([q, m.error[:, :3], m.position_mm[:, None], m.error[:, 3:], on_goal[:, None]], axis=1)
         return obs.astype(np.float32)
     parts = [_scaled_observation(instrument, q, m, on_goal, tol_p, tol_r)]
-    if formulation.observation == "descent":
+    if formulation.observation in ("descent", "newton"):
         s_p, s_r = error_scales(formulation, tol_p, tol_r)
-        parts.append(descent_features(instrument, formulation, q, m.error, np.broadcast_to(s_p, tol_p.shape),
-                                      np.broadcast_to(s_r, tol_r.shape))[:, : instrument.dof + 1])
+        features = descent_features(instrument, formulation, q, m.error, np.broadcast_to(s_p, tol_p.shape),
+                                    np.broadcast_to(s_r, tol_r.shape))
+        parts.append(features[:, : instrument.dof + 1])
+        if formulation.observation == "newton":
+            parts.append(features[:, instrument.dof + 2:])
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 

@@ -43,7 +43,12 @@ C_TOOL = 23  # the tool length along the last z, mm, the same in every column
 C_ROWS = 24
 
 # The observation kinds (service.core.formulation's module docstring has their layouts).
-OBS_PAPER, OBS_SCALED, OBS_DESCENT = 0, 1, 2
+OBS_PAPER, OBS_SCALED, OBS_DESCENT, OBS_NEWTON = 0, 1, 2, 3
+# The newton observation's Gauss-Newton step (formulation's module docstring): DLS's weighting, a small damping,
+# and the action it asks for clipped to this many full steps.
+NEWTON_MM_PER_RAD = 10.0
+NEWTON_DAMPING = 1e-3
+NEWTON_CLIP = 4.0
 
 # The step parameters (formulation.step_params): P_STEP + J entries, the formulation's step and observation.
 P_SCALE_MM = 0  # step_scale_position_mm

@@ -17,7 +17,11 @@ from service.core.kernels import (
     C_LOWER,
     C_UPPER,
     F32,
+    NEWTON_CLIP,
+    NEWTON_DAMPING,
+    NEWTON_MM_PER_RAD,
     OBS_DESCENT,
+    OBS_NEWTON,
     OBS_PAPER,
     P_ADAPTIVE,
     P_CANCELLATION,
@@ -60,7 +64,8 @@ from service.core.kinematics import Array
 def _observe(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: bool, tol_p: float, tol_r: float,
              chain: Array, kind: int, desc: Array, obs: F32) -> None:
     """The observation of ``kind`` (``OBS_*``, layouts in service.core.formulation) into ``obs`` (1, width)
-    float32; ``desc`` (J + 2,) is :func:`_descent`'s, read for ``OBS_DESCENT`` only."""
+    float32; ``desc`` (2·J + 2,) is :func:`_descent_of`'s: the descent features (``OBS_DESCENT``, ``OBS_NEWTON``),
+    σ, then the Newton action (``OBS_NEWTON``)."""
     dof = q.shape[0]
     if kind == OBS_PAPER:  # q, position error, its norm, rotation vector, on goal
         for j in range(dof):
@@ -85,9 +90,12 @@ def _observe(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: bool, t
     obs[0, dof + 8] = 1.0 if on_goal else 0.0
     obs[0, dof + 9] = math.log10(tol_p) / 3.0
     obs[0, dof + 10] = math.log10(tol_r) / 3.0
-    if kind == OBS_DESCENT:
+    if kind == OBS_DESCENT or kind == OBS_NEWTON:
         for i in range(dof + 1):
             obs[0, dof + 11 + i] = desc[i]
+    if kind == OBS_NEWTON:
+        for j in range(dof):
+            obs[0, 2 * dof + 12 + j] = desc[dof + 2 + j]
 
 
 @njit(cache=True, fastmath=False)
@@ -134,12 +142,47 @@ def _descent(q: Array, e: Array, J: Array, chain: Array, params: Array, s_p: flo
 
 
 @njit(cache=True, fastmath=False)
+def step_scale_at(pos: float, rot: float, params: Array) -> float:
+    """The adaptive step's fraction ``s`` at errors ``pos`` (mm), ``rot`` (deg) (1 without ``adaptive_step``)."""
+    if params[P_ADAPTIVE] > 0.5:
+        return min(max(pos / params[P_SCALE_MM], rot / params[P_SCALE_DEG]), 1.0)
+    return 1.0
+
+
+@njit(cache=True, fastmath=False)
+def _newton(e: Array, J: Array, params: Array, out: Array) -> None:
+    """The ``newton`` observation's J floats into ``out[:J]``: the damped Gauss-Newton step
+    ``Δq = (JᵀWJ + λ²I)⁻¹JᵀWe`` (``W``: DLS's weighting, ``NEWTON_MM_PER_RAD``; the rotation rows weigh 0 for a
+    position policy) as the action that would take it, ``Δq / (ε·s)`` (``s`` the adaptive step's fraction now),
+    clipped to ``±NEWTON_CLIP``."""
+    dof = J.shape[1]
+    w = 0.0 if params[P_GOAL] == 1.0 else NEWTON_MM_PER_RAD * NEWTON_MM_PER_RAD
+    A = np.empty((dof, dof))
+    b = np.empty(dof)
+    for i in range(dof):
+        b[i] = J[0, i] * e[0] + J[1, i] * e[1] + J[2, i] * e[2] + w * (J[3, i] * e[3] + J[4, i] * e[4]
+                                                                    + J[5, i] * e[5])
+        for k in range(dof):
+            A[i, k] = J[0, i] * J[0, k] + J[1, i] * J[1, k] + J[2, i] * J[2, k] + w * (
+                J[3, i] * J[3, k] + J[4, i] * J[4, k] + J[5, i] * J[5, k])
+        A[i, i] += NEWTON_DAMPING * NEWTON_DAMPING
+    dq = np.linalg.solve(A, b)
+    pos = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+    rot = math.degrees(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]))
+    s = max(step_scale_at(pos, rot, params), 1e-12)
+    for j in range(dof):
+        out[j] = min(max(dq[j] / (params[P_STEP + j] * s), -NEWTON_CLIP), NEWTON_CLIP)
+
+
+@njit(cache=True, fastmath=False)
 def descent_batch(Q: Array, E: Array, chains: Array, params: Array, s_p: Array, s_r: Array) -> Array:
     """:func:`_descent` of each row of ``Q`` ``(N, J)`` with its pose error ``E`` ``(N, 6)`` and the error
     scales ``s_p``, ``s_r`` ``(N,)`` (mm, deg): ``(N, J + 2)``; row ``r`` on instrument ``chains[r]``
-    (``chains`` ``(N, C_ROWS, J)``, or ``(1, C_ROWS, J)`` for all rows)."""
+    (``chains`` ``(N, C_ROWS, J)``, or ``(1, C_ROWS, J)`` for all rows); with a ``newton`` observation
+    ``(N, 2·J + 2)``, the Newton action (:func:`_newton`) last."""
     n, dof = Q.shape
-    out = np.empty((n, dof + 2))
+    newton = params[P_OBSERVATION] == OBS_NEWTON
+    out = np.empty((n, 2 * dof + 2 if newton else dof + 2))
     tip = np.empty((4, 4))
     frames = np.empty((dof, 4, 4))
     for r in range(n):
@@ -148,20 +191,25 @@ def descent_batch(Q: Array, E: Array, chains: Array, params: Array, s_p: Array, 
         fk_frames(q, chain, tip, frames)
         J = jacobian(q, tip, frames, chain)
         _descent(q, E[r], J, chain, params, s_p[r], s_r[r], out[r])
+        if newton:
+            _newton(E[r], J, params, out[r, dof + 2:])
     return out
 
 
 @njit(cache=True, fastmath=False)
 def _descent_of(q: Array, e: Array, tip: Array, frames: Array, chain: Array, params: Array, tols: Array,
                 state: Array) -> Array:
-    """:func:`_descent` at ``q`` (the frames of its measure) for a ``descent`` observation, else zeros and
-    σ = 1; σ is kept in the state for the next step's scale."""
+    """:func:`_descent` at ``q`` (the frames of its measure) for a ``descent`` or ``newton`` observation (then
+    :func:`_newton` after σ), else zeros and σ = 1; σ is kept in the state for the next step's scale."""
     dof = q.shape[0]
-    desc = np.zeros(dof + 2)
+    desc = np.zeros(2 * dof + 2)
     desc[dof + 1] = 1.0
-    if params[P_OBSERVATION] == OBS_DESCENT:
-        _descent(q, e, jacobian(q, tip, frames, chain), chain, params, tols[T_SHOWN_SCALE_MM],
-                 tols[T_SHOWN_SCALE_DEG], desc)
+    kind = params[P_OBSERVATION]
+    if kind == OBS_DESCENT or kind == OBS_NEWTON:
+        J = jacobian(q, tip, frames, chain)
+        _descent(q, e, J, chain, params, tols[T_SHOWN_SCALE_MM], tols[T_SHOWN_SCALE_DEG], desc)
+        if kind == OBS_NEWTON:
+            _newton(e, J, params, desc[dof + 2:])
     state[S_SIGMA] = desc[dof + 1]
     return desc
 
@@ -223,10 +271,7 @@ def advance(k: int, q: Array, action: F32, target: Array, chain: Array, params: 
     stored in ``path[k]``, measured, the state updated and, unless reached, the next observation
     written; returns True when reached (on goal ``on_goal_num`` times in a row)."""
     dof = q.shape[0]
-    scale = 1.0
-    if params[P_ADAPTIVE] > 0.5:
-        ratio = max(state[S_POS] / params[P_SCALE_MM], state[S_ROT] / params[P_SCALE_DEG])
-        scale = min(ratio, 1.0)
+    scale = step_scale_at(state[S_POS], state[S_ROT], params)
     if params[P_CANCELLATION] > 0.0:  # the step shrinks where the two errors pull apart
         scale = scale * min(state[S_SIGMA] / params[P_CANCELLATION], 1.0)
     a = np.empty(action.shape[1])
@@ -259,3 +304,32 @@ def advance(k: int, q: Array, action: F32, target: Array, chain: Array, params: 
         return True
     _next_observation(q, e, pos, rot, tip, frames, chain, params, tols, obs, state)
     return False
+
+
+@njit(cache=True, fastmath=False)
+def interpolate_path(path: Array, bounds: Array) -> Array:
+    """``path`` ``(n, J)`` with points put between two rows that move a joint by more than its bound ``(J,)``
+    (mm or rad): each such segment split evenly into as many moves as its largest joint needs; the rows of
+    ``path`` are kept exactly. Inside the limits when the rows are (the limits are a box)."""
+    n, dof = path.shape
+    counts = np.ones(n, dtype=np.int64)
+    total = 1
+    for k in range(1, n):
+        need = 1.0
+        for j in range(dof):
+            need = max(need, math.ceil(abs(path[k, j] - path[k - 1, j]) / bounds[j] - 1e-12))
+        counts[k] = int(need)
+        total += counts[k]
+    out = np.empty((total, dof))
+    out[0] = path[0]
+    r = 1
+    for k in range(1, n):
+        m = counts[k]
+        for i in range(1, m):
+            t = i / m
+            for j in range(dof):
+                out[r, j] = path[k - 1, j] + t * (path[k, j] - path[k - 1, j])
+            r += 1
+        out[r] = path[k]
+        r += 1
+    return out

@@ -11,6 +11,7 @@ import numpy as np
 
 from service.core.formulation import (
     Formulation,
+    command_steps,
     error_scales,
     measure,
     observe,
@@ -24,6 +25,7 @@ from service.core.goal_kernels import LEAST_MOTION_ITERATIONS, least_motion, pos
 from service.core.goals import Goal
 from service.core.kernels import T_REACH_DEG, T_REACH_MM, T_SHOWN_DEG, T_SHOWN_MM, chain_array, errors_of
 from service.core.kinematics import Array, Instrument
+from service.core.loop_kernels import interpolate_path
 from service.solvers.fused import FusedLoop
 from service.solvers.polish import PolishConfig, Polisher
 from service.solvers.result import SolveResult, Tolerance, error_norms, finish
@@ -63,6 +65,8 @@ class PolicySolver:
         self.goal_models: dict[Goal, PolicySolver] = {}  # the goals it lacks, served by another model
         self.chain = chain_array(self.instrument)
         self.finish_config = PolishConfig(max_iterations=100)  # the goal finishes' damping and cap
+        bounds = command_steps(formulation, self.instrument)
+        self._bounds = None if np.all(bounds >= step_sizes(formulation, self.instrument)) else bounds
 
     @classmethod
     def load(cls, path: str | Path | None = None, instrument: Instrument | None = None, fused: bool = True,
@@ -124,6 +128,7 @@ class PolicySolver:
             q0 = self.instrument.clamp(np.asarray(q_start, dtype=np.float64))
             tols = tolerance_array(self.formulation, tolerance.position_mm, tolerance.orientation_deg)
             path, steps, errors, start_errors = self.fused.run(target2base, q0, tols)
+            path = self._commanded(path)
             if self.formulation.goal != "pose":  # the loop's errors lack the orientation it does not measure
                 errors, start_errors = self._errors(path[-1], target2base), self._errors(path[0], target2base)
             result = finish(self.instrument, "policy", path, target2base, tolerance, steps, start_errors, errors,
@@ -159,7 +164,7 @@ class PolicySolver:
     def _extended(self, r: SolveResult, q: Array, target2base: Array, tolerance: Tolerance, info: dict[str, float],
                   goal: Goal = "pose") -> SolveResult:
         """``r``'s path gone on to ``q`` in steps no larger than the policy's; ``info`` with the policy's errors."""
-        moves = int(np.ceil(np.max(np.abs(q - r.q) / step_sizes(self.formulation, self.instrument))))
+        moves = int(np.ceil(np.max(np.abs(q - r.q) / command_steps(self.formulation, self.instrument))))
         segment = self.instrument.clamp(r.q + np.linspace(0.0, 1.0, max(moves, 1) + 1)[1:, None] * (q - r.q))
         segment[-1] = q
         done = finish(self.instrument, self.name, np.vstack([r.path, segment]), target2base, tolerance, r.steps,
@@ -224,10 +229,17 @@ class PolicySolver:
         if form.goal != "pose":  # the loop's errors lack the orientation it does not measure
             start_errors = [self._errors(paths[0, i], targets2base[i]) for i in range(n)]
             ends = [self._errors(paths[best_index[i], i], targets2base[i]) for i in range(n)]
-        return [finish(inst, "policy", paths[: best_index[i] + 1, i], targets2base[i], tolerance, int(steps[i]),
-                       start_errors[i], ends[i], goal=goal) for i in range(n)]
+        return [finish(inst, "policy", self._commanded(paths[: best_index[i] + 1, i]), targets2base[i], tolerance,
+                       int(steps[i]), start_errors[i], ends[i], goal=goal) for i in range(n)]
 
     def _errors(self, q: Array, target2base: Array) -> tuple[float, float]:
         """Position (mm) and orientation (deg) error of ``q``, compiled (:func:`~service.core.kernels.errors_of`)."""
         return errors_of(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(target2base,
                                                                                           dtype=np.float64), self.chain)
+
+    def _commanded(self, path: Array) -> Array:
+        """The policy's path as commanded: where a policy step may move a joint farther than the command bound
+        (:func:`~service.core.formulation.command_steps`), with the points between (else as it is)."""
+        if self._bounds is None:
+            return path
+        return interpolate_path(np.ascontiguousarray(path, dtype=np.float64), self._bounds)

@@ -71,7 +71,8 @@ class _Results:
 
 def _percentiles(values: list[float]) -> dict[str, float]:
     a = np.asarray(values)
-    return {"n": len(a), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+    return {"n": len(a), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+            "p99.9": float(np.percentile(a, 99.9)), "max": float(a.max())}
 
 
 def _target(inst: Instrument, q: np.ndarray, rid: str) -> bytes:
@@ -183,6 +184,35 @@ def machine_jitter(solver: Any, target2base: np.ndarray, q_start: np.ndarray, n:
     return _percentiles(times)
 
 
+def step_cost(solver: Any, target2base: np.ndarray, q_start: np.ndarray, n: int = 20000) -> dict[str, float]:
+    """What one policy step costs, in parts (µs, the mean of ``n``): the onnxruntime call through the fused loop's
+    pre-bound ``IOBinding``, the compiled step kernel (``advance``), and a whole solve's time per step."""
+    from service.core.formulation import tolerance_array
+    from service.core.loop_kernels import advance, start
+
+    loop = solver.fused
+    tols = tolerance_array(solver.formulation, 0.01, 0.01)
+    q = solver.instrument.clamp(np.array(q_start, dtype=np.float64))
+    target = np.ascontiguousarray(target2base, dtype=np.float64)
+    run, binding = loop._session.run_with_iobinding, loop._binding
+    t0 = time.perf_counter_ns()
+    for _ in range(n):
+        run(binding)
+    ort_us = (time.perf_counter_ns() - t0) / 1e3 / n
+    start(q, target, loop.chain, loop.params, tols, loop._e, loop.obs, loop._state)
+    t0 = time.perf_counter_ns()
+    for _ in range(n):  # step 1 again and again: the same arithmetic as any step
+        advance(1, q, loop.action, target, loop.chain, loop.params, tols, loop._e, loop.obs, loop.path, loop._state)
+    kernel_us = (time.perf_counter_ns() - t0) / 1e3 / n
+    r = solver.solve(target2base, q_start)
+    t0 = time.perf_counter_ns()
+    for _ in range(200):
+        r = solver.solve(target2base, q_start)
+    solve_us = (time.perf_counter_ns() - t0) / 1e3 / 200
+    return {"onnxruntime_us": ort_us, "kernel_us": kernel_us, "per_step_us": solve_us / max(r.steps, 1),
+            "steps": r.steps}
+
+
 def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: int = 1000,
                   passes: int = 3, instrument: Instrument | None = None, model: Path | None = None) -> dict[str, Any]:
     """Every solver on the same seeded targets of the paper's protocol, one process, one request at a time.
@@ -215,6 +245,7 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
                 "time_us": _percentiles(list(t)),
                 "time_us_single_pass": _percentiles(list(run.time_us[mask])),
                 "success_0.1mm_0.1deg": float(np.mean((pos <= 0.1) & (ori <= 0.1))),
+                "success_0.01mm_0.01deg": float(np.mean((pos <= 0.01) & (ori <= 0.01))),
                 "position_error_mm_median": float(np.median(pos)),
                 "orientation_error_deg_median": float(np.median(ori)),
                 "below_1e-4": float(np.mean((pos < 1e-4) & (ori < 1e-4))),
@@ -223,6 +254,7 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
         out["solvers"][solver.name] = per
     first = np.flatnonzero(reach)[0]
     out["machine_jitter"] = machine_jitter(solvers[0], targets.targets2base[first], targets.q_starts[first])
+    out["policy_step"] = step_cost(solvers[0], targets.targets2base[first], targets.q_starts[first])
     # teleoperation: the instrument is at q, the target a few mm and degrees away
     rng = np.random.default_rng(seed + 1)
     q_now = inst.random_q(rng, teleop_n)
@@ -285,6 +317,15 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
     return out
 
 
+def _p999(t: dict[str, float]) -> str:
+    """A p99.9 cell (older result files have none)."""
+    return f"{t['p99.9']:.0f}" if "p99.9" in t else "–"
+
+
+def _share(x: float | None) -> str:
+    return "–" if x is None else f"{100 * x:.2f} %"
+
+
 def solvers_table(r: dict[str, Any]) -> str:
     dls = r["solvers"]["dls"]
     gn = r["solvers"].get("gn")  # the compiled numerical peer (older result files have none)
@@ -293,19 +334,19 @@ def solvers_table(r: dict[str, Any]) -> str:
              f"one process ({r['machine']['processor']}, {r['machine']['cpus']} cores); a target's time is the "
              f"fastest of {passes} passes over the list (the solver's own cost; the last column is one pass, "
              "the machine's interruptions included).", "",
-             "| solver | half | time µs p50 / p99 / max | p50 / GN p50 | p50 / DLS p50 | p99 / p50 | "
-             "p99 / p50, one pass | success 0.1 mm & 0.1° | pos. error median mm | orient. error median ° | "
-             "< 1e-4 mm & 1e-4° |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| solver | half | time µs p50 / p99 / p99.9 / max | p50 / GN p50 | p50 / DLS p50 | p99 / p50 | "
+             "p99 / p50, one pass | success 0.01 mm & 0.01° | success 0.1 mm & 0.1° | pos. error median mm | "
+             "orient. error median ° | < 1e-4 mm & 1e-4° |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, per in r["solvers"].items():
         for half in ("reachable", "scaled"):
             s, t = per[half], per[half]["time_us"]
             one = s.get("time_us_single_pass", t)
             lines.append(
-                f"| {name} | {half} | {t['p50']:.0f} / {t['p99']:.0f} / {t['max']:.0f} | "
+                f"| {name} | {half} | {t['p50']:.0f} / {t['p99']:.0f} / {_p999(t)} / {t['max']:.0f} | "
                 + (f"{t['p50'] / gn[half]['time_us']['p50']:.2f} | " if gn else "– | ")
                 + f"{t['p50'] / dls[half]['time_us']['p50']:.2f} | {t['p99'] / t['p50']:.2f} | "
-                f"{one['p99'] / one['p50']:.2f} | "
+                f"{one['p99'] / one['p50']:.2f} | {_share(s.get('success_0.01mm_0.01deg'))} | "
                 f"{100 * s['success_0.1mm_0.1deg']:.2f} % | {s['position_error_mm_median']:.2g} | "
                 f"{s['orientation_error_deg_median']:.2g} | {100 * s['below_1e-4']:.2f} % |")
     if "machine_jitter" in r:
@@ -313,13 +354,19 @@ def solvers_table(r: dict[str, Any]) -> str:
         lines += ["", f"The machine's own jitter: one reachable target solved by the policy {j['n']} times (the same "
                   f"work each time): p50 {j['p50']:.0f} µs, p99 {j['p99']:.0f} µs, "
                   f"p99 / p50 = {j['p99'] / j['p50']:.2f}."]
+    if "policy_step" in r:
+        c = r["policy_step"]
+        lines += ["", f"A policy step's cost: the onnxruntime call {c['onnxruntime_us']:.1f} µs, the compiled step "
+                  f"kernel {c['kernel_us']:.1f} µs; that target's whole solve, {c['steps']} steps, "
+                  f"{c['per_step_us']:.1f} µs a step (the rest: the Python loop, the result)."]
     tele = r["teleoperation"]
     lines += ["", f"Teleoperation (a move of median {tele['move_mm_median']:.2f} mm and {tele['move_deg_median']:.2f}° "
               "from the current configuration, which is the start):", "",
-              "| solver | time µs p50 / p99 / max | reached |", "|---|---|---|"]
+              "| solver | time µs p50 / p99 / p99.9 / max | reached |", "|---|---|---|"]
     for name, s in tele["solvers"].items():
         t = s["time_us"]
-        lines.append(f"| {name} | {t['p50']:.0f} / {t['p99']:.0f} / {t['max']:.0f} | {100 * s['reached']:.1f} % |")
+        lines.append(f"| {name} | {t['p50']:.0f} / {t['p99']:.0f} / {_p999(t)} / {t['max']:.0f} | "
+                     f"{100 * s['reached']:.1f} % |")
     for goal, per_goal in r.get("goals", {}).items():
         lines += ["", f"Goal `{goal}` (`endo-ik eval --goal {goal}`'s targets, tolerance 0.01 mm):", "",
                   "| solver | time µs p50 / p99 / max | position within 0.01 mm |", "|---|---|---|"]

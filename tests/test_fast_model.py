@@ -1,0 +1,95 @@
+"""The fast model (``training/configs/fast.json``): the ``newton`` observation, large policy steps commanded as
+interpolated bounded moves, fewer steps; its loop fused is its loop plain, bit for bit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.core.formulation import (
+    Formulation,
+    command_steps,
+    descent_features,
+    error_scales,
+    measure,
+    step_scale,
+    step_sizes,
+)
+from service.core.kernels import NEWTON_CLIP, NEWTON_DAMPING, NEWTON_MM_PER_RAD
+from service.core.kinematics import Instrument
+from service.core.loop_kernels import interpolate_path
+from service.solvers.onnx_policy import shipped_model_path
+from service.solvers.policy import PolicySolver
+from service.solvers.result import Tolerance
+
+INST = Instrument.default()
+FAST = shipped_model_path().parent / "policy_fast.onnx"
+
+
+@pytest.fixture(scope="module")
+def fast() -> PolicySolver:
+    return PolicySolver.load(FAST, INST, goal_models=())
+
+
+def _targets(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Half reachable, half scaled past the limits (the paper's protocol), and random starts."""
+    rng = np.random.default_rng(seed)
+    q = INST.random_q(rng, n)
+    q[n // 2:] *= rng.uniform(1.0, 1.25, size=(n - n // 2, 1))
+    return INST.fk(q), INST.random_q(rng, n)
+
+
+def test_the_newton_features_are_the_damped_gauss_newton_step_as_an_action():
+    form = Formulation(observation="newton", step_size_rad=0.5, trans_step_size_mm=10.0, step_scale_position_mm=5.0,
+                       step_scale_orientation_deg=10.0)
+    rng = np.random.default_rng(4)
+    q, targets = INST.random_q(rng, 50), INST.fk(INST.random_q(rng, 50))
+    m = measure(INST, q, targets)
+    s_p, s_r = error_scales(form, form.goal_size_mm, form.goal_rot_deg)
+    got = descent_features(INST, form, q, m.error, np.full(50, float(s_p)), np.full(50, float(s_r)))[:, INST.dof + 2:]
+    _, jacs = INST.fk_and_jacobian(q)
+    w = np.array([1.0, 1.0, 1.0] + [NEWTON_MM_PER_RAD ** 2] * 3)
+    scale = step_scale(form, m)
+    for i in range(50):
+        J = jacs[i]
+        dq = np.linalg.solve(J.T @ (w[:, None] * J) + NEWTON_DAMPING ** 2 * np.eye(INST.dof), J.T @ (w * m.error[i]))
+        want = np.clip(dq / (step_sizes(form, INST) * scale[i]), -NEWTON_CLIP, NEWTON_CLIP)
+        np.testing.assert_allclose(got[i], want, rtol=1e-9, atol=1e-12)
+
+
+def test_a_path_is_interpolated_to_the_command_bound_and_keeps_its_rows():
+    rng = np.random.default_rng(2)
+    rows = INST.random_q(rng, 6)
+    bounds = np.array([1.0, 0.05, 0.05, 0.05, 0.05])
+    out = interpolate_path(rows, bounds)
+    assert np.all(np.abs(np.diff(out, axis=0)) <= bounds + 1e-12) and INST.within_limits(out).all()
+    kept = [int(np.flatnonzero((out == r).all(axis=1))[0]) for r in rows]
+    assert kept == sorted(kept) and kept[0] == 0 and kept[-1] == len(out) - 1
+    np.testing.assert_array_equal(interpolate_path(out, bounds), out)  # already bounded: unchanged
+
+
+def test_the_fast_loop_fused_is_the_plain_loop_bit_for_bit(fast):
+    plain = PolicySolver.load(FAST, INST, fused=False, goal_models=())
+    targets, starts = _targets(300, 9)
+    for i in range(300):
+        a, b = fast.solve(targets[i], starts[i]), plain.solve(targets[i], starts[i])
+        assert np.array_equal(a.path, b.path) and a.status == b.status and a.steps == b.steps
+        assert (a.position_error_mm, a.orientation_error_deg) == (b.position_error_mm, b.orientation_error_deg)
+
+
+def test_the_fast_model_reaches_in_fewer_steps_and_commands_bounded_moves_only(fast):
+    shipped = PolicySolver.load(None, INST, goal_models=())
+    bounds = command_steps(fast.formulation, INST)
+    assert np.all(bounds < step_sizes(fast.formulation, INST))  # its policy steps are larger than a command
+    targets, starts = _targets(600, 10)
+    steps, shipped_steps = [], []
+    for i in range(300):  # the reachable half
+        r = fast.solve(targets[i], starts[i], Tolerance(0.01, 0.01))
+        assert r.status == "reached" and INST.within_limits(r.path).all()
+        assert np.all(np.abs(np.diff(r.path, axis=0)) <= bounds + 1e-12)
+        steps.append(r.steps)
+        shipped_steps.append(shipped.solve(targets[i], starts[i]).steps)
+    for i in range(300, 600):  # the mostly unreachable half: bounded too, never outside the limits
+        r = fast.solve(targets[i], starts[i])
+        assert INST.within_limits(r.path).all() and np.all(np.abs(np.diff(r.path, axis=0)) <= bounds + 1e-12)
+    assert np.median(steps) <= 0.5 * np.median(shipped_steps)
