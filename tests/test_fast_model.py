@@ -3,6 +3,8 @@ interpolated bounded moves, fewer steps; its loop fused is its loop plain, bit f
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -18,6 +20,7 @@ from service.core.formulation import (
 from service.core.kernels import NEWTON_CLIP, NEWTON_DAMPING, NEWTON_MM_PER_RAD
 from service.core.kinematics import Instrument
 from service.core.loop_kernels import interpolate_path
+from service.solvers.fused import FusedLoop
 from service.solvers.onnx_policy import shipped_model_path
 from service.solvers.policy import PolicySolver
 from service.solvers.result import Tolerance
@@ -93,3 +96,35 @@ def test_the_fast_model_reaches_in_fewer_steps_and_commands_bounded_moves_only(f
         r = fast.solve(targets[i], starts[i])
         assert INST.within_limits(r.path).all() and np.all(np.abs(np.diff(r.path, axis=0)) <= bounds + 1e-12)
     assert np.median(steps) <= 0.5 * np.median(shipped_steps)
+
+
+def test_a_residual_step_with_no_correction_is_a_bounded_gauss_newton_step():
+    """``newton_residual``: the policy's action is added to the Newton action; a policy that outputs zeros (and the
+    gain at 1) reaches every reachable target in the few steps Gauss-Newton takes, its moves bounded."""
+    form = replace(PolicySolver.load(FAST, INST, goal_models=()).formulation, newton_residual=True)
+
+    def zero(obs: np.ndarray) -> np.ndarray:
+        action = np.zeros((obs.shape[0], INST.dof + 1))
+        action[:, -1] = 1.0
+        return action
+
+    solver = PolicySolver(zero, form, INST)
+    targets, starts = _targets(200, 11)
+    steps = []
+    for i in range(100):
+        r = solver.solve(targets[i], starts[i], Tolerance(0.01, 0.01))
+        assert r.status == "reached" and INST.within_limits(r.path).all()
+        assert np.all(np.abs(np.diff(r.path, axis=0)) <= command_steps(form, INST) + 1e-12)
+        steps.append(r.steps)
+    assert np.median(steps) <= 6
+
+
+def test_the_residual_loop_fused_is_the_plain_loop_bit_for_bit(fast):
+    form = replace(fast.formulation, newton_residual=True)
+    session = fast.fused._session
+    fused = PolicySolver(fast.policy, form, INST, fused=FusedLoop(INST, form, session))
+    plain = PolicySolver(fast.policy, form, INST)
+    targets, starts = _targets(200, 12)
+    for i in range(200):
+        a, b = fused.solve(targets[i], starts[i]), plain.solve(targets[i], starts[i])
+        assert np.array_equal(a.path, b.path) and a.status == b.status and a.steps == b.steps

@@ -20,7 +20,8 @@ USAGE_ERROR = 2  # the command line's exit code for a command that cannot run as
 def add_commands(sub: argparse._SubParsersAction) -> None:
     """Add ``train`` and ``export`` to the ``endo-ik`` command's subparsers."""
     tr = sub.add_parser("train", help="train a PPO policy with the tolerance curriculum")
-    tr.add_argument("--config", default="shipped", help="config JSON, or a preset name: shipped, position, fast, paper")
+    tr.add_argument("--config", default="shipped",
+                    help="config JSON, or a preset name (training/configs/: shipped, position, fast, ...)")
     tr.add_argument("--out", type=Path, default=Path("runs"), help="runs folder (default runs/)")
     tr.add_argument("--name", default=None, help="run name (default: the config's)")
     tr.add_argument("--instrument", type=Path, default=None, metavar="FILE",

@@ -1,9 +1,10 @@
 """Training configuration: every parameter in one place, loaded from a JSON file.
 
-Four presets ship in ``training/configs/``: ``paper.json`` (section II.C.8 taken literally),
+Five presets ship in ``training/configs/``: ``paper.json`` (section II.C.8 taken literally),
 ``shipped.json`` (the configuration of the shipped pose model), ``position.json`` (the shipped
 position model: ``shipped`` with the position goal and the displacement cost) and ``fast.json``
-(``policy_fast.onnx``: the ``newton`` observation, large policy steps commanded as bounded moves).
+(``policy_fast.onnx``: the ``newton`` observation, large policy steps commanded as bounded moves), and
+``fast_residual.json`` (``fast`` with the residual Newton step: a measured lever, no shipped model).
 A file names only what it changes from the defaults below; unknown keys are refused.
 """
 

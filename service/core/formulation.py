@@ -63,8 +63,10 @@ entries and everything after it moves along; the descent direction takes ``J``: 
 
     A policy that copies it takes a Newton step; the same kernel computes it for both paths.
 
-The step: ``q ← clamp(q + clip(a, -1, 1)·ε·s·g)`` with ``ε`` the per-joint step size (``step_size_rad``
-for rotational joints, ``trans_step_size_mm`` for the prismatic one) and ``s = 1`` (paper) or,
+The step: ``q ← clamp(q + clip(a, -1, 1)·ε·s·g)`` (with ``newton_residual``, ``clip(clip(a, -1, 1) + a_N,
+-1, 1)`` in place of ``clip(a, -1, 1)``: the policy corrects the Newton action it observes) with ``ε`` the
+per-joint step size (``step_size_rad`` for rotational joints, ``trans_step_size_mm`` for the prismatic one)
+and ``s = 1`` (paper) or,
 with ``adaptive_step``, ``s = min(1, max(e_p / step_scale_position_mm, e_r / step_scale_orientation_deg))``:
 the step shrinks in proportion to the remaining error and never exceeds ``ε``. ``ε`` bounds a command too,
 unless ``command_step_rad`` / ``command_trans_step_mm`` are smaller: then a policy step is commanded as
@@ -101,6 +103,7 @@ from service.core.kernels import (
     P_NORM,
     P_OBSERVATION,
     P_ON_GOAL_NUM,
+    P_RESIDUAL,
     P_SCALE_DEG,
     P_SCALE_MM,
     P_STEP,
@@ -168,6 +171,8 @@ class Formulation:
         a policy step larger than it is commanded as that many interpolated points (:func:`command_steps`);
         ``None``: the policy step (``step_size_rad``) is the bound.
     :param command_trans_step_mm: the same for the prismatic joint, mm (``None``: ``trans_step_size_mm``).
+    :param newton_residual: the step takes ``clip(a + a_N, -1, 1)``, ``a_N`` the Newton action the ``newton``
+        observation shows: a zero action is a bounded Gauss-Newton step, and the policy learns a correction.
     :param goal: what the policy is trained to meet: ``pose`` (position and orientation) or ``position``
         (the position alone: the orientation error is not measured, so neither the observation, the step
         scale, the reach check nor the best-effort pick sees it; :func:`measure`). A ``position`` model
@@ -192,6 +197,7 @@ class Formulation:
     goal: PolicyGoal = "pose"
     command_step_rad: float | None = None
     command_trans_step_mm: float | None = None
+    newton_residual: bool = False
 
     def __post_init__(self) -> None:
         if self.goal not in POLICY_GOALS:
@@ -217,6 +223,8 @@ class Formulation:
             if self.observation not in ("descent", "newton") or w is None:
                 raise ValueError("cancellation_scale: needs observation 'descent' or 'newton' and "
                                  "best_effort_mm_per_deg")
+        if self.newton_residual and self.observation != "newton":
+            raise ValueError("newton_residual: needs observation 'newton'")
         for name in ("command_step_rad", "command_trans_step_mm"):
             value = getattr(self, name)
             if value is not None and not (np.isfinite(value) and value > 0):
@@ -285,6 +293,7 @@ def step_params(formulation: Formulation, instrument: Kinematics) -> Array:
     params[P_CANCELLATION] = f.cancellation_scale or 0.0
     params[P_OBSERVATION] = OBSERVATION_CODE[f.observation]
     params[P_GOAL] = GOAL_CODE[f.goal]
+    params[P_RESIDUAL] = float(f.newton_residual)
     params[P_STEP:] = step_sizes(f, instrument)
     return params
 
@@ -417,6 +426,13 @@ def step(formulation: Formulation, instrument: Kinematics, q: Array, action: Arr
         scale = scale * np.minimum(cancellation(formulation, instrument, q, m) / formulation.cancellation_scale, 1.0)
     if formulation.gain_action:
         scale = scale * libm.power(formulation.gain_min, 0.5 * (1.0 - a[:, -1]))
+    if formulation.newton_residual:  # the policy's action corrects the Newton action (the kernel's, as observed)
+        s_p, s_r = error_scales(formulation, formulation.goal_size_mm, formulation.goal_rot_deg)
+        n = q.shape[0]
+        newton = descent_features(instrument, formulation, q, m.error, np.full(n, float(s_p)),
+                                  np.full(n, float(s_r)))[:, instrument.dof + 2:]
+        a = a.copy()
+        a[:, : instrument.dof] = np.clip(a[:, : instrument.dof] + newton, -1.0, 1.0)
     delta = a[:, : instrument.dof] * step_sizes(formulation, instrument) * scale[:, None]
     return instrument.clamp(q + delta)
 

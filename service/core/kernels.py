@@ -61,7 +61,8 @@ P_NORM = 6  # best_effort_norm k of the relative error
 P_CANCELLATION = 7  # cancellation_scale σ₀ (0.0: none)
 P_OBSERVATION = 8  # OBS_PAPER, OBS_SCALED or OBS_DESCENT
 P_GOAL = 9  # formulation.goal: 0.0 pose, 1.0 position (the orientation rows of the error not measured)
-P_STEP = 10  # P_STEP + j: joint j's largest step (mm or rad), formulation.step_sizes
+P_RESIDUAL = 10  # newton_residual, 1.0 or 0.0: the Newton action is added to the policy's
+P_STEP = 11  # P_STEP + j: joint j's largest step (mm or rad), formulation.step_sizes
 
 # The tolerances of one request (formulation.tolerance_array), T_SIZE floats.
 T_REACH_MM = 0  # the reach tolerance: when the loop stops and whether the result is reached
@@ -86,7 +87,8 @@ S_BEST_ROT = 7  # deg
 S_SIGMA = 8  # the descent's cancellation σ now (1.0 without a descent observation)
 S_START_POS = 9  # errors of the start, mm
 S_START_ROT = 10  # deg
-S_SIZE = 11
+S_NEWTON = 11  # S_NEWTON + j: the Newton action at the current configuration (newton observation), up to 8 joints
+S_SIZE = 19
 
 
 def chain_array(instrument: Instrument) -> Array:

@@ -31,6 +31,7 @@ from service.core.kernels import (
     P_NORM,
     P_OBSERVATION,
     P_ON_GOAL_NUM,
+    P_RESIDUAL,
     P_SCALE_DEG,
     P_SCALE_MM,
     P_STEP,
@@ -39,6 +40,7 @@ from service.core.kernels import (
     S_BEST_RHO,
     S_BEST_ROT,
     S_COUNT,
+    S_NEWTON,
     S_POS,
     S_REACHED,
     S_ROT,
@@ -210,6 +212,8 @@ def _descent_of(q: Array, e: Array, tip: Array, frames: Array, chain: Array, par
         _descent(q, e, J, chain, params, tols[T_SHOWN_SCALE_MM], tols[T_SHOWN_SCALE_DEG], desc)
         if kind == OBS_NEWTON:
             _newton(e, J, params, desc[dof + 2:])
+            for j in range(dof):  # kept for the step: a residual step adds it to the policy's action
+                state[S_NEWTON + j] = desc[dof + 2 + j]
     state[S_SIGMA] = desc[dof + 1]
     return desc
 
@@ -282,6 +286,9 @@ def advance(k: int, q: Array, action: F32, target: Array, chain: Array, params: 
         a[i] = min(max(v, -1.0), 1.0)
     if params[P_GAIN] > 0.5:
         scale = scale * params[P_GAIN_MIN] ** (0.5 * (1.0 - a[dof]))
+    if params[P_RESIDUAL] > 0.5:  # the policy's action is a correction to the Newton action
+        for j in range(dof):
+            a[j] = min(max(a[j] + state[S_NEWTON + j], -1.0), 1.0)
     for j in range(dof):
         qj = q[j] + a[j] * params[P_STEP + j] * scale
         q[j] = min(max(qj, chain[C_LOWER, j]), chain[C_UPPER, j])
