@@ -41,6 +41,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from service.core.family import InstrumentFamily
 from service.core.formulation import Measurement, measure, observe, relative_error, step, update_on_goal
+from service.core.goals import joint_motion
 from service.core.instrument_batch import InstrumentBatch
 from service.core.kinematics import Array, Instrument
 from training.best_effort import best_relative_error
@@ -120,7 +121,7 @@ class EnvBatch:
     def _displacement(self, q: Array) -> Array:
         """``‖(q − q_start) / (upper − lower)‖`` ``(n,)``: how far from the episode's start, joints scaled by their
         range (the position goal's measure of motion, :mod:`service.core.goals`)."""
-        return np.linalg.norm((q - self.q_start) / (self.kin.upper - self.kin.lower), axis=1)
+        return np.asarray(joint_motion(q, self.q_start, self.kin.lower, self.kin.upper))
 
     def observations(self) -> Array:
         return observe(self.form, self.kin, self.q, self.m, self.goal_size_mm, self.goal_rot_deg)

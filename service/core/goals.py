@@ -72,3 +72,10 @@ def limited_by(goal: Goal, position_mm: float, orientation_deg: float, tol_posit
     if position_ok and orientation_ok:
         return None
     return "position" if position_mm / tol_position_mm >= orientation_deg / tol_orientation_deg else "orientation"
+
+
+def joint_motion(q: Array, q_start: Array, lower: Array, upper: Array) -> Array | float:
+    """How far ``q`` is from ``q_start``, joints scaled by their range (``upper − lower``): the Euclidean norm
+    over the last axis, the position goal's measure of motion (a float for one ``(J,)``, ``(N,)`` for rows)."""
+    motion = np.linalg.norm((np.asarray(q) - q_start) / (upper - lower), axis=-1)
+    return float(motion) if np.ndim(motion) == 0 else motion

@@ -309,8 +309,7 @@ class RequestHandler:
         oriented = request.goal != "position"
         pointing, roll = orientation_parts_deg(self.solver.instrument.fk(r.q), request.target2base) \
             if oriented and r.status != "failed" else (None, None)
-        answerer = self.answerer if request.goal == "pose" else \
-            replace(self.answerer, model=self.solver.model_for(request.goal))
+        answerer = replace(self.answerer, model=self.solver.model_for(request.goal))  # the goal's model
         result = ik_result(
             answerer, rid=request.id, status=r.status, q=floats(r.q), q_start=floats(q_start),
             start_source=start_source, position_error_mm=r.position_error_mm,

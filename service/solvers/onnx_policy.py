@@ -15,6 +15,7 @@ the model's range) or with another formulation version.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 from dataclasses import dataclass
@@ -85,22 +86,25 @@ def model_info(path: Path) -> ModelInfo:
 def model_for(instrument: Instrument) -> Path:
     """The shipped pose model to serve ``instrument`` with: the first whose family covers it, else Table I's
     (which then says why it cannot)."""
-    for path in shipped_models():
-        info = model_info(path)
-        if "pose" in info.goals and info.family.contains(instrument.description):
-            return path
-    return shipped_model_path()
+    return next(iter(_shipped_covering(instrument, pose=True)), shipped_model_path())
 
 
 def goal_models_for(instrument: Instrument) -> list[Path]:
     """The shipped models for the goals below a pose (:mod:`service.core.goals`) whose family covers
     ``instrument``; none for an instrument no such model covers (its position goals are then refused)."""
-    found = []
-    for path in shipped_models():
-        info = model_info(path)
-        if "pose" not in info.goals and info.family.contains(instrument.description):
-            found.append(path)
-    return found
+    return _shipped_covering(instrument, pose=False)
+
+
+def _shipped_covering(instrument: Instrument, pose: bool) -> list[Path]:
+    """The shipped models whose family covers ``instrument`` and that solve pose goals (``pose``) or not."""
+    return [path for path, info in _shipped_infos()
+            if ("pose" in info.goals) == pose and info.family.contains(instrument.description)]
+
+
+@functools.cache
+def _shipped_infos() -> tuple[tuple[Path, ModelInfo], ...]:
+    """Every shipped model with what it says of itself, read once per process (the package's files)."""
+    return tuple((path, model_info(path)) for path in shipped_models())
 
 
 @dataclass(frozen=True)

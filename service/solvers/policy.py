@@ -22,7 +22,7 @@ from service.core.formulation import (
     update_on_goal,
 )
 from service.core.goal_kernels import LEAST_MOTION_ITERATIONS, least_motion, position_priority
-from service.core.goals import Goal
+from service.core.goals import Goal, joint_motion
 from service.core.kernels import T_REACH_DEG, T_REACH_MM, T_SHOWN_DEG, T_SHOWN_MM, chain_array, errors_of
 from service.core.kinematics import Array, Instrument
 from service.core.loop_kernels import interpolate_path
@@ -157,16 +157,14 @@ class PolicySolver:
         else:
             n = position_priority(q, target, self.chain, f.damping, f.max_iterations, tolerance.position_mm,
                                   math.radians(f.stop_deg))
-        motion = float(np.linalg.norm((r.q - r.path[0]) / (self.instrument.upper - self.instrument.lower)))
+        motion = float(joint_motion(r.q, r.path[0], self.instrument.lower, self.instrument.upper))
         return self._extended(r, q, target2base, tolerance,
                               {"finish_iterations": float(n), "policy_joint_motion": motion}, goal)
 
     def _extended(self, r: SolveResult, q: Array, target2base: Array, tolerance: Tolerance, info: dict[str, float],
                   goal: Goal = "pose") -> SolveResult:
         """``r``'s path gone on to ``q`` in steps no larger than the policy's; ``info`` with the policy's errors."""
-        moves = int(np.ceil(np.max(np.abs(q - r.q) / command_steps(self.formulation, self.instrument))))
-        segment = self.instrument.clamp(r.q + np.linspace(0.0, 1.0, max(moves, 1) + 1)[1:, None] * (q - r.q))
-        segment[-1] = q
+        segment = interpolate_path(np.stack([r.q, q]), command_steps(self.formulation, self.instrument))[1:]
         done = finish(self.instrument, self.name, np.vstack([r.path, segment]), target2base, tolerance, r.steps,
                       (r.start_position_error_mm, r.start_orientation_error_deg), self._errors(q, target2base), goal)
         return replace(done, info={"policy_position_error_mm": r.position_error_mm,

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize
 
-from service.core.goals import Goal
+from service.core.goals import Goal, joint_motion
 from service.core.kinematics import Array, Instrument, orientation_error_deg
 from service.core.rotations import matrix_from_rotvec
 from service.solvers.result import Tolerance
@@ -65,7 +65,7 @@ def make_goal_targets(instrument: Instrument, goal: Goal, n: int, seed: int) -> 
 
 
 def _scaled_motion(instrument: Instrument, q: Array, q0: Array) -> float:
-    return float(np.linalg.norm((q - q0) / (instrument.upper - instrument.lower)))
+    return float(joint_motion(q, q0, instrument.lower, instrument.upper))
 
 
 def minimal_motion(instrument: Instrument, target: Array, q0: Array, starts: list[Array]) -> float | None:
