@@ -201,16 +201,19 @@ def test_retention_removes_the_oldest_first_and_never_the_open_file(tmp_path):
 
 
 def test_the_recorder_keeps_its_folder_within_keep_bytes_as_it_rotates(tmp_path):
-    rec = Recorder(RecorderConfig(tmp_path, max_bytes=4000, flush_seconds=0.05, keep_bytes=30_000), {}).start()
-    for s in range(600):
-        write_request(rec, s, size=50)
+    # Files well above a file's fixed cost (its schemas, repeated in the summary: about 18 KB), filled with
+    # incompressible records: what the bound counts is what the disk holds.
+    rec = Recorder(RecorderConfig(tmp_path, max_bytes=40_000, flush_seconds=0.05, keep_bytes=200_000), {}).start()
+    rng = np.random.default_rng(0)
+    for s in range(800):
+        for kind in ("request", "start", "joints", "result"):
+            rec.write("left", kind, rng.bytes(100), s)
         if s % 10 == 0:
             time.sleep(0.03)
-    time.sleep(0.2)
     rec.close()
     on_disk = list(tmp_path.glob("endo-ik_*.mcap"))
     assert len(rec.files) > len(on_disk) >= 2 and rec.files[-1] in on_disk
-    assert sum(p.stat().st_size for p in on_disk) <= 30_000 + 10_000  # the bound, and the open file's last growth
+    assert sum(p.stat().st_size for p in on_disk) <= 200_000  # closing applies the bound (the last file kept)
 
 
 def test_settings_refuse_a_keep_bound_under_two_rotations():

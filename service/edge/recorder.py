@@ -443,6 +443,7 @@ class Recorder:
             if self._state.ok:
                 try:
                     self._close()
+                    self._retain()  # the rotations since the flusher's last pass, and the footer's growth
                 except OSError as err:
                     self._abandon()
                     log.error("recording could not be finished: %s; the next start repairs %s",
