@@ -73,7 +73,7 @@ def other_structures(nominal: InstrumentDescription) -> dict[str, InstrumentDesc
 def solve_rate(model: bytes, where: str, inst: Instrument, n: int, seed: int) -> dict[str, float]:
     policy = OnnxPolicy.from_bytes(model, inst, where, check_family=False)
     solver = PolicySolver(policy, policy.formulation, inst, policy.info.model_id,
-                          FusedLoop(inst, policy.formulation, policy.session))
+                          FusedLoop(inst, policy.formulation, policy.session, policy.data))
     rng = np.random.default_rng(seed)
     ok, steps, outside = 0, [], 0
     for _ in range(n):

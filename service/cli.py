@@ -274,8 +274,10 @@ def _cmd_warm_up(args: argparse.Namespace) -> int:
     results = [solver.solve(instrument.fk(instrument.clamp(q + 0.1)), q, goal=goal)  # every goal's kernels
                for goal in solver.goals]
     result = results[0]
+    actor = "C API" if solver.fused is not None and solver.fused.native is not None else "Python binding"
     print(f"warm-up: {solver.model_id} on {instrument.description.name}: {result.status} in {result.steps} steps; "
-          f"kernels compiled or loaded from their cache in {time.perf_counter() - began:.1f} s")
+          f"kernels compiled or loaded from their cache in {time.perf_counter() - began:.1f} s; the actor through "
+          f"onnxruntime's {actor}")
     return 0
 
 

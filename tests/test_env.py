@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
@@ -54,6 +56,15 @@ def test_reward_is_the_sum_of_its_terms_and_each_is_reported(config):
         terms = info["reward_terms"]
         assert set(terms) == set(REWARD_TERMS)
         assert reward == pytest.approx(sum(terms.values()))
+
+
+def test_the_correction_cost_is_the_mean_square_of_the_clipped_joint_action(config):
+    env = IKEnv(replace(config, reward=replace(config.reward, correction_cost=0.5)))
+    env.reset(seed=3)
+    action = np.array([0.2, -0.4, 3.0, 0.0, -1.0, 0.7][: env.action_space.shape[0]])
+    terms = env.step(action)[4]["reward_terms"]
+    joints = np.clip(action[: env.batch.instrument.dof], -1, 1)
+    assert terms["correction_cost"] == pytest.approx(-0.5 * np.mean(joints**2))
 
 
 def test_a_step_never_exceeds_the_step_size_nor_leaves_the_limits(config):

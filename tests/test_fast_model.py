@@ -24,6 +24,7 @@ from service.solvers.fused import FusedLoop
 from service.solvers.onnx_policy import shipped_model_path
 from service.solvers.policy import PolicySolver
 from service.solvers.result import Tolerance
+from tests.protocol import mixed_targets
 
 INST = Instrument.default()
 FAST = shipped_model_path().parent / "policy_fast.onnx"
@@ -32,14 +33,6 @@ FAST = shipped_model_path().parent / "policy_fast.onnx"
 @pytest.fixture(scope="module")
 def fast() -> PolicySolver:
     return PolicySolver.load(FAST, INST, goal_models=())
-
-
-def _targets(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Half reachable, half scaled past the limits (the paper's protocol), and random starts."""
-    rng = np.random.default_rng(seed)
-    q = INST.random_q(rng, n)
-    q[n // 2:] *= rng.uniform(1.0, 1.25, size=(n - n // 2, 1))
-    return INST.fk(q), INST.random_q(rng, n)
 
 
 def test_the_newton_features_are_the_damped_gauss_newton_step_as_an_action():
@@ -73,7 +66,7 @@ def test_a_path_is_interpolated_to_the_command_bound_and_keeps_its_rows():
 
 def test_the_fast_loop_fused_is_the_plain_loop_bit_for_bit(fast):
     plain = PolicySolver.load(FAST, INST, fused=False, goal_models=())
-    targets, starts = _targets(300, 9)
+    targets, starts = mixed_targets(INST, 300, 9)
     for i in range(300):
         a, b = fast.solve(targets[i], starts[i]), plain.solve(targets[i], starts[i])
         assert np.array_equal(a.path, b.path) and a.status == b.status and a.steps == b.steps
@@ -84,7 +77,7 @@ def test_the_fast_model_reaches_in_fewer_steps_and_commands_bounded_moves_only(f
     shipped = PolicySolver.load(None, INST, goal_models=())
     bounds = command_steps(fast.formulation, INST)
     assert np.all(bounds < step_sizes(fast.formulation, INST))  # its policy steps are larger than a command
-    targets, starts = _targets(600, 10)
+    targets, starts = mixed_targets(INST, 600, 10)
     steps, shipped_steps = [], []
     for i in range(300):  # the reachable half
         r = fast.solve(targets[i], starts[i], Tolerance(0.01, 0.01))
@@ -109,7 +102,7 @@ def test_a_residual_step_with_no_correction_is_a_bounded_gauss_newton_step():
         return action
 
     solver = PolicySolver(zero, form, INST)
-    targets, starts = _targets(200, 11)
+    targets, starts = mixed_targets(INST, 200, 11)
     steps = []
     for i in range(100):
         r = solver.solve(targets[i], starts[i], Tolerance(0.01, 0.01))
@@ -124,7 +117,7 @@ def test_the_residual_loop_fused_is_the_plain_loop_bit_for_bit(fast):
     session = fast.fused._session
     fused = PolicySolver(fast.policy, form, INST, fused=FusedLoop(INST, form, session))
     plain = PolicySolver(fast.policy, form, INST)
-    targets, starts = _targets(200, 12)
+    targets, starts = mixed_targets(INST, 200, 12)
     for i in range(200):
         a, b = fused.solve(targets[i], starts[i]), plain.solve(targets[i], starts[i])
         assert np.array_equal(a.path, b.path) and a.status == b.status and a.steps == b.steps

@@ -36,6 +36,8 @@ class RewardConfig:
     :param reach_bonus: reward on the step that completes the reach.
     :param displacement_cost: weight of the change of the range-scaled distance from the episode's start
         (summed over an episode: the final displacement; the position goal's least motion).
+    :param correction_cost: weight of the mean square of the policy's joint action, clipped to [-1, 1] (with
+        ``newton_residual``: of its correction to the Newton action, so that taking the Newton step pays).
     :param best_effort_reference: for a target past the limits, measure progress towards the best
         achievable error (found at reset by bounded least squares, never observed by the policy)
         rather than towards zero.
@@ -51,6 +53,7 @@ class RewardConfig:
     reach_bonus: float = 1.0
     best_effort_reference: bool = False
     displacement_cost: float = 0.0
+    correction_cost: float = 0.0
 
 
 @dataclass(frozen=True)

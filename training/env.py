@@ -16,9 +16,10 @@ on :mod:`service.formulation` (the observation and step the service uses).
 - *Action*: ``a ∈ [-1, 1]⁵``; ``q ← clamp(q + a·ε·s)`` (:func:`service.formulation.step`).
 - *Observation*: :func:`service.formulation.observe` (13 floats ``paper``, 16 ``scaled``, 22 ``descent``).
 - *Reward*: ``progress_weight·(log ρ_prev − log ρ) + reach_bonus·[reached] − (position_cost_weight·e_p
-  + rot_cost_factor·e_r + time_cost + angle_cost·Σq_rot² + moving_cost_factor·‖Δq‖ + displacement_cost·Δd)``
-  (``d`` the range-scaled distance from the episode's start: over an episode the term sums to the final
-  displacement, what a position goal keeps least) with
+  + rot_cost_factor·e_r + time_cost + angle_cost·Σq_rot² + moving_cost_factor·‖Δq‖ + displacement_cost·Δd
+  + correction_cost·mean(clip(a, -1, 1)²))`` (``d`` the range-scaled distance from the episode's start: over an
+  episode the term sums to the final displacement, what a position goal keeps least; ``a`` the policy's own joint
+  action, with ``newton_residual`` its correction to the Newton action: leaving that alone pays) with
   ``e_p`` in mm, ``e_r`` in degrees, ``ρ = max(relative_error − ρ*, progress_floor)`` (the tolerance-relative
   error of :func:`service.formulation.relative_error`, ``hypot(e_p/goal_size, e_r/goal_rot)`` by default)
   where ``ρ*`` is 0, or with ``best_effort_reference`` and a target past the limits the lowest
@@ -48,7 +49,7 @@ from training.best_effort import best_relative_error
 from training.config import TrainConfig
 
 REWARD_TERMS = ("progress", "reach_bonus", "position_cost", "rotation_cost", "time_cost", "angle_cost", "moving_cost",
-                "displacement_cost")
+                "displacement_cost", "correction_cost")
 
 
 class EnvBatch:
@@ -128,7 +129,7 @@ class EnvBatch:
 
     def step(self, actions: Array) -> tuple[Array, np.ndarray, np.ndarray, dict[str, Array]]:
         """Advance every environment one step: rewards, terminated, truncated ``(n,)`` and reward terms."""
-        inst, rc = self.kin, self.config.reward
+        inst, rc, dof = self.kin, self.config.reward, self.instrument.dof
         q_new = step(self.form, inst, self.q, actions, self.m)
         m = measure(inst, q_new, self.target2base, self.form.goal)
         self.on_goal_count = update_on_goal(self.on_goal_count, m.on_goal(self.goal_size_mm, self.goal_rot_deg))
@@ -145,6 +146,7 @@ class EnvBatch:
             "angle_cost": -rc.angle_cost * np.sum(np.where(self._rotational, q_new, 0.0) ** 2, axis=1),
             "moving_cost": -rc.moving_cost_factor * np.linalg.norm(q_new - self.q, axis=1),
             "displacement_cost": -rc.displacement_cost * (self._displacement(q_new) - self._displacement(self.q)),
+            "correction_cost": -rc.correction_cost * np.mean(np.clip(actions[:, :dof], -1.0, 1.0) ** 2, axis=1),
         }
         reward = np.sum([terms[k] for k in REWARD_TERMS], axis=0)
         self.q, self.m, self.rho = q_new, m, rho

@@ -1,17 +1,20 @@
-"""The policy solve loop, fused: one compiled kernel and one onnxruntime call per step.
+"""The policy solve loop, fused: one compiled kernel and one onnxruntime call per step, all in one kernel call.
 
 The plain loop (:meth:`service.solvers.policy.PolicySolver.solve_reference`) spends most of its time in
 numpy's per-call overhead on 4×4 matrices: a forward kinematics, a pose error, an observation and a step
 are some sixty small numpy calls per policy step. Here the same arithmetic, in the same order, runs in
 :func:`service.core.kernels.advance` (step → clamp → measure → reach check → best-effort bookkeeping →
-next observation, written straight into the buffer onnxruntime reads), and the actor runs through a
-pre-bound ``IOBinding`` (no allocation per call). The results are the plain loop's bit for bit
-(``tests/test_policy_solver.py``, 1,000 targets).
+next observation, written straight into the buffer onnxruntime reads). The actor runs through
+onnxruntime's C API from the same kernel (:mod:`service.solvers.ort_native`: :func:`_drive` takes every step
+without returning to Python); where the installed onnxruntime has no C library, through the Python binding's
+pre-bound ``IOBinding`` with the Python loop around it. Both give the plain loop's results bit for bit
+(``tests/test_policy_solver.py``, 1,000 targets; ``tests/test_fused_native.py``).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from service.core.formulation import Formulation, step_params
 from service.core.kernels import (
@@ -25,6 +28,7 @@ from service.core.kernels import (
 )
 from service.core.kinematics import Array, Instrument
 from service.core.loop_kernels import advance, start
+from service.solvers.ort_native import NativeSession, native_library, ort_run
 
 Errors = tuple[float, float]  # position error mm, orientation error deg
 
@@ -34,11 +38,14 @@ class FusedLoop:
 
     Not for concurrent use: the buffers are shared by every :meth:`run`.
 
+    :param model: the model's bytes, for the C API's session (``None``, or ``native=False``: the binding's).
+    :ivar native: the C API's session the loop drives, or ``None`` (the binding's ``IOBinding``, step by step).
     :ivar chain: the instrument for the kernels (:func:`service.core.kernels.chain_array`).
     :ivar params: the formulation's step and observation (:func:`service.core.formulation.step_params`).
     """
 
-    def __init__(self, instrument: Instrument, formulation: Formulation, session: object) -> None:
+    def __init__(self, instrument: Instrument, formulation: Formulation, session: object, model: bytes | None = None,
+                 native: bool = True) -> None:
         self.instrument, self.formulation = instrument, formulation
         self.chain = chain_array(instrument)
         self.params = step_params(formulation, instrument)
@@ -55,6 +62,10 @@ class FusedLoop:
         self._e = np.zeros(6)
         self._state = np.zeros(S_SIZE)
         self.path = np.empty((formulation.max_steps + 1, instrument.dof))
+        library = native_library() if native else None
+        self.native = None
+        if library is not None and model is not None:
+            self.native = NativeSession(library, model, inp, out, self.obs, self.action)
 
     def run(self, target2base: Array, q_start: Array, tols: Array) -> tuple[Array, int, Errors, Errors]:
         """Solve from ``q_start`` ``(J,)`` (inside the limits) toward ``target2base`` ``(4, 4)`` with the
@@ -68,12 +79,33 @@ class FusedLoop:
         chain, params, e, obs, path, state = self.chain, self.params, self._e, self.obs, self.path, self._state
         path[0] = q
         start(q, target, chain, params, tols, e, obs, state)
-        steps = 0
-        run, binding, action = self._session.run_with_iobinding, self._binding, self.action
-        for steps in range(1, self.formulation.max_steps + 1):
-            run(binding)
-            if advance(steps, q, action, target, chain, params, tols, e, obs, path, state):
-                break
+        if self.native is not None:
+            steps, status = _drive(self.native.handles, self.formulation.max_steps, q, self.action, target, chain,
+                                   params, tols, e, obs, path, state)
+            self.native.library.check(status)
+        else:
+            steps = 0
+            run, binding, action = self._session.run_with_iobinding, self._binding, self.action
+            for steps in range(1, self.formulation.max_steps + 1):
+                run(binding)
+                if advance(steps, q, action, target, chain, params, tols, e, obs, path, state):
+                    break
         best = int(state[S_BEST_INDEX])
         return (path[: best + 1].copy(), steps, (float(state[S_BEST_POS]), float(state[S_BEST_ROT])),
                 (float(state[S_START_POS]), float(state[S_START_ROT])))
+
+
+@njit(cache=True, fastmath=False)
+def _drive(handles: np.ndarray, max_steps: int, q: Array, action: np.ndarray, target: Array, chain: Array,
+           params: Array, tols: Array, e: Array, obs: np.ndarray, path: Array, state: Array) -> tuple[int, int]:
+    """The loop after :func:`~service.core.loop_kernels.start`: the actor (:func:`ort_run`, ``obs`` → ``action``)
+    then :func:`~service.core.loop_kernels.advance`, until it stops or ``max_steps``; the steps taken and
+    onnxruntime's status (0, or the failed run's ``OrtStatus*``, which ends the loop)."""
+    steps = 0
+    for steps in range(1, max_steps + 1):
+        status = ort_run(handles)
+        if status != 0:
+            return steps, status
+        if advance(steps, q, action, target, chain, params, tols, e, obs, path, state):
+            break
+    return steps, 0

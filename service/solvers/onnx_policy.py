@@ -1,6 +1,7 @@
 """The exported policy: an ONNX actor run with onnxruntime, and the metadata that says what it serves.
 
-This is the only module that imports onnxruntime. The model carries (``metadata_props``):
+This is the only module that runs onnxruntime's Python binding (:mod:`service.solvers.ort_native` runs its C
+library, beside it, from the fused loop). The model carries (``metadata_props``):
 
 - ``endo_ik.family``: the instruments it serves (:class:`service.core.family.InstrumentFamily`, JSON): the
   structure and a range for every parameter, those it was trained over;
@@ -139,10 +140,14 @@ class ModelInfo:
 
 
 class OnnxPolicy:
-    """``policy(obs (N, D) float32) -> actions (N, J or J + 1) float64`` on one CPU thread."""
+    """``policy(obs (N, D) float32) -> actions (N, J or J + 1) float64`` on one CPU thread.
 
-    def __init__(self, session: ort.InferenceSession, info: ModelInfo, formulation: Formulation) -> None:
-        self.session, self.info, self.formulation = session, info, formulation
+    :ivar data: the model's bytes (the fused loop's C API session is made from them).
+    """
+
+    def __init__(self, session: ort.InferenceSession, info: ModelInfo, formulation: Formulation,
+                 data: bytes | None = None) -> None:
+        self.session, self.info, self.formulation, self.data = session, info, formulation, data
         self._input = session.get_inputs()[0].name
         self._output = session.get_outputs()[0].name
 
@@ -201,7 +206,7 @@ class OnnxPolicy:
         if width != formulation.action_size(instrument):
             raise ModelMismatchError(f"{where}: output width {width}, formulation needs "
                                      f"{formulation.action_size(instrument)}")
-        return cls(session, info, formulation)
+        return cls(session, info, formulation, data)
 
     def __call__(self, observation: np.ndarray) -> Array:
         out = self.session.run([self._output], {self._input: observation})[0]

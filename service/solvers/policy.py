@@ -82,7 +82,7 @@ class PolicySolver:
 
         instrument = instrument or Instrument.default()
         model = OnnxPolicy.load(path, instrument)
-        loop = FusedLoop(instrument, model.formulation, model.session) if fused else None
+        loop = FusedLoop(instrument, model.formulation, model.session, model.data) if fused else None
         polisher = Polisher(instrument, polish) if polish is not None else None
         solver = cls(model, model.formulation, instrument, model.info.model_id, loop, polisher, model.info.goals)
         others = goal_models_for(instrument) if goal_models is None else [Path(p) for p in goal_models]

@@ -185,8 +185,9 @@ def machine_jitter(solver: Any, target2base: np.ndarray, q_start: np.ndarray, n:
 
 
 def step_cost(solver: Any, target2base: np.ndarray, q_start: np.ndarray, n: int = 20000) -> dict[str, float]:
-    """What one policy step costs, in parts (µs, the mean of ``n``): the onnxruntime call through the fused loop's
-    pre-bound ``IOBinding``, the compiled step kernel (``advance``), and a whole solve's time per step."""
+    """What one policy step costs, in parts (µs, the mean of ``n``): the onnxruntime call as the fused loop makes it
+    (the C API from a kernel, or the binding's pre-bound ``IOBinding``: ``onnxruntime_path``), the compiled step
+    kernel (``advance``, called from Python: its dispatch included), and a whole solve's time per step."""
     from service.core.formulation import tolerance_array
     from service.core.loop_kernels import advance, start
 
@@ -194,10 +195,17 @@ def step_cost(solver: Any, target2base: np.ndarray, q_start: np.ndarray, n: int 
     tols = tolerance_array(solver.formulation, 0.01, 0.01)
     q = solver.instrument.clamp(np.array(q_start, dtype=np.float64))
     target = np.ascontiguousarray(target2base, dtype=np.float64)
-    run, binding = loop._session.run_with_iobinding, loop._binding
-    t0 = time.perf_counter_ns()
-    for _ in range(n):
-        run(binding)
+    if loop.native is not None:
+        from service.solvers.ort_native import ort_run_many
+
+        ort_run_many(loop.native.handles, 10)
+        t0 = time.perf_counter_ns()
+        loop.native.library.check(ort_run_many(loop.native.handles, n))
+    else:
+        run, binding = loop._session.run_with_iobinding, loop._binding
+        t0 = time.perf_counter_ns()
+        for _ in range(n):
+            run(binding)
     ort_us = (time.perf_counter_ns() - t0) / 1e3 / n
     start(q, target, loop.chain, loop.params, tols, loop._e, loop.obs, loop._state)
     t0 = time.perf_counter_ns()
@@ -210,7 +218,7 @@ def step_cost(solver: Any, target2base: np.ndarray, q_start: np.ndarray, n: int 
         r = solver.solve(target2base, q_start)
     solve_us = (time.perf_counter_ns() - t0) / 1e3 / 200
     return {"onnxruntime_us": ort_us, "kernel_us": kernel_us, "per_step_us": solve_us / max(r.steps, 1),
-            "steps": r.steps}
+            "steps": r.steps, "onnxruntime_path": "C API" if loop.native is not None else "Python binding"}
 
 
 def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: int = 1000,
@@ -356,9 +364,10 @@ def solvers_table(r: dict[str, Any]) -> str:
                   f"p99 / p50 = {j['p99'] / j['p50']:.2f}."]
     if "policy_step" in r:
         c = r["policy_step"]
-        lines += ["", f"A policy step's cost: the onnxruntime call {c['onnxruntime_us']:.1f} µs, the compiled step "
-                  f"kernel {c['kernel_us']:.1f} µs; that target's whole solve, {c['steps']} steps, "
-                  f"{c['per_step_us']:.1f} µs a step (the rest: the Python loop, the result)."]
+        lines += ["", f"A policy step's cost: the onnxruntime call ({c['onnxruntime_path']}) "
+                  f"{c['onnxruntime_us']:.1f} µs, the compiled step kernel {c['kernel_us']:.1f} µs (called from "
+                  f"Python); that target's whole solve, {c['steps']} steps, {c['per_step_us']:.1f} µs a step "
+                  "(with the start and the result)."]
     tele = r["teleoperation"]
     lines += ["", f"Teleoperation (a move of median {tele['move_mm_median']:.2f} mm and {tele['move_deg_median']:.2f}° "
               "from the current configuration, which is the start):", "",
