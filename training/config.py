@@ -1,10 +1,12 @@
 """Training configuration: every parameter in one place, loaded from a JSON file.
 
-Five presets ship in ``training/configs/``: ``paper.json`` (section II.C.8 taken literally),
+Six presets ship in ``training/configs/``: ``paper.json`` (section II.C.8 taken literally),
 ``shipped.json`` (the configuration of the shipped pose model), ``position.json`` (the shipped
-position model: ``shipped`` with the position goal and the displacement cost) and ``fast.json``
-(``policy_fast.onnx``: the ``newton`` observation, large policy steps commanded as bounded moves), and
-``fast_residual.json`` (``fast`` with the residual Newton step: a measured lever, no shipped model).
+position model: ``shipped`` with the position goal and the displacement cost), ``fast.json``
+(``policy_fast.onnx``: the ``newton`` observation, large policy steps commanded as bounded moves),
+``fast_residual.json`` (``fast`` with the residual Newton step: a measured lever, no shipped model) and
+``fast_newton.json`` (the residual step without the gain action, its correction paid for: 5 steps, a measured
+lever, no shipped model yet; docs/performance.md).
 A file names only what it changes from the defaults below; unknown keys are refused.
 """
 

@@ -78,12 +78,12 @@ class FusedLoop:
         q = np.array(q_start, dtype=np.float64)
         chain, params, e, obs, path, state = self.chain, self.params, self._e, self.obs, self.path, self._state
         path[0] = q
-        start(q, target, chain, params, tols, e, obs, state)
         if self.native is not None:
             steps, status = _drive(self.native.handles, self.formulation.max_steps, q, self.action, target, chain,
                                    params, tols, e, obs, path, state)
             self.native.library.check(status)
         else:
+            start(q, target, chain, params, tols, e, obs, state)
             steps = 0
             run, binding, action = self._session.run_with_iobinding, self._binding, self.action
             for steps in range(1, self.formulation.max_steps + 1):
@@ -98,9 +98,10 @@ class FusedLoop:
 @njit(cache=True, fastmath=False)
 def _drive(handles: np.ndarray, max_steps: int, q: Array, action: np.ndarray, target: Array, chain: Array,
            params: Array, tols: Array, e: Array, obs: np.ndarray, path: Array, state: Array) -> tuple[int, int]:
-    """The loop after :func:`~service.core.loop_kernels.start`: the actor (:func:`ort_run`, ``obs`` → ``action``)
-    then :func:`~service.core.loop_kernels.advance`, until it stops or ``max_steps``; the steps taken and
-    onnxruntime's status (0, or the failed run's ``OrtStatus*``, which ends the loop)."""
+    """The whole loop: :func:`~service.core.loop_kernels.start`, then the actor (:func:`ort_run`, ``obs`` →
+    ``action``) and :func:`~service.core.loop_kernels.advance` until it stops or ``max_steps``; the steps taken
+    and onnxruntime's status (0, or the failed run's ``OrtStatus*``, which ends the loop)."""
+    start(q, target, chain, params, tols, e, obs, state)
     steps = 0
     for steps in range(1, max_steps + 1):
         status = ort_run(handles)

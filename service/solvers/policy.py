@@ -65,6 +65,7 @@ class PolicySolver:
         self.goal_models: dict[Goal, PolicySolver] = {}  # the goals it lacks, served by another model
         self.chain = chain_array(self.instrument)
         self.finish_config = PolishConfig(max_iterations=100)  # the goal finishes' damping and cap
+        self._tolerance_arrays: dict[tuple[float, float], Array] = {}
         bounds = command_steps(formulation, self.instrument)
         self._bounds = None if np.all(bounds >= step_sizes(formulation, self.instrument)) else bounds
 
@@ -126,7 +127,7 @@ class PolicySolver:
             result = self.solve_reference(target2base, q_start, tolerance, goal)
         else:
             q0 = self.instrument.clamp(np.asarray(q_start, dtype=np.float64))
-            tols = tolerance_array(self.formulation, tolerance.position_mm, tolerance.orientation_deg)
+            tols = self._tolerances(tolerance)
             path, steps, errors, start_errors = self.fused.run(target2base, q0, tols)
             path = self._commanded(path)
             if self.formulation.goal != "pose":  # the loop's errors lack the orientation it does not measure
@@ -229,6 +230,17 @@ class PolicySolver:
             ends = [self._errors(paths[best_index[i], i], targets2base[i]) for i in range(n)]
         return [finish(inst, "policy", self._commanded(paths[: best_index[i] + 1, i]), targets2base[i], tolerance,
                        int(steps[i]), start_errors[i], ends[i], goal=goal) for i in range(n)]
+
+    def _tolerances(self, tolerance: Tolerance) -> Array:
+        """The loop's tolerance array for ``tolerance`` (:func:`~service.core.formulation.tolerance_array`), made
+        once per tolerance: requests mostly carry the same few (the kernels only read it)."""
+        key = (tolerance.position_mm, tolerance.orientation_deg)
+        tols = self._tolerance_arrays.get(key)
+        if tols is None:
+            if len(self._tolerance_arrays) >= 64:  # a client that varies it on every request: bounded all the same
+                self._tolerance_arrays.clear()
+            tols = self._tolerance_arrays[key] = tolerance_array(self.formulation, *key)
+        return tols
 
     def _errors(self, q: Array, target2base: Array) -> tuple[float, float]:
         """Position (mm) and orientation (deg) error of ``q``, compiled (:func:`~service.core.kernels.errors_of`)."""
