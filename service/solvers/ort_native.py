@@ -99,18 +99,23 @@ class NativeLibrary:
 @functools.cache
 def native_library() -> NativeLibrary | None:
     """The C API of the installed onnxruntime (loaded once per process), or ``None`` where the wheel ships no
-    ``libonnxruntime`` or its version differs from the binding's."""
+    ``libonnxruntime``, it does not load, or its version differs from the binding's (the loop then calls the
+    binding)."""
     import onnxruntime
 
     folder = Path(onnxruntime.__file__).parent / "capi"
-    candidates = sorted(folder.glob("libonnxruntime.so*")) + sorted(folder.glob("libonnxruntime*.dylib"))
+    candidates = sorted(folder.glob("libonnxruntime.so*")) + sorted(folder.glob("libonnxruntime.*dylib"))
     if not candidates:
         return None
-    lib = ctypes.CDLL(str(candidates[0]))
-    lib.OrtGetApiBase.restype = P
-    base = _ApiBase.from_address(lib.OrtGetApiBase())
+    try:
+        lib = ctypes.CDLL(str(candidates[0]))
+        get_api_base = lib.OrtGetApiBase
+    except (OSError, AttributeError):  # another platform's build, a broken install: the binding still works
+        return None
+    get_api_base.restype = P
+    base = _ApiBase.from_address(get_api_base())
     version = base.GetVersionString().decode()
-    if version != onnxruntime.__version__:
+    if version != onnxruntime.__version__.split("+")[0]:
         return None
     api = base.GetApi(ORT_API_VERSION)
     if not api:
