@@ -66,8 +66,9 @@ class PolicySolver:
         self.chain = chain_array(self.instrument)
         self.finish_config = PolishConfig(max_iterations=100)  # the goal finishes' damping and cap
         self._tolerance_arrays: dict[tuple[float, float], Array] = {}
-        bounds = command_steps(formulation, self.instrument)
-        self._bounds = None if np.all(bounds >= step_sizes(formulation, self.instrument)) else bounds
+        self._command_bounds = command_steps(formulation, self.instrument)  # what one command may move a joint
+        bounded = np.any(self._command_bounds < step_sizes(formulation, self.instrument))
+        self._bounds = self._command_bounds if bounded else None  # a policy step needs the points between
 
     @classmethod
     def load(cls, path: str | Path | None = None, instrument: Instrument | None = None, fused: bool = True,
@@ -165,7 +166,7 @@ class PolicySolver:
     def _extended(self, r: SolveResult, q: Array, target2base: Array, tolerance: Tolerance, info: dict[str, float],
                   goal: Goal = "pose") -> SolveResult:
         """``r``'s path gone on to ``q`` in steps no larger than the policy's; ``info`` with the policy's errors."""
-        segment = interpolate_path(np.stack([r.q, q]), command_steps(self.formulation, self.instrument))[1:]
+        segment = interpolate_path(np.stack([r.q, q]), self._command_bounds)[1:]
         done = finish(self.instrument, self.name, np.vstack([r.path, segment]), target2base, tolerance, r.steps,
                       (r.start_position_error_mm, r.start_orientation_error_deg), self._errors(q, target2base), goal)
         return replace(done, info={"policy_position_error_mm": r.position_error_mm,
