@@ -121,3 +121,42 @@ def test_the_residual_loop_fused_is_the_plain_loop_bit_for_bit(fast):
     for i in range(200):
         a, b = fused.solve(targets[i], starts[i]), plain.solve(targets[i], starts[i])
         assert np.array_equal(a.path, b.path) and a.status == b.status and a.steps == b.steps
+
+
+def test_a_non_finite_error_gives_no_newton_action_rather_than_a_failed_solve():
+    form = Formulation(observation="newton", step_size_rad=0.5, trans_step_size_mm=10.0)
+    q = INST.random_q(np.random.default_rng(5), 3)
+    error = np.full((3, 6), np.nan)
+    got = descent_features(INST, form, q, error, np.full(3, 1.0), np.full(3, 1.0))[:, INST.dof + 2:]
+    assert np.all(got == 0.0)
+
+
+def test_a_stalled_best_effort_stops_stall_steps_after_its_best_and_keeps_it(fast):
+    """``stall_steps``: the loop stops once its best is that many steps old; until then it is the loop without
+    the stop, step for step, so what it answers is that loop's best so far; fused = plain with it too."""
+    from service.core.kernels import S_BEST_INDEX
+
+    k = 10
+    model = fast.policy
+    form = replace(fast.formulation, stall_steps=k)
+    loop = FusedLoop(INST, form, model.session, model.data)
+    stalled, plain = PolicySolver(model, form, INST, fused=loop), PolicySolver(model, form, INST)
+    full = PolicySolver(model, replace(form, stall_steps=0), INST,
+                        fused=FusedLoop(INST, replace(form, stall_steps=0), model.session, model.data))
+    targets, starts = mixed_targets(INST, 300, 13)
+    stopped = reached = reached_full = 0
+    for i in range(300):
+        a = stalled.solve(targets[i], starts[i])
+        best = int(loop._state[S_BEST_INDEX])
+        b, f = plain.solve(targets[i], starts[i]), full.solve(targets[i], starts[i])
+        assert np.array_equal(a.path, b.path) and (a.status, a.steps) == (b.status, b.steps)
+        assert (a.position_error_mm, a.orientation_error_deg) == (b.position_error_mm, b.orientation_error_deg)
+        assert a.steps <= f.steps
+        if a.steps < f.steps:  # stopped by the stall: a best effort whose best is k steps old
+            assert a.status == "unreachable" and a.steps - best == k
+            assert np.array_equal(a.path, f.path[: len(a.path)])  # the same loop so far
+            stopped += 1
+        else:
+            assert np.array_equal(a.path, f.path) and a.status == f.status
+        reached, reached_full = reached + (a.status == "reached"), reached_full + (f.status == "reached")
+    assert stopped > 50 and reached == reached_full

@@ -106,6 +106,7 @@ from service.core.kernels import (
     P_RESIDUAL,
     P_SCALE_DEG,
     P_SCALE_MM,
+    P_STALL,
     P_STEP,
     T_REACH_DEG,
     T_REACH_MM,
@@ -173,6 +174,10 @@ class Formulation:
     :param command_trans_step_mm: the same for the prismatic joint, mm (``None``: ``trans_step_size_mm``).
     :param newton_residual: the step takes ``clip(a + a_N, -1, 1)``, ``a_N`` the Newton action the ``newton``
         observation shows: a zero action is a bounded Gauss-Newton step, and the policy learns a correction.
+    :param stall_steps: a solve whose best has not improved for this many policy steps stops there with that
+        best effort (0: it runs to ``max_steps``). The solvers' loops only: a training episode runs to
+        ``max_steps`` (what the policy learns is unchanged; the stop saves the steps of a best effort that
+        would not have improved).
     :param goal: what the policy is trained to meet: ``pose`` (position and orientation) or ``position``
         (the position alone: the orientation error is not measured, so neither the observation, the step
         scale, the reach check nor the best-effort pick sees it; :func:`measure`). A ``position`` model
@@ -198,6 +203,7 @@ class Formulation:
     command_step_rad: float | None = None
     command_trans_step_mm: float | None = None
     newton_residual: bool = False
+    stall_steps: int = 0
 
     def __post_init__(self) -> None:
         if self.goal not in POLICY_GOALS:
@@ -211,6 +217,8 @@ class Formulation:
                 raise ValueError(f"{name}: expected a positive finite number, got {value!r}")
         if self.on_goal_num < 1 or self.max_steps < 1:
             raise ValueError(f"on_goal_num and max_steps: expected >= 1, got {self.on_goal_num}, {self.max_steps}")
+        if not (isinstance(self.stall_steps, int) and self.stall_steps >= 0):
+            raise ValueError(f"stall_steps: expected an integer >= 0 (0: off), got {self.stall_steps!r}")
         if not (np.isfinite(self.best_effort_norm) and self.best_effort_norm >= 1.0):
             raise ValueError(f"best_effort_norm: expected a finite number >= 1, got {self.best_effort_norm!r}")
         w = self.best_effort_mm_per_deg
@@ -282,6 +290,13 @@ def command_steps(formulation: Formulation, instrument: Kinematics) -> Array:
     return np.array([trans if kind == "prismatic" else rot for kind in instrument.joint_types])
 
 
+def path_bounds(formulation: Formulation, instrument: Kinematics) -> Array | None:
+    """The command bounds (:func:`command_steps`) where a policy step may move a joint farther than them (its
+    path then needs the points between, :func:`service.core.loop_kernels.interpolate_path`), else ``None``."""
+    bounds = command_steps(formulation, instrument)
+    return bounds if np.any(bounds < step_sizes(formulation, instrument)) else None
+
+
 def step_params(formulation: Formulation, instrument: Kinematics) -> Array:
     """The formulation's step and observation for the compiled kernels, ``(P_STEP + J,)`` float64, laid out
     by :mod:`service.core.kernels`' ``P_*`` indices (the step sizes of :func:`step_sizes` last)."""
@@ -294,6 +309,7 @@ def step_params(formulation: Formulation, instrument: Kinematics) -> Array:
     params[P_OBSERVATION] = OBSERVATION_CODE[f.observation]
     params[P_GOAL] = GOAL_CODE[f.goal]
     params[P_RESIDUAL] = float(f.newton_residual)
+    params[P_STALL] = float(f.stall_steps)
     params[P_STEP:] = step_sizes(f, instrument)
     return params
 

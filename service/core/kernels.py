@@ -62,7 +62,8 @@ P_CANCELLATION = 7  # cancellation_scale σ₀ (0.0: none)
 P_OBSERVATION = 8  # OBS_PAPER, OBS_SCALED or OBS_DESCENT
 P_GOAL = 9  # formulation.goal: 0.0 pose, 1.0 position (the orientation rows of the error not measured)
 P_RESIDUAL = 10  # newton_residual, 1.0 or 0.0: the Newton action is added to the policy's
-P_STEP = 11  # P_STEP + j: joint j's largest step (mm or rad), formulation.step_sizes
+P_STALL = 11  # stall_steps: a solve stops when its best is this many steps old (0.0: off)
+P_STEP = 12  # P_STEP + j: joint j's largest step (mm or rad), formulation.step_sizes
 
 # The tolerances of one request (formulation.tolerance_array), T_SIZE floats.
 T_REACH_MM = 0  # the reach tolerance: when the loop stops and whether the result is reached

@@ -34,6 +34,7 @@ from service.core.kernels import (
     P_RESIDUAL,
     P_SCALE_DEG,
     P_SCALE_MM,
+    P_STALL,
     P_STEP,
     S_BEST_INDEX,
     S_BEST_POS,
@@ -168,12 +169,50 @@ def _newton(e: Array, J: Array, params: Array, out: Array) -> None:
             A[i, k] = J[0, i] * J[0, k] + J[1, i] * J[1, k] + J[2, i] * J[2, k] + w * (
                 J[3, i] * J[3, k] + J[4, i] * J[4, k] + J[5, i] * J[5, k])
         A[i, i] += NEWTON_DAMPING * NEWTON_DAMPING
-    dq = np.linalg.solve(A, b)
+    if not _cholesky_solve(A, b):  # a non-finite error or Jacobian: no Newton action
+        for j in range(dof):
+            out[j] = 0.0
+        return
     pos = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
     rot = math.degrees(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]))
     s = max(step_scale_at(pos, rot, params), 1e-12)
     for j in range(dof):
-        out[j] = min(max(dq[j] / (params[P_STEP + j] * s), -NEWTON_CLIP), NEWTON_CLIP)
+        out[j] = min(max(b[j] / (params[P_STEP + j] * s), -NEWTON_CLIP), NEWTON_CLIP)
+
+
+@njit(cache=True, fastmath=False)
+def _cholesky_solve(A: Array, b: Array) -> bool:
+    """``b`` ← ``A⁻¹b`` for a symmetric positive definite ``A`` ``(n, n)`` (its lower triangle overwritten by
+    the Cholesky factor ``L``, ``A = L·Lᵀ``): a tenth of ``np.linalg.solve``'s time at five joints, whose LU
+    call, copies and checks were a quarter of a policy step's kernel time. False where a pivot is not positive
+    and finite (a non-finite ``A``) or the solution is not finite (a non-finite ``b``)."""
+    n = A.shape[0]
+    for j in range(n):
+        d = A[j, j]
+        for k in range(j):
+            d -= A[j, k] * A[j, k]
+        if not (d > 0.0 and d < math.inf):
+            return False
+        d = math.sqrt(d)
+        A[j, j] = d
+        for i in range(j + 1, n):
+            v = A[i, j]
+            for k in range(j):
+                v -= A[i, k] * A[j, k]
+            A[i, j] = v / d
+    for i in range(n):  # L·y = b
+        v = b[i]
+        for k in range(i):
+            v -= A[i, k] * b[k]
+        b[i] = v / A[i, i]
+    finite = True
+    for i in range(n - 1, -1, -1):  # Lᵀ·x = y
+        v = b[i]
+        for k in range(i + 1, n):
+            v -= A[k, i] * b[k]
+        b[i] = v / A[i, i]
+        finite = finite and math.isfinite(b[i])
+    return finite
 
 
 @njit(cache=True, fastmath=False)
@@ -273,7 +312,8 @@ def advance(k: int, q: Array, action: F32, target: Array, chain: Array, params: 
             obs: F32, path: Array, state: Array) -> bool:
     """Policy step ``k`` (from 1) from ``action`` (1, J or J + 1) float32: ``q`` (J,) moved in place and
     stored in ``path[k]``, measured, the state updated and, unless reached, the next observation
-    written; returns True when reached (on goal ``on_goal_num`` times in a row)."""
+    written; returns True when it stops: reached (on goal ``on_goal_num`` times in a row, ``S_REACHED``), or
+    stalled (its best ``stall_steps`` steps old, ``P_STALL``)."""
     dof = q.shape[0]
     scale = step_scale_at(state[S_POS], state[S_ROT], params)
     if params[P_CANCELLATION] > 0.0:  # the step shrinks where the two errors pull apart
@@ -308,6 +348,8 @@ def advance(k: int, q: Array, action: F32, target: Array, chain: Array, params: 
         state[S_BEST_POS], state[S_BEST_ROT] = pos, rot
     if reached:
         state[S_REACHED] = 1.0
+        return True
+    if params[P_STALL] > 0.0 and k - state[S_BEST_INDEX] >= params[P_STALL]:  # stalled: the best effort stands
         return True
     _next_observation(q, e, pos, rot, tip, frames, chain, params, tols, obs, state)
     return False

@@ -16,8 +16,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from service.core.formulation import Formulation, step_params
+from service.core.formulation import Formulation, path_bounds, step_params
 from service.core.kernels import (
+    C_LOWER,
+    C_UPPER,
     S_BEST_INDEX,
     S_BEST_POS,
     S_BEST_ROT,
@@ -27,7 +29,7 @@ from service.core.kernels import (
     chain_array,
 )
 from service.core.kinematics import Array, Instrument
-from service.core.loop_kernels import advance, start
+from service.core.loop_kernels import advance, interpolate_path, start
 from service.solvers.ort_native import NativeSession, native_library, ort_run
 
 Errors = tuple[float, float]  # position error mm, orientation error deg
@@ -62,27 +64,31 @@ class FusedLoop:
         self._e = np.zeros(6)
         self._state = np.zeros(S_SIZE)
         self.path = np.empty((formulation.max_steps + 1, instrument.dof))
+        bounds = path_bounds(formulation, instrument)
+        self._bounds = np.empty(0) if bounds is None else bounds
         library = native_library() if native else None
         self.native = None
         if library is not None and model is not None:
             self.native = NativeSession(library, model, inp, out, self.obs, self.action)
 
     def run(self, target2base: Array, q_start: Array, tols: Array) -> tuple[Array, int, Errors, Errors]:
-        """Solve from ``q_start`` ``(J,)`` (inside the limits) toward ``target2base`` ``(4, 4)`` with the
-        tolerances ``tols`` (:func:`service.core.formulation.tolerance_array`).
+        """Solve from ``q_start`` ``(J,)`` (clamped to the limits first) toward ``target2base`` ``(4, 4)`` with
+        the tolerances ``tols`` (:func:`service.core.formulation.tolerance_array`).
 
-        :returns: the path ``(n, J)`` (start first, the best-effort or reached configuration last), the
-            steps taken, the last row's errors and the start's (mm, deg).
+        :returns: the path ``(n, J)`` as commanded (the clamped start first, the best-effort or reached
+            configuration last, with the points between where a policy step may move a joint farther than the
+            command bounds: :func:`~service.core.formulation.path_bounds`), the steps taken, the last policy
+            step's errors and the start's (mm, deg).
         """
         target = np.ascontiguousarray(target2base, dtype=np.float64)
         q = np.array(q_start, dtype=np.float64)
         chain, params, e, obs, path, state = self.chain, self.params, self._e, self.obs, self.path, self._state
-        path[0] = q
         if self.native is not None:
-            steps, status = _drive(self.native.handles, self.formulation.max_steps, q, self.action, target, chain,
-                                   params, tols, e, obs, path, state)
+            out, steps, status = _drive(self.native.handles, self.formulation.max_steps, q, self.action, target,
+                                        chain, params, tols, e, obs, path, state, self._bounds)
             self.native.library.check(status)
         else:
+            clamp_start(q, chain, path)
             start(q, target, chain, params, tols, e, obs, state)
             steps = 0
             run, binding, action = self._session.run_with_iobinding, self._binding, self.action
@@ -90,23 +96,45 @@ class FusedLoop:
                 run(binding)
                 if advance(steps, q, action, target, chain, params, tols, e, obs, path, state):
                     break
-        best = int(state[S_BEST_INDEX])
-        return (path[: best + 1].copy(), steps, (float(state[S_BEST_POS]), float(state[S_BEST_ROT])),
+            out = commanded(path, int(state[S_BEST_INDEX]), self._bounds)
+        return (out, steps, (float(state[S_BEST_POS]), float(state[S_BEST_ROT])),
                 (float(state[S_START_POS]), float(state[S_START_ROT])))
 
 
 @njit(cache=True, fastmath=False)
+def clamp_start(q: Array, chain: Array, path: Array) -> None:
+    """``q`` ``(J,)`` clamped to the limits in place (:meth:`~service.core.kinematics.Instrument.clamp`'s
+    result: a NaN stays NaN) and stored as ``path[0]``."""
+    for j in range(q.shape[0]):
+        q[j] = min(max(q[j], chain[C_LOWER, j]), chain[C_UPPER, j])
+        path[0, j] = q[j]
+
+
+@njit(cache=True, fastmath=False)
+def commanded(path: Array, best: int, bounds: Array) -> Array:
+    """The rows ``path[:best + 1]`` as commanded: with the points between where ``bounds`` ``(J,)`` is given
+    (:func:`~service.core.loop_kernels.interpolate_path`), a copy where it is empty."""
+    if bounds.shape[0] == 0:
+        return path[: best + 1].copy()
+    return interpolate_path(path[: best + 1], bounds)
+
+
+@njit(cache=True, fastmath=False)
 def _drive(handles: np.ndarray, max_steps: int, q: Array, action: np.ndarray, target: Array, chain: Array,
-           params: Array, tols: Array, e: Array, obs: np.ndarray, path: Array, state: Array) -> tuple[int, int]:
-    """The whole loop: :func:`~service.core.loop_kernels.start`, then the actor (:func:`ort_run`, ``obs`` →
-    ``action``) and :func:`~service.core.loop_kernels.advance` until it stops or ``max_steps``; the steps taken
-    and onnxruntime's status (0, or the failed run's ``OrtStatus*``, which ends the loop)."""
+           params: Array, tols: Array, e: Array, obs: np.ndarray, path: Array, state: Array,
+           bounds: Array) -> tuple[Array, int, int]:
+    """The whole solve: the start clamped (:func:`clamp_start`) and measured
+    (:func:`~service.core.loop_kernels.start`), then the actor (:func:`ort_run`, ``obs`` → ``action``) and
+    :func:`~service.core.loop_kernels.advance` until it stops or ``max_steps``, then the path as commanded
+    (:func:`commanded`); that path, the steps taken and onnxruntime's status (0, or the failed run's
+    ``OrtStatus*``, which ends the loop: the path is then the start alone)."""
+    clamp_start(q, chain, path)
     start(q, target, chain, params, tols, e, obs, state)
     steps = 0
     for steps in range(1, max_steps + 1):
-        status = ort_run(handles)
+        status = ort_run(handles, obs, action)
         if status != 0:
-            return steps, status
+            return path[:1].copy(), steps, status
         if advance(steps, q, action, target, chain, params, tols, e, obs, path, state):
             break
-    return steps, 0
+    return commanded(path, int(state[S_BEST_INDEX]), bounds), steps, 0

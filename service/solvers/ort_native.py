@@ -194,7 +194,7 @@ class NativeSession:
 
     def run(self) -> None:
         """One run from Python (``obs`` → ``action``), as a kernel does it."""
-        self.library.check(ort_run(self.handles))
+        self.library.check(ort_run(self.handles, self.obs, self.action))
 
     def close(self) -> None:
         """Release what the C API made (idempotent)."""
@@ -211,37 +211,49 @@ class NativeSession:
 
 
 @intrinsic
-def _call_run(typingctx, run, session, input_names, inputs, output_names, outputs):
+def _call_run(typingctx, run, session, input_names, inputs, output_names, outputs, obs, action):
     """``OrtApi::Run(session, NULL, input_names, inputs, 1, output_names, 1, outputs)`` through the function
     pointer ``run`` (an address, so that a cached kernel holds no address of this process); returns the
-    ``OrtStatus*`` as an integer, 0 on success."""
-    signature = types.int64(types.int64, types.int64, types.int64, types.int64, types.int64, types.int64)
+    ``OrtStatus*`` as an integer, 0 on success.
+
+    ``obs`` and ``action`` are the arrays the session's tensors lie over: the call reads the one and writes the
+    other through pointers the compiler cannot see, so a barrier on each side of it takes their data pointers
+    and clobbers memory. Without it the compiler may keep the kernel's writes to ``obs`` past the call and its
+    reads of ``action`` before it (it does, once the loop's kernels are inlined into one function: the run
+    then reads the previous step's observation)."""
+    signature = types.int64(types.int64, types.int64, types.int64, types.int64, types.int64, types.int64, obs,
+                            action)
 
     def codegen(context, builder, sig, args):
         i64, ptr = ir.IntType(64), ir.IntType(8).as_pointer()
+        data = [builder.bitcast(context.make_array(sig.args[i])(context, builder, args[i]).data, ptr) for i in (6, 7)]
+        barrier = ir.FunctionType(ir.VoidType(), [ptr, ptr])
+        builder.asm(barrier, "", "r,r,~{memory}", data, side_effect=True)
         fn_type = ir.FunctionType(ptr, [ptr, ptr, ptr, ptr, i64, ptr, i64, ptr])
         fn = builder.inttoptr(args[0], fn_type.as_pointer())
-        p = [builder.inttoptr(a, ptr) for a in args[1:]]
+        p = [builder.inttoptr(a, ptr) for a in args[1:6]]
         one = ir.Constant(i64, 1)
         status = builder.call(fn, [p[0], ir.Constant(ptr, None), p[1], p[2], one, p[3], one, p[4]])
+        builder.asm(barrier, "", "r,r,~{memory}", data, side_effect=True)
         return builder.ptrtoint(status, i64)
 
     return signature, codegen
 
 
 @njit(cache=True)
-def ort_run(handles: np.ndarray) -> int:
-    """Run the session ``handles`` names (:attr:`NativeSession.handles`); the ``OrtStatus*``, 0 on success."""
+def ort_run(handles: np.ndarray, obs: np.ndarray, action: np.ndarray) -> int:
+    """Run the session ``handles`` names (:attr:`NativeSession.handles`), whose tensors lie over ``obs`` and
+    ``action``; the ``OrtStatus*``, 0 on success."""
     return _call_run(handles[H_RUN], handles[H_SESSION], handles[H_INPUT_NAMES],  # type: ignore[call-arg]
-                     handles[H_INPUTS], handles[H_OUTPUT_NAMES], handles[H_OUTPUTS])
+                     handles[H_INPUTS], handles[H_OUTPUT_NAMES], handles[H_OUTPUTS], obs, action)
 
 
 @njit(cache=True)
-def ort_run_many(handles: np.ndarray, n: int) -> int:
+def ort_run_many(handles: np.ndarray, obs: np.ndarray, action: np.ndarray, n: int) -> int:
     """``n`` runs in a row, as a kernel makes them (for timing a run: ``endo-ik bench``); the first failure's
     ``OrtStatus*``, or 0."""
     for _ in range(n):
-        status = ort_run(handles)
+        status = ort_run(handles, obs, action)
         if status != 0:
             return status
     return 0

@@ -15,9 +15,9 @@ from service.core.formulation import (
     error_scales,
     measure,
     observe,
+    path_bounds,
     relative_error,
     step,
-    step_sizes,
     tolerance_array,
     update_on_goal,
 )
@@ -67,8 +67,7 @@ class PolicySolver:
         self.finish_config = PolishConfig(max_iterations=100)  # the goal finishes' damping and cap
         self._tolerance_arrays: dict[tuple[float, float], Array] = {}
         self._command_bounds = command_steps(formulation, self.instrument)  # what one command may move a joint
-        bounded = np.any(self._command_bounds < step_sizes(formulation, self.instrument))
-        self._bounds = self._command_bounds if bounded else None  # a policy step needs the points between
+        self._bounds = path_bounds(formulation, self.instrument)  # a policy step needs the points between
 
     @classmethod
     def load(cls, path: str | Path | None = None, instrument: Instrument | None = None, fused: bool = True,
@@ -127,10 +126,7 @@ class PolicySolver:
         if self.fused is None:
             result = self.solve_reference(target2base, q_start, tolerance, goal)
         else:
-            q0 = self.instrument.clamp(np.asarray(q_start, dtype=np.float64))
-            tols = self._tolerances(tolerance)
-            path, steps, errors, start_errors = self.fused.run(target2base, q0, tols)
-            path = self._commanded(path)
+            path, steps, errors, start_errors = self.fused.run(target2base, q_start, self._tolerances(tolerance))
             if self.formulation.goal != "pose":  # the loop's errors lack the orientation it does not measure
                 errors, start_errors = self._errors(path[-1], target2base), self._errors(path[0], target2base)
             result = finish(self.instrument, "policy", path, target2base, tolerance, steps, start_errors, errors,
@@ -223,6 +219,8 @@ class PolicySolver:
             best_index = np.where(reached, k, best_index)
             steps = np.where(active, k, steps)
             active &= ~reached
+            if form.stall_steps:  # a best effort that has not improved for stall_steps steps stands
+                active &= k - best_index < form.stall_steps
             if not active.any():
                 break
         ends: list[tuple[float, float] | None] = [None] * n

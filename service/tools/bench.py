@@ -198,9 +198,9 @@ def step_cost(solver: Any, target2base: np.ndarray, q_start: np.ndarray, n: int 
     if loop.native is not None:
         from service.solvers.ort_native import ort_run_many
 
-        ort_run_many(loop.native.handles, 10)
+        ort_run_many(loop.native.handles, loop.obs, loop.action, 10)
         t0 = time.perf_counter_ns()
-        loop.native.library.check(ort_run_many(loop.native.handles, n))
+        loop.native.library.check(ort_run_many(loop.native.handles, loop.obs, loop.action, n))
     else:
         run, binding = loop._session.run_with_iobinding, loop._binding
         t0 = time.perf_counter_ns()
