@@ -2,10 +2,11 @@
 
     python scripts/newton_copy_bound.py [--targets 500] [--seed 5]
 
-The fast model (``service/data/policy_fast.onnx``) observes the damped Gauss-Newton step as the action that
+The shipped model (``service/data/policy.onnx``) observes the damped Gauss-Newton step as the action that
 would take it (the ``newton`` observation). Here the same loop, step and reach check run with that action
-copied (and the gain at 1) in place of the actor: the step count a policy that learned to copy it exactly
-would reach, beside the fast model's own on the same reachable targets and random starts. Not a solver the
+copied (and the gain at 1; a residual step's correction at 0) in place of the actor: the step count a policy
+that learned to copy it exactly would reach, beside the model's own on the same reachable targets and random
+starts. Not a solver the
 service runs: a bound for the residual-step lever (docs/performance.md).
 """
 
@@ -27,13 +28,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=5)
     args = parser.parse_args()
     inst = Instrument.default()
-    path = shipped_model_path().parent / "policy_fast.onnx"
+    path = shipped_model_path()
     model = OnnxPolicy.load(path, inst)
     form, dof = model.formulation, inst.dof
 
     def copy_newton(obs: np.ndarray) -> np.ndarray:
         action = np.ones((obs.shape[0], dof + int(form.gain_action)))
-        action[:, :dof] = obs[:, 2 * dof + 12: 3 * dof + 12]
+        action[:, :dof] = 0.0 if form.newton_residual else obs[:, 2 * dof + 12: 3 * dof + 12]
         return action
 
     copier = PolicySolver(copy_newton, form, inst, "newton-copy")
@@ -41,7 +42,7 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     targets, starts = inst.fk(inst.random_q(rng, args.targets)), inst.random_q(rng, args.targets)
     rows = []
-    for name, solver in (("the fast model", fast), ("its Newton action, copied", copier)):
+    for name, solver in (("the shipped model", fast), ("its Newton action, copied", copier)):
         results = [solver.solve(targets[i], starts[i], Tolerance(0.01, 0.01)) for i in range(args.targets)]
         steps = np.array([r.steps for r in results])
         reached = np.mean([r.status == "reached" for r in results])

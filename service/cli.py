@@ -461,8 +461,8 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--summary-seconds", type=float, default=None,
                     help=f"log a summary per instrument this often (default {d.summary_seconds:g} s)")
     sv.add_argument("--polish", action="append", default=[], metavar="INSTRUMENT",
-                    help="polish this instrument's reached solves to ~1e-6 mm and its best efforts to the bounded "
-                         "optimum (repeatable; 'all' for every one)")
+                    help="polish this instrument's reached solves to ~1e-6 mm too (best efforts are always polished "
+                         "to the bounded optimum; repeatable; 'all' for every one)")
     sv.add_argument("--near-position-mm", type=float, default=None, metavar="MM",
                     help="every instrument: a target this close to the current tip (and --near-orientation-deg) "
                          f"is commanded as its final q only (default {instrument.near_position_mm:g})")

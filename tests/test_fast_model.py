@@ -1,5 +1,6 @@
-"""The fast model (``training/configs/fast.json``): the ``newton`` observation, large policy steps commanded as
-interpolated bounded moves, fewer steps; its loop fused is its loop plain, bit for bit."""
+"""The shipped pose model (``training/configs/shipped.json``): the ``newton`` observation, the residual Newton step,
+large policy steps commanded as interpolated bounded moves, fewer steps than the model before it
+(``policy_descent.onnx``), the stall stop; its loop fused is its loop plain, bit for bit."""
 
 from __future__ import annotations
 
@@ -27,7 +28,8 @@ from service.solvers.result import Tolerance
 from tests.protocol import mixed_targets
 
 INST = Instrument.default()
-FAST = shipped_model_path().parent / "policy_fast.onnx"
+FAST = shipped_model_path()  # the shipped pose model: the fast one
+DESCENT = shipped_model_path().parent / "policy_descent.onnx"  # the pose model shipped before it
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +76,7 @@ def test_the_fast_loop_fused_is_the_plain_loop_bit_for_bit(fast):
 
 
 def test_the_fast_model_reaches_in_fewer_steps_and_commands_bounded_moves_only(fast):
-    shipped = PolicySolver.load(None, INST, goal_models=())
+    shipped = PolicySolver.load(DESCENT, INST, goal_models=())
     bounds = command_steps(fast.formulation, INST)
     assert np.all(bounds < step_sizes(fast.formulation, INST))  # its policy steps are larger than a command
     targets, starts = mixed_targets(INST, 600, 10)

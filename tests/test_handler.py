@@ -234,7 +234,10 @@ def test_a_target_far_from_the_tip_is_commanded_step_by_step_then_final(handler)
     out = handler.handle(request("n-1", Q_GOAL), "target", 1, home())
     sent = commands(out)
     assert body(out)["status"] == "reached" and len(sent) > 1
-    assert [c["step"] for c in sent] == list(range(1, body(out)["steps"] + 1))  # a reached path ends where it reached
+    # every point of the commanded path after the start, in order (a policy step larger than a command is its
+    # interpolated points), and it ends where it reached
+    assert [c["step"] for c in sent] == list(range(1, len(sent) + 1)) and len(sent) >= body(out)["steps"]
+    assert sent[-1]["q"] == body(out)["q"]
     assert [c["final"] for c in sent] == [False] * (len(sent) - 1) + [True]
     for c in sent:
         check_schema("joint_command", c)

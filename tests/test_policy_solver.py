@@ -48,7 +48,7 @@ def test_the_kernels_measure_and_observe_as_the_numpy_definitions_do_bit_for_bit
     from service.core import kernels
     from service.core.formulation import error_scales, measure, observe
     from service.core.kernels import errors_of
-    from service.core.loop_kernels import _descent, _observe
+    from service.core.loop_kernels import _descent, _newton, _observe
     from service.solvers.result import pose_errors
 
     loop = fused.fused
@@ -69,11 +69,13 @@ def test_the_kernels_measure_and_observe_as_the_numpy_definitions_do_bit_for_bit
         assert (pos, rot) == (m.position_mm[i], m.orientation_deg[i])
         assert errors_of(q[i], target, loop.chain) == (pos, rot) == pose_errors(instrument, q[i], target)
         on_goal = pos <= form.goal_size_mm and rot <= form.goal_rot_deg
-        desc = np.zeros(instrument.dof + 2)
-        if form.observation == "descent":
+        desc = np.zeros(2 * instrument.dof + 2)
+        if form.observation in ("descent", "newton"):
             s_p, s_r = error_scales(form, form.goal_size_mm, form.goal_rot_deg)
             jac = kernels.jacobian(q[i], tip, frames, loop.chain)
             _descent(q[i], e, jac, loop.chain, loop.params, s_p, s_r, desc)
+            if form.observation == "newton":  # the shipped model's: the Newton action after σ
+                _newton(e, jac, loop.params, desc[instrument.dof + 2:])
         _observe(q[i], e, pos, rot, on_goal, form.goal_size_mm, form.goal_rot_deg, loop.chain, kind, desc, obs)
         assert np.array_equal(obs[0], obs_np[i])
 

@@ -1,12 +1,12 @@
 """Training configuration: every parameter in one place, loaded from a JSON file.
 
 Six presets ship in ``training/configs/``: ``paper.json`` (section II.C.8 taken literally),
-``shipped.json`` (the configuration of the shipped pose model), ``position.json`` (the shipped
-position model: ``shipped`` with the position goal and the displacement cost), ``fast.json``
-(``policy_fast.onnx``: the ``newton`` observation, large policy steps commanded as bounded moves),
-``fast_residual.json`` (``fast`` with the residual Newton step: a measured lever, no shipped model) and
-``fast_newton.json`` (the residual step without the gain action, its correction paid for: 5 steps, a measured
-lever, no shipped model yet; docs/performance.md).
+``shipped.json`` (the shipped pose model, ``policy.onnx``: the ``newton`` observation, the residual Newton step
+without the gain action, its correction paid for, policy steps of 0.5 rad / 10 mm commanded as bounded moves;
+5 steps median), ``descent.json`` (``policy_descent.onnx``, the pose model shipped before it, and ``snake6.onnx``:
+the ``descent`` observation, steps of 0.05 rad / 1 mm), ``position.json`` (the shipped position model:
+``descent`` with the position goal and the displacement cost), ``fast.json`` and ``fast_residual.json`` (the
+speed levers measured on the way to ``shipped``, no shipped model; docs/performance.md).
 A file names only what it changes from the defaults below; unknown keys are refused.
 """
 

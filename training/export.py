@@ -1,7 +1,10 @@
 """Export the deterministic PPO actor to one self-contained ONNX file, with a parity check and metadata.
 
-The graph is ``obs (N, D) float32 -> action (N, 5) float32``: the policy network's mean action,
-clipped to [-1, 1] as stable-baselines3 clips it in ``predict`` (and as the env clips it). The
+The graph is ``obs (N, D) float32 -> action (N, 5) float32``: the policy network's mean action, the
+three layers alone. Every user of it clips it to [-1, 1], as stable-baselines3 clips it in ``predict``:
+the step (:func:`service.core.formulation.step`, the env's and the service's loop) clips every action and
+takes a non-finite one as 0, so the graph carries neither SB3's flatten of a flat observation nor a
+``Clip`` (two of seven nodes: ~0.3–0.6 µs of a ~2.6 µs run of the actor, measured through the C API). The
 observation is scaled by construction (:mod:`service.formulation`), so no normalization layer exists
 to fold. Metadata (``metadata_props``): see :data:`service.policy_model.METADATA_KEYS`.
 """
@@ -29,17 +32,21 @@ PARITY_ATOL = 1e-5
 
 
 class DeterministicActor(torch.nn.Module):
-    """The mean action of an SB3 ``ActorCriticPolicy``, clipped to the action box."""
+    """The mean action of an SB3 ``ActorCriticPolicy`` (unclipped: its users clip it, see the module docstring);
+    SB3's flatten of a flat ``(N, D)`` observation is the identity and is left out."""
 
     def __init__(self, model: PPO) -> None:
         super().__init__()
+        from stable_baselines3.common.torch_layers import FlattenExtractor
+
         policy = model.policy
-        self.features = policy.pi_features_extractor
+        extractor = policy.pi_features_extractor
+        self.features = torch.nn.Identity() if isinstance(extractor, FlattenExtractor) else extractor
         self.latent = policy.mlp_extractor.policy_net
         self.head = policy.action_net
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.clamp(self.head(self.latent(self.features(obs))), -1.0, 1.0)
+        return self.head(self.latent(self.features(obs)))
 
 
 def parity_observations(config: TrainConfig, n: int, seed: int = 123) -> np.ndarray:
@@ -61,12 +68,13 @@ def parity_observations(config: TrainConfig, n: int, seed: int = 123) -> np.ndar
 
 
 def parity_check(model: PPO, onnx_bytes: bytes, observations: np.ndarray) -> float:
-    """Max abs difference between SB3's deterministic ``predict`` and the ONNX graph."""
+    """Max abs difference between SB3's deterministic ``predict`` and the ONNX graph's action clipped as its users
+    clip it."""
     import onnxruntime as ort
 
     expected, _ = model.predict(observations, deterministic=True)
     session = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
-    got = session.run(None, {session.get_inputs()[0].name: observations})[0]
+    got = np.clip(session.run(None, {session.get_inputs()[0].name: observations})[0], -1.0, 1.0)
     return float(np.max(np.abs(np.asarray(expected, dtype=np.float64) - got)))
 
 

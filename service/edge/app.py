@@ -32,7 +32,7 @@ from service.edge.node import InstrumentNode, _Sequence
 from service.edge.recorder import Recorder
 from service.edge.zenoh_config import init_log
 from service.solvers.policy import PolicySolver
-from service.solvers.polish import PolishConfig
+from service.solvers.polish import BEST_EFFORTS, PolishConfig
 
 log = logging.getLogger("endo_ik.serve")
 
@@ -92,7 +92,8 @@ def load_solver(settings: InstrumentSettings, instrument: Instrument) -> PolicyS
     """
     try:
         return PolicySolver.load(settings.model, instrument=instrument,
-                                 polish=PolishConfig() if settings.polish else None, goal_models=settings.goal_models)
+                                 polish=PolishConfig() if settings.polish else BEST_EFFORTS,
+                                 goal_models=settings.goal_models)
     except (ValueError, OSError) as err:  # ModelMismatchError and UnreadableModel are ValueErrors
         raise SettingsError(f"instrument {settings.name!r}: {err}") from None
 

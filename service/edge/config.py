@@ -125,7 +125,7 @@ class InstrumentSettings:
     :param goal_models: models for the goals its model lacks (a position model beside a pose model,
         :mod:`service.core.goals`); ``None``: the shipped ones whose family covers the description; empty: none
         (requests for those goals are then rejected).
-    :param polish: polish its reached solves and best efforts (the opt-in polish).
+    :param polish: polish its reached solves too (the opt-in polish; best efforts are always polished).
     :param near_position_mm, near_orientation_deg: a target this close to the current tip is commanded
         as its final q only (else the path's steps, then the final one).
     :param home_q: the configuration assumed commanded before the first request (mm, then rad); empty:

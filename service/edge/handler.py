@@ -17,6 +17,7 @@ from typing import Protocol
 import numpy as np
 
 from service.core.goals import Goal, limited_by, orientation_parts_deg
+from service.core.kernels import chain_array, tip_pose
 from service.core.kinematics import Array, Instrument
 from service.edge.config import InstrumentSettings
 from service.edge.counters import Count
@@ -272,6 +273,11 @@ class RequestHandler:
         object.__setattr__(self, "settings", self.settings.resolved(self.solver.instrument))
 
     @cached_property
+    def _chain(self) -> Array:
+        """The instrument for the compiled kinematics (:func:`~service.core.kernels.chain_array`)."""
+        return chain_array(self.solver.instrument)
+
+    @cached_property
     def answerer(self) -> Answerer:
         """Who the results name (the solver, its model, the instrument: fixed for the handler's life)."""
         return Answerer(self.solver.name, self.solver.model_id, self.settings.name)
@@ -307,7 +313,8 @@ class RequestHandler:
         commanded = bool(commands)
         # a position goal has no orientation to be off from, a failed solve no usable q: their parts are null
         oriented = request.goal != "position"
-        pointing, roll = orientation_parts_deg(self.solver.instrument.fk(r.q), request.target2base) \
+        pointing, roll = orientation_parts_deg(tip_pose(np.ascontiguousarray(r.q, dtype=np.float64), self._chain),
+                                               request.target2base) \
             if oriented and r.status != "failed" else (None, None)
         answerer = replace(self.answerer, model=self.solver.model_for(request.goal))  # the goal's model
         result = ik_result(

@@ -82,6 +82,8 @@ class FusedLoop:
         """
         target = np.ascontiguousarray(target2base, dtype=np.float64)
         q = np.array(q_start, dtype=np.float64)
+        if q.shape != (self.instrument.dof,):  # the kernels index by the instrument's joints: refused, not read past
+            raise ValueError(f"q_start: expected {self.instrument.dof} joint values, got shape {q.shape}")
         chain, params, e, obs, path, state = self.chain, self.params, self._e, self.obs, self.path, self._state
         if self.native is not None:
             out, steps, status = _drive(self.native.handles, self.formulation.max_steps, q, self.action, target,

@@ -27,7 +27,7 @@ from service.core.kernels import T_REACH_DEG, T_REACH_MM, T_SHOWN_DEG, T_SHOWN_M
 from service.core.kinematics import Array, Instrument
 from service.core.loop_kernels import interpolate_path
 from service.solvers.fused import FusedLoop
-from service.solvers.polish import PolishConfig, Polisher
+from service.solvers.polish import BEST_EFFORTS, PolishConfig, Polisher
 from service.solvers.result import SolveResult, Tolerance, error_norms, finish
 
 
@@ -60,7 +60,8 @@ class PolicySolver:
         self.model_id = model_id
         self.tolerance = Tolerance(formulation.goal_size_mm, formulation.goal_rot_deg)
         self.fused, self.polisher = fused, polish
-        self.name = "policy+polish" if polish is not None else "policy"
+        # "policy+polish" where reached answers are polished too; a finish of best efforts alone keeps "policy"
+        self.name = "policy+polish" if polish is not None and polish.config.max_iterations > 0 else "policy"
         self.own_goals: tuple[Goal, ...] = tuple(goals)  # type: ignore[arg-type]
         self.goal_models: dict[Goal, PolicySolver] = {}  # the goals it lacks, served by another model
         self.chain = chain_array(self.instrument)
@@ -71,11 +72,15 @@ class PolicySolver:
 
     @classmethod
     def load(cls, path: str | Path | None = None, instrument: Instrument | None = None, fused: bool = True,
-             polish: PolishConfig | None = None, goal_models: Sequence[str | Path] | None = None) -> PolicySolver:
+             polish: PolishConfig | None = BEST_EFFORTS, goal_models: Sequence[str | Path] | None = None
+             ) -> PolicySolver:
         """The ONNX policy at ``path`` (default: the shipped model) for ``instrument`` (default: Table I).
 
         :param fused: run the compiled loop (:mod:`service.solvers.fused`, the service's path); else the plain one.
-        :param polish: polish reached configurations (opt-in; results then say ``policy+polish``).
+        :param polish: the polish after the loop: by default of best efforts alone (:data:`BEST_EFFORTS`: to
+            the bounded optimum of the policy's measure; a reached answer is the policy's); a config that
+            polishes reached answers too (``max_iterations`` > 0) names the solver ``policy+polish``; ``None``:
+            the policy's answers as they are.
         :param goal_models: models for the goals the first lacks (:meth:`with_goal_models`); default the shipped
             ones whose family covers ``instrument`` (:func:`~service.solvers.onnx_policy.goal_models_for`).
         """
@@ -111,10 +116,10 @@ class PolicySolver:
               goal: Goal = "pose") -> SolveResult:
         """Solve ``goal`` (:mod:`service.core.goals`) for ``target2base`` ``(4, 4)`` from ``q_start`` ``(J,)``.
 
-        A pose: the loop, then the opt-in polish. A position: the position model's loop (it does not see the
-        orientation), then its least-motion finish. Position priority: that loop, then the orientation finish
-        (the orientation as close as the instrument allows with the position held). A finish goes on from the
-        policy's answer in steps no larger than the policy's; ``info`` keeps the policy's own errors.
+        A pose: the loop, then the polish (of a best effort by default). A position: the position model's loop
+        (it does not see the orientation), then its least-motion finish. Position priority: that loop, then the
+        orientation finish (the orientation as close as the instrument allows with the position held). A finish goes
+        on from the policy's answer in steps no larger than the policy's; ``info`` keeps the policy's own errors.
 
         :raises ValueError: for a goal neither its model nor one beside it solves (the decoder refuses those first).
         """

@@ -1,4 +1,5 @@
-"""The opt-in polish: bounded damped Gauss-Newton from the policy's answer (:func:`service.core.kernels.polish`).
+"""The polish: bounded damped Gauss-Newton from the policy's answer (:func:`service.core.kernels.polish`); of
+best efforts by default (:data:`BEST_EFFORTS`), of reached answers too when asked (``--polish``).
 
 After a reach it takes the answer to ~1e-9 mm; of a best effort, to the bounded optimum of the policy's
 own measure (joints held at an active limit, steps halved until it falls).
@@ -18,7 +19,7 @@ from service.core.polish_kernel import polish
 
 @dataclass(frozen=True)
 class PolishConfig:
-    """The opt-in polish: after a reach, and of a best effort.
+    """The polish: after a reach (``max_iterations``; 0: none), and of a best effort.
 
     :param weight_mm_per_rad: mm of position error that weigh as much as 1 rad of orientation error
         in the polish after a reach (DLS's weighting). A best effort is polished in the policy's own
@@ -37,6 +38,12 @@ class PolishConfig:
     best_effort_iterations: int = 30
     stop_mm: float = 1e-7
     stop_deg: float = 1e-7
+
+
+BEST_EFFORTS = PolishConfig(max_iterations=0)
+"""The default finish (:meth:`service.solvers.policy.PolicySolver.load`): a reached answer as the policy made it, a
+best effort polished to the bounded optimum of the policy's own measure. The shipped model's best efforts stop
+early (``stall_steps``) and land near that optimum; the polish takes them the rest of the way in about 60 µs."""
 
 
 class Polisher:

@@ -11,14 +11,15 @@ SOLVER_NAMES = ("policy", "policy+polish", "gn", "dls", "lsq")
 
 
 def build_solvers(names: str, instrument: Instrument, model: Path | None = None) -> list[Solver]:
-    """Solvers by comma-separated name: ``policy`` (the shipped model, or ``model``), ``policy+polish``,
+    """Solvers by comma-separated name: ``policy`` (the shipped model, or ``model``, as the service runs it: best
+    efforts finished, :data:`~service.solvers.polish.BEST_EFFORTS`), ``policy+polish`` (reached answers polished too),
     ``gn`` (compiled bounded Gauss-Newton, the numerical peer), ``dls`` (the paper's baseline, numpy),
     ``lsq`` (scipy bounded least squares).
 
     :raises ValueError: for an unknown name, or none.
     """
     from service.solvers.dls import DLSSolver
-    from service.solvers.polish import PolishConfig
+    from service.solvers.polish import BEST_EFFORTS, PolishConfig
 
     wanted = [n.strip() for n in names.split(",") if n.strip()]
     unknown = [n for n in wanted if n not in SOLVER_NAMES]
@@ -38,7 +39,7 @@ def build_solvers(names: str, instrument: Instrument, model: Path | None = None)
         elif name in ("policy", "policy+polish"):
             from service.solvers.policy import PolicySolver
 
-            polish = PolishConfig() if name == "policy+polish" else None
+            polish = PolishConfig() if name == "policy+polish" else BEST_EFFORTS
             solvers.append(PolicySolver.load(model, instrument=instrument, polish=polish))
         else:  # lsq
             from service.solvers.least_squares import LeastSquaresSolver  # scipy: the eval extra
