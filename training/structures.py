@@ -1,0 +1,146 @@
+"""Random instrument structures: chains of 3 to 8 joints of the three types, straight at rest.
+
+The distribution a policy shared across joints is to train and be tested on: each chain is a snake-like
+instrument in the convention of Table I (modified Denavit-Hartenberg, ``service/core/kinematics.py``):
+
+- an optional insertion first (``prismatic``, along the instrument's axis, 15–25 mm of travel);
+- then bends and rolls: a ``rolling`` joint (two cylinders of 2–3.5 mm radius rolling on each other) always
+  bends; a ``revolute`` joint bends, or rolls about the instrument's axis (a distal roll); links of 3–15 mm
+  between bends, limits of ±0.6–1.1 rad, a tool of 3–10 mm;
+- **straight at rest**: at ``q = 0`` every joint's origin and the tip lie on the base's z axis and the tool
+  points along it; a bend's axis is perpendicular to the instrument's axis, a roll's along it. The tool
+  points along the last joint's axis (a joint turns about its own z), so the last joint is a roll.
+
+The DH angles (``alpha``, ``theta``, a rolling joint's ``theta_off``) are drawn from the right angles Table I
+uses and a draw is kept only when the chain it makes is straight at rest with every axis a bend or a roll
+(:func:`rest_axes`): rejection sampling, so that no hand-derived rule can drift from the kinematics it must
+agree with.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+
+from service.core.description import InstrumentDescription, parse_description
+from service.core.kinematics import Instrument
+
+JOINT_COUNTS = (3, 4, 5, 6, 7, 8)
+_RIGHT = (0.0, math.pi / 2, -math.pi / 2)
+_TOLERANCE = 1e-9
+
+
+def rest_axes(instrument: Instrument) -> list[str] | None:
+    """What each joint does at rest (``q = 0``): ``insertion``, ``bend`` or ``roll``; ``None`` when the chain is
+    not straight at rest (an origin or the tip off the base's z axis or behind the one before, the tool not
+    along it, an insertion not along it, or a rotation axis neither perpendicular nor parallel to it)."""
+    before, tip = instrument._frames(np.zeros((1, instrument.dof)))
+    origins = np.vstack([before[0, :, :3, 3], tip[0, :3, 3]])
+    if not _forward_on_axis(origins) or tip[0, 2, 2] < 1.0 - _TOLERANCE:
+        return None
+    out = []
+    for j, kind in enumerate(instrument.joint_types):
+        along = abs(float(before[0, j, 2, 2]))  # the joint's z axis against the instrument's axis
+        if kind == "prismatic":
+            if along < 1.0 - _TOLERANCE:
+                return None
+            out.append("insertion")
+        elif along < _TOLERANCE:
+            out.append("bend")
+        elif along > 1.0 - _TOLERANCE and kind == "revolute":
+            out.append("roll")
+        else:
+            return None
+    return out
+
+
+def _forward_on_axis(origins: np.ndarray) -> bool:
+    """Whether the points ``(n, 3)`` lie on the base's z axis, each at or beyond the one before (no link folds
+    back along the instrument)."""
+    scale = max(1.0, float(np.max(np.abs(origins))))
+    return bool(np.max(np.abs(origins[:, :2])) <= _TOLERANCE * scale
+                and np.all(np.diff(origins[:, 2]) >= -_TOLERANCE * scale))
+
+
+def _options(rng: np.random.Generator, j: int, kind: str, after_bend: bool) -> list[dict[str, object]]:
+    """Joint ``j`` of ``kind`` with random lengths and limits, once per choice of its right angles, shuffled."""
+    limit = float(rng.uniform(0.6, 1.1))
+    base: dict[str, object] = {"name": f"j{j}_{kind}", "type": kind, "d": 0.0, "lower": -limit, "upper": limit,
+                               "a": float(rng.uniform(3.0, 15.0)) if after_bend else 0.0}
+    if kind == "prismatic":
+        base.update(name="insertion", a=0.0, lower=0.0, upper=float(rng.uniform(15.0, 25.0)))
+    elif kind == "rolling":
+        base["rolling_radius"] = float(rng.uniform(2.0, 3.5))
+    offsets = _RIGHT if kind == "rolling" else (None,)
+    # a bend's link runs along x (a), a roll's along its own axis (d): a revolute joint may be either
+    lengths = [(base["a"], 0.0), (0.0, float(rng.uniform(1.0, 5.0)))] if kind == "revolute" else [(base["a"], 0.0)]
+    out = [{**base, "a": a, "d": d, "alpha": alpha, "theta": theta, **({} if off is None else {"theta_off": off})}
+           for alpha in _RIGHT for theta in _RIGHT for off in offsets for a, d in lengths]
+    return [out[i] for i in rng.permutation(len(out))]
+
+
+def _chain(joints: list[dict[str, object]], tool_mm: float, name: str) -> InstrumentDescription:
+    return parse_description({"name": name, "units": {"length": "mm", "angle": "rad"}, "joints": joints,
+                              "tool_length": tool_mm, "source": "training/structures.py: random_structure"})
+
+
+def _straight_prefix(joints: list[dict[str, object]]) -> bool:
+    """Whether the joints so far keep every origin on the base's z axis at rest, each axis a bend or a roll
+    (the tool, whose direction the later joints still turn, is left out)."""
+    inst = Instrument(_chain(joints, 0.0, "prefix"))
+    before, end = inst._frames(np.zeros((1, inst.dof)))
+    origins = np.vstack([before[0, :, :3, 3], end[0, :3, 3]])
+    if not _forward_on_axis(origins):
+        return False
+    along = abs(float(before[0, -1, 2, 2]))
+    kind = inst.joint_types[-1]
+    if kind == "prismatic":
+        return along > 1.0 - _TOLERANCE
+    return along < _TOLERANCE or (kind == "revolute" and along > 1.0 - _TOLERANCE)
+
+
+def random_structure(rng: np.random.Generator, n_joints: int, name: str | None = None,
+                     max_draws: int = 200) -> InstrumentDescription:
+    """A random chain of ``n_joints`` (3 to 8) joints, straight at rest, with at least one bend and no two rolls
+    in a row (see the module docstring): the joint types, lengths and limits drawn, then the right angles found
+    joint by joint in a random order, backtracking where a choice leaves no straight continuation; types drawn
+    again when none is straight.
+
+    :raises ValueError: for a joint count outside 3–8, or when ``max_draws`` draws of the types make no
+        straight chain.
+    """
+    if n_joints not in JOINT_COUNTS:
+        raise ValueError(f"n_joints: expected one of {JOINT_COUNTS}, got {n_joints!r}")
+    tool = float(rng.uniform(3.0, 10.0))
+    for _ in range(max_draws):
+        kinds = ["prismatic"] if rng.random() < 0.7 else []
+        kinds += [str(rng.choice(["rolling", "revolute"], p=[0.6, 0.4])) for _ in range(n_joints - len(kinds) - 1)]
+        kinds.append("revolute")  # the tool turns with the last joint's axis: straight at rest, that is a roll
+        options = [_options(rng, j, kind, any(k != "prismatic" for k in kinds[:j])) for j, kind in enumerate(kinds)]
+        joints = _search(options, [], tool)
+        if joints is not None:
+            description = _chain(joints, tool, name or f"random-{n_joints}")
+            axes = rest_axes(Instrument(description))
+            if axes is not None and "bend" in axes and not _coaxial_rolls(axes):
+                return description
+    raise ValueError(f"no straight {n_joints}-joint chain in {max_draws} draws")
+
+
+def _coaxial_rolls(axes: list[str]) -> bool:
+    """Two rolls in a row turn about the same axis (one degree of freedom twice): not an instrument."""
+    return any(a == b == "roll" for a, b in itertools.pairwise(axes))
+
+
+def _search(options: list[list[dict[str, object]]], joints: list[dict[str, object]],
+            tool: float) -> list[dict[str, object]] | None:
+    """The first straight completion of ``joints`` from ``options`` (each joint's choices in order), or None."""
+    if len(joints) == len(options):
+        return joints if rest_axes(Instrument(_chain(joints, tool, "candidate"))) is not None else None
+    for option in options[len(joints)]:
+        if _straight_prefix([*joints, option]):
+            found = _search(options, [*joints, option], tool)
+            if found is not None:
+                return found
+    return None
