@@ -25,6 +25,10 @@ def test_the_solver_bench_measures_every_solver_and_the_machines_jitter():
         for name in ("gn", "policy"):
             assert r["goals"][goal][name]["served"] and r["goals"][goal][name]["position_within"] == 1.0
     assert "Goal `position_priority`" in table
+    idle = r["idle"]  # the fast solvers after an idle millisecond each, on the reachable half's targets
+    assert idle["n"] == 6 and set(idle["solvers"]) == {"policy", "gn"}
+    assert all(s["time_us"]["n"] == 6 for s in idle["solvers"].values())
+    assert "After an idle 1 ms" in table and "| gn |" in table.split("After an idle")[1]
 
 
 def test_the_service_bench_compares_target_to_result_with_the_bare_round_trip():

@@ -27,6 +27,9 @@ from service.edge.wire import ENCODING, pack, pose_fields
 from service.edge.zenoh_config import client_config
 from service.tools import spawn as harness
 
+IDLE_GAP_S = 1e-3  # the idle measurement's sleep before each solve: a 1 kHz stream's gap
+IDLE_N = 300  # its targets, the first of the reachable half
+
 
 class _Results:
     """The ``…/result`` samples in Zenoh's FIFO channel, read by the measuring thread (as the ping's
@@ -280,6 +283,20 @@ def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: i
             times.append((time.perf_counter_ns() - t0) / 1e3)
             ok += r.status == "reached"
         out["teleoperation"]["solvers"][solver.name] = {"time_us": _percentiles(times), "reached": ok / teleop_n}
+    # after an idle millisecond: the service's worker sleeps between targets, and a solve after a sleep finds the
+    # caches (and, on a VM, the core) cold; the fast solvers only (DLS and lsq take milliseconds anyway)
+    idle_targets = np.flatnonzero(reach)[:IDLE_N]
+    out["idle"] = {"gap_ms": IDLE_GAP_S * 1e3, "n": len(idle_targets), "solvers": {}}
+    for solver in solvers:
+        if solver.name not in ("policy", "gn"):
+            continue
+        times = []
+        for i in idle_targets:
+            time.sleep(IDLE_GAP_S)
+            t0 = time.perf_counter_ns()
+            solver.solve(targets.targets2base[i], targets.q_starts[i])
+            times.append((time.perf_counter_ns() - t0) / 1e3)
+        out["idle"]["solvers"][solver.name] = {"time_us": _percentiles(times)}
     # the goals below a pose: each solver that serves one, on the same targets (service.tools.goals_eval)
     from service.tools.goals_eval import TOLERANCE, make_goal_targets
 
@@ -376,6 +393,14 @@ def solvers_table(r: dict[str, Any]) -> str:
         t = s["time_us"]
         lines.append(f"| {name} | {t['p50']:.0f} / {t['p99']:.0f} / {_p999(t)} / {t['max']:.0f} | "
                      f"{100 * s['reached']:.1f} % |")
+    idle = r.get("idle")
+    if idle:  # older result files have none
+        lines += ["", f"After an idle {idle['gap_ms']:.0f} ms (each of {idle['n']} reachable targets solved after a "
+                  "sleep, as the service's worker waits for the next target: the caches, and on a VM the core, "
+                  "cold):", "", "| solver | time µs p50 / p99 / max |", "|---|---|"]
+        for name, s in idle["solvers"].items():
+            t = s["time_us"]
+            lines.append(f"| {name} | {t['p50']:.0f} / {t['p99']:.0f} / {t['max']:.0f} |")
     for goal, per_goal in r.get("goals", {}).items():
         lines += ["", f"Goal `{goal}` (`endo-ik eval --goal {goal}`'s targets, tolerance 0.01 mm):", "",
                   "| solver | time µs p50 / p99 / max | position within 0.01 mm |", "|---|---|---|"]
