@@ -42,18 +42,22 @@ def rest_axes(instrument: Instrument) -> list[str] | None:
         return None
     out = []
     for j, kind in enumerate(instrument.joint_types):
-        along = abs(float(before[0, j, 2, 2]))  # the joint's z axis against the instrument's axis
-        if kind == "prismatic":
-            if along < 1.0 - _TOLERANCE:
-                return None
-            out.append("insertion")
-        elif along < _TOLERANCE:
-            out.append("bend")
-        elif along > 1.0 - _TOLERANCE and kind == "revolute":
-            out.append("roll")
-        else:
+        role = _role(kind, before[0, j])
+        if role is None:
             return None
+        out.append(role)
     return out
+
+
+def _role(kind: str, frame: np.ndarray) -> str | None:
+    """What a joint of ``kind`` whose frame at rest is ``frame`` ``(4, 4)`` does: ``insertion`` (prismatic, along
+    the instrument's axis), ``bend`` (its axis perpendicular to it), ``roll`` (revolute, along it), else None."""
+    along = abs(float(frame[2, 2]))  # the joint's z axis against the instrument's axis
+    if kind == "prismatic":
+        return "insertion" if along > 1.0 - _TOLERANCE else None
+    if along < _TOLERANCE:
+        return "bend"
+    return "roll" if kind == "revolute" and along > 1.0 - _TOLERANCE else None
 
 
 def _forward_on_axis(origins: np.ndarray) -> bool:
@@ -92,13 +96,7 @@ def _straight_prefix(joints: list[dict[str, object]]) -> bool:
     inst = Instrument(_chain(joints, 0.0, "prefix"))
     before, end = inst._frames(np.zeros((1, inst.dof)))
     origins = np.vstack([before[0, :, :3, 3], end[0, :3, 3]])
-    if not _forward_on_axis(origins):
-        return False
-    along = abs(float(before[0, -1, 2, 2]))
-    kind = inst.joint_types[-1]
-    if kind == "prismatic":
-        return along > 1.0 - _TOLERANCE
-    return along < _TOLERANCE or (kind == "revolute" and along > 1.0 - _TOLERANCE)
+    return _forward_on_axis(origins) and _role(inst.joint_types[-1], before[0, -1]) is not None
 
 
 def random_structure(rng: np.random.Generator, n_joints: int, name: str | None = None,

@@ -290,11 +290,11 @@ def command_steps(formulation: Formulation, instrument: Kinematics) -> Array:
     return np.array([trans if kind == "prismatic" else rot for kind in instrument.joint_types])
 
 
-def path_bounds(formulation: Formulation, instrument: Kinematics) -> Array | None:
+def path_bounds(formulation: Formulation, instrument: Kinematics) -> Array:
     """The command bounds (:func:`command_steps`) where a policy step may move a joint farther than them (its
-    path then needs the points between, :func:`service.core.loop_kernels.interpolate_path`), else ``None``."""
+    path then needs the points between: :func:`service.core.loop_kernels.commanded`), else an empty array."""
     bounds = command_steps(formulation, instrument)
-    return bounds if np.any(bounds < step_sizes(formulation, instrument)) else None
+    return bounds if np.any(bounds < step_sizes(formulation, instrument)) else np.empty(0)
 
 
 def step_params(formulation: Formulation, instrument: Kinematics) -> Array:

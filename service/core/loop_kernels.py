@@ -382,3 +382,12 @@ def interpolate_path(path: Array, bounds: Array) -> Array:
         out[r] = path[k]
         r += 1
     return out
+
+
+@njit(cache=True, fastmath=False)
+def commanded(path: Array, best: int, bounds: Array) -> Array:
+    """The rows ``path[:best + 1]`` as commanded: with the points between where ``bounds`` ``(J,)`` is given
+    (:func:`interpolate_path`; :func:`service.core.formulation.path_bounds`), a copy where it is empty."""
+    if bounds.shape[0] == 0:
+        return path[: best + 1].copy()
+    return interpolate_path(path[: best + 1], bounds)

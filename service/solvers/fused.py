@@ -29,7 +29,7 @@ from service.core.kernels import (
     chain_array,
 )
 from service.core.kinematics import Array, Instrument
-from service.core.loop_kernels import advance, interpolate_path, start
+from service.core.loop_kernels import advance, commanded, start
 from service.solvers.ort_native import NativeSession, native_library, ort_run
 
 Errors = tuple[float, float]  # position error mm, orientation error deg
@@ -64,8 +64,7 @@ class FusedLoop:
         self._e = np.zeros(6)
         self._state = np.zeros(S_SIZE)
         self.path = np.empty((formulation.max_steps + 1, instrument.dof))
-        bounds = path_bounds(formulation, instrument)
-        self._bounds = np.empty(0) if bounds is None else bounds
+        self._bounds = path_bounds(formulation, instrument)
         library = native_library() if native else None
         self.native = None
         if library is not None and model is not None:
@@ -113,23 +112,14 @@ def clamp_start(q: Array, chain: Array, path: Array) -> None:
 
 
 @njit(cache=True, fastmath=False)
-def commanded(path: Array, best: int, bounds: Array) -> Array:
-    """The rows ``path[:best + 1]`` as commanded: with the points between where ``bounds`` ``(J,)`` is given
-    (:func:`~service.core.loop_kernels.interpolate_path`), a copy where it is empty."""
-    if bounds.shape[0] == 0:
-        return path[: best + 1].copy()
-    return interpolate_path(path[: best + 1], bounds)
-
-
-@njit(cache=True, fastmath=False)
 def _drive(handles: np.ndarray, max_steps: int, q: Array, action: np.ndarray, target: Array, chain: Array,
            params: Array, tols: Array, e: Array, obs: np.ndarray, path: Array, state: Array,
            bounds: Array) -> tuple[Array, int, int]:
     """The whole solve: the start clamped (:func:`clamp_start`) and measured
     (:func:`~service.core.loop_kernels.start`), then the actor (:func:`ort_run`, ``obs`` → ``action``) and
     :func:`~service.core.loop_kernels.advance` until it stops or ``max_steps``, then the path as commanded
-    (:func:`commanded`); that path, the steps taken and onnxruntime's status (0, or the failed run's
-    ``OrtStatus*``, which ends the loop: the path is then the start alone)."""
+    (:func:`~service.core.loop_kernels.commanded`); that path, the steps taken and onnxruntime's status (0, or
+    the failed run's ``OrtStatus*``, which ends the loop: the path is then the start alone)."""
     clamp_start(q, chain, path)
     start(q, target, chain, params, tols, e, obs, state)
     steps = 0

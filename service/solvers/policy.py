@@ -25,7 +25,7 @@ from service.core.goal_kernels import LEAST_MOTION_ITERATIONS, least_motion, pos
 from service.core.goals import Goal, joint_motion
 from service.core.kernels import T_REACH_DEG, T_REACH_MM, T_SHOWN_DEG, T_SHOWN_MM, chain_array, errors_of
 from service.core.kinematics import Array, Instrument
-from service.core.loop_kernels import interpolate_path
+from service.core.loop_kernels import commanded, interpolate_path
 from service.solvers.fused import FusedLoop
 from service.solvers.polish import BEST_EFFORTS, PolishConfig, Polisher
 from service.solvers.result import SolveResult, Tolerance, error_norms, finish
@@ -252,8 +252,7 @@ class PolicySolver:
                                                                                           dtype=np.float64), self.chain)
 
     def _commanded(self, path: Array) -> Array:
-        """The policy's path as commanded: where a policy step may move a joint farther than the command bound
-        (:func:`~service.core.formulation.command_steps`), with the points between (else as it is)."""
-        if self._bounds is None:
-            return path
-        return interpolate_path(np.ascontiguousarray(path, dtype=np.float64), self._bounds)
+        """The plain loop's path as commanded, as the fused loop's kernel makes it
+        (:func:`~service.core.loop_kernels.commanded`: with the points between where a policy step may move a joint
+        farther than the command bound)."""
+        return commanded(np.ascontiguousarray(path, dtype=np.float64), len(path) - 1, self._bounds)
