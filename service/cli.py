@@ -284,6 +284,7 @@ def _cmd_warm_up(args: argparse.Namespace) -> int:
 def _cmd_model_info(args: argparse.Namespace) -> int:
     import json
 
+    from service.core.family import StructureFamily
     from service.solvers.onnx_policy import UnreadableModel, model_info, shipped_models
 
     paths = [args.model] if args.model is not None else shipped_models()
@@ -297,6 +298,14 @@ def _cmd_model_info(args: argparse.Namespace) -> int:
                               "goals": list(info.goals), "family": json.loads(info.family.to_json())}, indent=2))
             continue
         family = info.family
+        if isinstance(family, StructureFamily):
+            fewest, most = family.joint_counts
+            print(f"{path}: {info.model_id}, solves {', '.join(info.goals)} goals, serves chains of {fewest} to {most} "
+                  "joints of the three types, straight at rest, their numbers inside the ranges below, and the "
+                  f"family around {family.nominal.name!r} (`--json` lists it)")
+            for name, low, high, unit in family.rows():
+                print(f"  {name:24s} {low:10.6g} … {high:.6g} {unit}")
+            continue
         print(f"{path}: {info.model_id}, solves {', '.join(info.goals)} goals, serves the family around "
               f"{family.nominal.name!r}: "
               f"{len(family.structure)} joints ({', '.join(family.structure)}); spread: lengths "

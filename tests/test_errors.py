@@ -57,12 +57,12 @@ def test_a_second_service_on_a_port_in_use_says_so_and_leaves_no_file(service, t
 
 def test_a_model_that_does_not_fit_the_instrument_says_which_and_why(tmp_path):
     description = json.loads((ROOT / "service" / "data" / "instrument.json").read_text())
-    description["tool_length"] = 9.0  # +27 %: outside the shipped model's family (±25 %)
+    description["tool_length"] = 20.0  # outside the Table I model's family (±25 %) and the shared model's (12.5 mm)
     (tmp_path / "other.json").write_text(json.dumps(description))
     port = str(free_port())
     cases = [
         (("--instrument", f"left={tmp_path / 'other.json'}"),
-         "tool_length = 9 mm is outside the model's range [5.3175, 8.8625] mm"),
+         "tool_length = 20 mm is outside the model's range [5.3175, 8.8625] mm"),
         (("--model", f"left={tmp_path / 'missing.onnx'}"), "no such file"),
         (("--model", f"left={ROOT / 'tests' / 'data' / 'fk_golden.json'}"), "onnxruntime cannot load it"),
     ]

@@ -75,7 +75,7 @@ def test_the_kernels_measure_and_observe_as_the_numpy_definitions_do_bit_for_bit
             jac = kernels.jacobian(q[i], tip, frames, loop.chain)
             _descent(q[i], e, jac, loop.chain, loop.params, s_p, s_r, desc)
             if form.observation == "newton":  # the shipped model's: the Newton action after σ
-                _newton(e, jac, loop.params, desc[instrument.dof + 2:])
+                _newton(q[i], e, jac, loop.chain, loop.params, desc[instrument.dof + 2:])
         _observe(q[i], e, pos, rot, on_goal, form.goal_size_mm, form.goal_rot_deg, loop.chain, kind, desc, obs)
         assert np.array_equal(obs[0], obs_np[i])
 

@@ -66,6 +66,10 @@ SKIPPED = {
     "endo-ik serve --instrument left --instrument snake=snake-6dof":
         "a second service in the foreground (tests/test_instruments.py serves both)",
     "endo-ik train --config shipped --out runs --export service/data/policy.onnx": "training, minutes",
+    "endo-ik train --config shared --out runs --export service/data/policy_shared.onnx":
+        "training over many structures, about an hour (tests/test_shared.py trains a tiny run and exports it)",
+    "endo-ik serve --instrument arm=tests/data/held_out_6.json":
+        "a second service in the foreground (tests/test_shared.py serves that description over Zenoh)",
     "endo-ik train --config paper --out runs": "training, minutes",
     "endo-ik train --config shipped --resume": "training, minutes (and an interrupted run to resume)",
     "endo-ik export runs/shipped --out my_policy.onnx": "needs a training run (tests/test_training.py exports one)",

@@ -124,8 +124,12 @@ def test_loader_refuses_another_formulation_version_and_foreign_models(run, tmp_
 
 def test_resume_continues_from_the_latest_checkpoint(run, tmp_path):
     config = replace(load_config(run / "config.json"), total_timesteps=TINY + 8192)
+    before = (run / "progress.csv").read_text().splitlines()
     run_dir = train(config, run.parent, resume=True, progress=False)
     assert json.loads((run_dir / "summary.json").read_text())["timesteps"] == TINY + 8192
+    after = (run_dir / "progress.csv").read_text().splitlines()  # the metrics before the interruption kept
+    steps = [int(float(row.split(",")[after[0].split(",").index("time/total_timesteps")])) for row in after[1:]]
+    assert len(after) == len(before) + 1 and steps == sorted(steps) and steps[-1] == TINY + 8192
 
 
 def test_training_is_reproducible_on_one_thread(tmp_path):

@@ -86,7 +86,9 @@ class CurriculumConfig:
 
 @dataclass(frozen=True)
 class PPOConfig:
-    """stable-baselines3 PPO hyperparameters (names as in ``sb3.PPO``)."""
+    """stable-baselines3 PPO hyperparameters (names as in ``sb3.PPO``); ``network``: ``mlp`` (SB3's, one input per
+    index) ``joints`` (the network shared across joints, :mod:`training.shared`: ``net_arch[0]`` its width) or
+    ``joints_local`` (the same without the pool over the joints)."""
 
     learning_rate: float = 3e-4
     n_steps: int = 128
@@ -101,6 +103,7 @@ class PPOConfig:
     log_std_init: float = -1.0
     net_arch: tuple[int, ...] = (64, 64)
     activation: str = "tanh"
+    network: str = "mlp"
 
 
 @dataclass(frozen=True)
@@ -130,6 +133,34 @@ class InstrumentConfig:
 
 
 @dataclass(frozen=True)
+class StructuresConfig:
+    """Training over many structures (the shared model, ``training/shared.py``); off with no joint counts.
+
+    :param joint_counts: the chains' joint counts (``training/structures.py``); empty: the instrument family alone.
+    :param pool_per_count: random structures drawn per joint count at the start of a run (seeded by ``pool_seed``).
+    :param pool_seed: the pool's seed; held-out structures are drawn from other seeds.
+    :param groups: environment groups; each holds one structure (its rows the family around it) at a time.
+    :param envs_per_group: environments per group.
+    :param switch_every: environment steps after which a group moves to another structure.
+    :param instrument_fraction: share of switches that give the group the run's instrument family (Table I's).
+    """
+
+    joint_counts: tuple[int, ...] = ()
+    pool_per_count: int = 64
+    pool_seed: int = 0
+    groups: int = 32
+    envs_per_group: int = 8
+    switch_every: int = 256
+    instrument_fraction: float = 0.15
+
+    def __post_init__(self) -> None:
+        if self.joint_counts and (self.groups < 1 or self.envs_per_group < 1 or self.switch_every < 1
+                                  or self.pool_per_count < 1 or not 0.0 <= self.instrument_fraction <= 1.0):
+            raise ValueError("structures: groups, envs_per_group, switch_every and pool_per_count must be >= 1, "
+                             "instrument_fraction in [0, 1]")
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """One training run.
 
@@ -151,6 +182,7 @@ class TrainConfig:
     targets: TargetConfig = field(default_factory=TargetConfig)
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    structures: StructuresConfig = field(default_factory=StructuresConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

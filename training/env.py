@@ -178,11 +178,11 @@ class IKEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         reward, terminated, truncated, terms = self.batch.step(np.asarray(action)[None])
-        info = _info(self.batch, 0, terms, bool(terminated[0]), bool(truncated[0]))
+        info = info_of(self.batch, 0, terms, bool(terminated[0]), bool(truncated[0]))
         return self.batch.observations()[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]), info
 
 
-def _info(batch: EnvBatch, i: int, terms: dict[str, Array], terminated: bool, truncated: bool) -> dict[str, Any]:
+def info_of(batch: EnvBatch, i: int, terms: dict[str, Array], terminated: bool, truncated: bool) -> dict[str, Any]:
     info: dict[str, Any] = {
         "reward_terms": {k: float(v[i]) for k, v in terms.items()},
         "position_error_mm": float(batch.m.position_mm[i]),
@@ -238,7 +238,7 @@ class BatchedIKEnv(VecEnv):
         if np.any(done):
             terminal_obs = self.batch.observations()
             for i in np.flatnonzero(done):
-                info = _info(self.batch, int(i), terms, bool(terminated[i]), bool(truncated[i]))
+                info = info_of(self.batch, int(i), terms, bool(terminated[i]), bool(truncated[i]))
                 info.pop("reward_terms")
                 info["episode_reward_terms"] = {k: float(v[i]) for k, v in self._term_sums.items()}
                 info["episode"] = {"r": float(self._returns[i]), "l": int(self.batch.steps[i])}

@@ -22,11 +22,14 @@ import onnx
 import torch
 from stable_baselines3 import PPO
 
+from service.core.family import Family
 from service.core.formulation import FORMULATION_VERSION, Formulation
 from service.core.kinematics import Instrument
 from service.solvers.onnx_policy import OnnxPolicy
 from training.config import TrainConfig, config_from_dict
 from training.env import BatchedIKEnv
+from training.shared import JointsNetwork, ServingGraph
+from training.structures import random_structure, structure_family
 
 PARITY_ATOL = 1e-5
 
@@ -78,6 +81,32 @@ def parity_check(model: PPO, onnx_bytes: bytes, observations: np.ndarray) -> flo
     return float(np.max(np.abs(np.asarray(expected, dtype=np.float64) - got)))
 
 
+def joint_count_parity(actor: torch.nn.Module, onnx_bytes: bytes, config: TrainConfig, total: int = 10_000) -> float:
+    """Max abs difference between the shared network and its ONNX graph (both clipped as their users clip them)
+    on observations of each joint count the run covers, unpadded (the graph's dynamic joint axis): ``total``
+    random-start observations in all, of a random structure per count."""
+    n = max(1, total // len(config.structures.joint_counts))
+    import onnxruntime as ort
+
+    from service.core.formulation import measure, observe
+
+    session = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(7)
+    worst = 0.0
+    for count in config.structures.joint_counts:
+        inst = Instrument(random_structure(rng, count))
+        q = inst.random_q(rng, n)
+        obs = observe(config.formulation, inst, q, measure(inst, q, inst.fk_batch(inst.random_q(rng, n))))
+        with torch.no_grad():
+            expected = np.clip(actor(torch.as_tensor(obs)).numpy(), -1.0, 1.0)
+        name = session.get_inputs()[0].name
+        got = np.clip(np.concatenate([session.run(None, {name: row[None]})[0] for row in obs]), -1.0, 1.0)
+        if got.shape != (n, count):
+            raise RuntimeError(f"export: the graph gives {got.shape} for {count} joints, expected {(n, count)}")
+        worst = max(worst, float(np.max(np.abs(expected - got))))
+    return worst
+
+
 def export(model_zip: Path, out: Path, run_dir: Path | None = None, parity_n: int = 10_000) -> dict[str, Any]:
     """Write ``out`` (ONNX) from an SB3 model and its run folder; returns the metadata written.
 
@@ -89,19 +118,32 @@ def export(model_zip: Path, out: Path, run_dir: Path | None = None, parity_n: in
     model = PPO.load(model_zip, device="cpu")
     level = summary.get("tolerance") or list(config.curriculum.levels[-1])
     formulation: Formulation = config.formulation.with_tolerance(float(level[0]), float(level[1]))
-    family = config.instrument.family()
-    instrument = Instrument(family.nominal)
-    actor = DeterministicActor(model).eval()
+    shared = config.structures.joint_counts != ()
+    own = config.instrument.family()
+    instrument = Instrument(own.nominal)
+    # a shared model serves any chain of the structures, and the run's own family
+    family: Family = structure_family(config.structures.joint_counts, config.instrument.spread, own) if shared else own
+    network = model.policy.mlp_extractor.actor if shared else None
+    assert network is None or isinstance(network, JointsNetwork)
+    actor = (DeterministicActor(model) if network is None else ServingGraph(network)).eval()
     dim = config.formulation.observation_width(instrument)
+    # a shared model's graph takes any number of joints: the observation's width and the action's are dynamic
+    axes = ({"observation": {1: "width"}, "action": {1: "joints"}} if shared  # one observation at a time
+            else {"observation": {0: "batch"}, "action": {0: "batch"}})
     with tempfile.TemporaryDirectory() as tmp, torch.no_grad():
         raw_path = Path(tmp) / "actor.onnx"
         torch.onnx.export(
             actor, (torch.zeros(1, dim),), str(raw_path), input_names=["observation"], output_names=["action"],
-            dynamic_axes={"observation": {0: "batch"}, "action": {0: "batch"}}, opset_version=17, dynamo=False,
+            dynamic_axes=axes, opset_version=17, dynamo=False,
         )
         graph = onnx.load(str(raw_path))
-    observations = parity_observations(config, parity_n)
-    diff = parity_check(model, graph.SerializeToString(), observations)
+    if shared:
+        # the graph serves chains with every joint present: checked against the network at each joint count
+        assert network is not None
+        diff = joint_count_parity(network, graph.SerializeToString(), config, parity_n)
+    else:
+        observations = parity_observations(config, parity_n)
+        diff = parity_check(model, graph.SerializeToString(), observations)
     if diff > PARITY_ATOL:
         raise RuntimeError(f"export parity: max |sb3 - onnx| = {diff:.3g} > {PARITY_ATOL} on {parity_n} observations")
     meta = {

@@ -25,61 +25,33 @@ import math
 import numpy as np
 
 from service.core.description import InstrumentDescription, parse_description
+from service.core.family import InstrumentFamily, Spread, StructureFamily
 from service.core.kinematics import Instrument
+from service.core.structure import forward_on_axis, rest_axes, role
 
 JOINT_COUNTS = (3, 4, 5, 6, 7, 8)
+# The numbers drawn (uniform in each range), mm and rad; the shared model's family widens them by its spread
+# (service.core.family.StructureFamily). A link runs along x after a bend (a) or along a roll's own axis (d).
+BEND_LINK_MM = (3.0, 15.0)
+ROLL_LINK_MM = (1.0, 5.0)
+RANGES = {"link_mm": (min(BEND_LINK_MM[0], ROLL_LINK_MM[0]), max(BEND_LINK_MM[1], ROLL_LINK_MM[1])),
+          "rolling_radius_mm": (2.0, 3.5), "rotational_limit_rad": (0.6, 1.1), "insertion_mm": (15.0, 25.0),
+          "tool_length_mm": (3.0, 10.0)}
 _RIGHT = (0.0, math.pi / 2, -math.pi / 2)
-_TOLERANCE = 1e-9
-
-
-def rest_axes(instrument: Instrument) -> list[str] | None:
-    """What each joint does at rest (``q = 0``): ``insertion``, ``bend`` or ``roll``; ``None`` when the chain is
-    not straight at rest (an origin or the tip off the base's z axis or behind the one before, the tool not
-    along it, an insertion not along it, or a rotation axis neither perpendicular nor parallel to it)."""
-    before, tip = instrument._frames(np.zeros((1, instrument.dof)))
-    origins = np.vstack([before[0, :, :3, 3], tip[0, :3, 3]])
-    if not _forward_on_axis(origins) or tip[0, 2, 2] < 1.0 - _TOLERANCE:
-        return None
-    out = []
-    for j, kind in enumerate(instrument.joint_types):
-        role = _role(kind, before[0, j])
-        if role is None:
-            return None
-        out.append(role)
-    return out
-
-
-def _role(kind: str, frame: np.ndarray) -> str | None:
-    """What a joint of ``kind`` whose frame at rest is ``frame`` ``(4, 4)`` does: ``insertion`` (prismatic, along
-    the instrument's axis), ``bend`` (its axis perpendicular to it), ``roll`` (revolute, along it), else None."""
-    along = abs(float(frame[2, 2]))  # the joint's z axis against the instrument's axis
-    if kind == "prismatic":
-        return "insertion" if along > 1.0 - _TOLERANCE else None
-    if along < _TOLERANCE:
-        return "bend"
-    return "roll" if kind == "revolute" and along > 1.0 - _TOLERANCE else None
-
-
-def _forward_on_axis(origins: np.ndarray) -> bool:
-    """Whether the points ``(n, 3)`` lie on the base's z axis, each at or beyond the one before (no link folds
-    back along the instrument)."""
-    scale = max(1.0, float(np.max(np.abs(origins))))
-    return bool(np.max(np.abs(origins[:, :2])) <= _TOLERANCE * scale
-                and np.all(np.diff(origins[:, 2]) >= -_TOLERANCE * scale))
 
 
 def _options(rng: np.random.Generator, j: int, kind: str, after_bend: bool) -> list[dict[str, object]]:
     """Joint ``j`` of ``kind`` with random lengths and limits, once per choice of its right angles, shuffled."""
-    limit = float(rng.uniform(0.6, 1.1))
+    limit = float(rng.uniform(*RANGES["rotational_limit_rad"]))
     base: dict[str, object] = {"name": f"j{j}_{kind}", "type": kind, "d": 0.0, "lower": -limit, "upper": limit,
-                               "a": float(rng.uniform(3.0, 15.0)) if after_bend else 0.0}
+                               "a": float(rng.uniform(*BEND_LINK_MM)) if after_bend else 0.0}
     if kind == "prismatic":
-        base.update(name="insertion", a=0.0, lower=0.0, upper=float(rng.uniform(15.0, 25.0)))
+        base.update(name="insertion", a=0.0, lower=0.0, upper=float(rng.uniform(*RANGES["insertion_mm"])))
     elif kind == "rolling":
-        base["rolling_radius"] = float(rng.uniform(2.0, 3.5))
+        base["rolling_radius"] = float(rng.uniform(*RANGES["rolling_radius_mm"]))
     offsets = _RIGHT if kind == "rolling" else (None,)
     # a bend's link runs along x (a), a roll's along its own axis (d): a revolute joint may be either
-    lengths = [(base["a"], 0.0), (0.0, float(rng.uniform(1.0, 5.0)))] if kind == "revolute" else [(base["a"], 0.0)]
+    lengths = [(base["a"], 0.0), (0.0, float(rng.uniform(*ROLL_LINK_MM)))] if kind == "revolute" else [(base["a"], 0.0)]
     out = [{**base, "a": a, "d": d, "alpha": alpha, "theta": theta, **({} if off is None else {"theta_off": off})}
            for alpha in _RIGHT for theta in _RIGHT for off in offsets for a, d in lengths]
     return [out[i] for i in rng.permutation(len(out))]
@@ -96,7 +68,7 @@ def _straight_prefix(joints: list[dict[str, object]]) -> bool:
     inst = Instrument(_chain(joints, 0.0, "prefix"))
     before, end = inst._frames(np.zeros((1, inst.dof)))
     origins = np.vstack([before[0, :, :3, 3], end[0, :3, 3]])
-    return _forward_on_axis(origins) and _role(inst.joint_types[-1], before[0, -1]) is not None
+    return forward_on_axis(origins) and role(inst.joint_types[-1], before[0, -1]) is not None
 
 
 def random_structure(rng: np.random.Generator, n_joints: int, name: str | None = None,
@@ -111,7 +83,7 @@ def random_structure(rng: np.random.Generator, n_joints: int, name: str | None =
     """
     if n_joints not in JOINT_COUNTS:
         raise ValueError(f"n_joints: expected one of {JOINT_COUNTS}, got {n_joints!r}")
-    tool = float(rng.uniform(3.0, 10.0))
+    tool = float(rng.uniform(*RANGES["tool_length_mm"]))
     for _ in range(max_draws):
         kinds = ["prismatic"] if rng.random() < 0.7 else []
         kinds += [str(rng.choice(["rolling", "revolute"], p=[0.6, 0.4])) for _ in range(n_joints - len(kinds) - 1)]
@@ -142,3 +114,9 @@ def _search(options: list[list[dict[str, object]]], joints: list[dict[str, objec
             if found is not None:
                 return found
     return None
+
+
+def structure_family(joint_counts: tuple[int, ...], spread: Spread, instrument: InstrumentFamily) -> StructureFamily:
+    """The family a model trained over these structures serves: :data:`RANGES` widened by the family ``spread``
+    around each, and ``instrument`` (the run's own family)."""
+    return StructureFamily.of_pool(joint_counts, RANGES, spread, instrument)

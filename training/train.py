@@ -21,11 +21,12 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
-from stable_baselines3.common.logger import configure
+from stable_baselines3.common.logger import CSVOutputFormat, Logger, configure
 from tqdm import tqdm
 
 from training.config import TrainConfig
 from training.env import BatchedIKEnv
+from training.shared import JointsPolicy, StructureVecEnv
 
 
 class NoCheckpoint(FileNotFoundError):
@@ -125,10 +126,34 @@ def save_checkpoint(model: BaseAlgorithm, folder: Path, state: CurriculumState) 
     stem = folder / f"step_{model.num_timesteps:010d}"
     model.save(stem.with_suffix(".zip"))
     env = model.get_env()
-    assert isinstance(env, BatchedIKEnv)
-    extra = {"curriculum": state, "rngs": [r.bit_generator.state for r in env.batch.rngs]}
+    assert isinstance(env, BatchedIKEnv | StructureVecEnv)
+    extra = {"curriculum": state, "rngs": [r.bit_generator.state for r in env_generators(env)]}
     stem.with_suffix(".state.pkl").write_bytes(pickle.dumps(extra))
     return stem.with_suffix(".zip")
+
+
+def env_generators(env: BatchedIKEnv | StructureVecEnv) -> list[np.random.Generator]:
+    """The generators a run's environment draws from: checkpointed, and restored on resume (a structure run's
+    own, which then draws its groups afresh)."""
+    return env.rngs if isinstance(env, StructureVecEnv) else env.batch.rngs
+
+
+def continue_csv(logger: Logger, previous: str) -> None:
+    """A resumed run's ``progress.csv`` goes on from the rows written before the interruption: they are written back
+    first, and the writer takes their columns (it adds a column the resumed run logs anew, as it always does)."""
+    lines = previous.splitlines()
+    if not lines:
+        return
+    for fmt in logger.output_formats:
+        if isinstance(fmt, CSVOutputFormat):
+            fmt.file.write("\n".join(lines) + "\n")
+            fmt.file.flush()
+            fmt.keys = lines[0].split(fmt.separator)
+
+
+def make_env(config: TrainConfig) -> BatchedIKEnv | StructureVecEnv:
+    """The run's environment: over many structures when the config names joint counts, else its family."""
+    return StructureVecEnv(config) if config.structures.joint_counts else BatchedIKEnv(config)
 
 
 def latest_checkpoint(folder: Path) -> Path | None:
@@ -136,9 +161,17 @@ def latest_checkpoint(folder: Path) -> Path | None:
     return found[-1] if found else None
 
 
-def make_model(config: TrainConfig, env: BatchedIKEnv, run_dir: Path) -> PPO:
+def make_model(config: TrainConfig, env: BatchedIKEnv | StructureVecEnv, run_dir: Path) -> PPO:
     p = config.ppo
     activation = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[p.activation]
+    if p.network in ("joints", "joints_local"):
+        return PPO(
+            JointsPolicy, env, learning_rate=p.learning_rate, n_steps=p.n_steps, batch_size=p.batch_size,
+            n_epochs=p.n_epochs, gamma=p.gamma, gae_lambda=p.gae_lambda, clip_range=p.clip_range,
+            ent_coef=p.ent_coef, vf_coef=p.vf_coef, max_grad_norm=p.max_grad_norm, seed=config.seed, device="cpu",
+            verbose=0, policy_kwargs={"width": p.net_arch[0], "pool": p.network == "joints",
+                                                 "log_std_init": p.log_std_init},
+        )
     return PPO(
         "MlpPolicy", env, learning_rate=p.learning_rate, n_steps=p.n_steps, batch_size=p.batch_size,
         n_epochs=p.n_epochs, gamma=p.gamma, gae_lambda=p.gae_lambda, clip_range=p.clip_range, ent_coef=p.ent_coef,
@@ -161,19 +194,23 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
     config = config.with_description_inline()  # the run folder says which instrument, whatever file named it
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
-    env = BatchedIKEnv(config)
+    env = make_env(config)
     state = CurriculumState()
     if checkpoint is not None:
         model = PPO.load(checkpoint, env=env, device="cpu")
         extra = pickle.loads(checkpoint.with_suffix("").with_suffix(".state.pkl").read_bytes())
         state = extra["curriculum"]
         env.reset()
-        for rng, rng_state in zip(env.batch.rngs, extra["rngs"], strict=True):
+        for rng, rng_state in zip(env_generators(env), extra["rngs"], strict=False):
             rng.bit_generator.state = rng_state
         tqdm.write(f"resuming {checkpoint.name} at {model.num_timesteps} steps, curriculum level {state.level}")
     else:
         model = make_model(config, env, run_dir)
-    model.set_logger(configure(str(run_dir), ["csv", "tensorboard"]))
+    csv_path = run_dir / "progress.csv"
+    previous = csv_path.read_text() if checkpoint is not None and csv_path.exists() else ""
+    logger = configure(str(run_dir), ["csv", "tensorboard"])  # SB3's CSV writer starts progress.csv afresh
+    continue_csv(logger, previous)
+    model.set_logger(logger)
     done_steps = model.num_timesteps
     remaining = max(config.total_timesteps - done_steps, 0)
     curriculum = CurriculumCallback(config, state)

@@ -13,6 +13,7 @@ stays 0. A spread of zeros is the nominal instrument alone.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from dataclasses import asdict, dataclass, replace
@@ -21,6 +22,8 @@ from typing import Any
 import numpy as np
 
 from service.core.description import InstrumentDescription, Joint, parse_description
+from service.core.kinematics import Instrument
+from service.core.structure import rest_axes
 
 FAMILY_VERSION = "endo-ik-family/1"
 LENGTHS = ("a", "d", "rolling_radius")  # per joint, mm; and the tool_length
@@ -84,8 +87,28 @@ def parameters(description: InstrumentDescription) -> dict[str, float]:
     return out
 
 
+def _in_range(value: float, lo: float, hi: float) -> bool:
+    """``lo <= value <= hi`` with the slack of a value written back from JSON at the edge of its range."""
+    slack = _SLACK * max(1.0, abs(lo), abs(hi))
+    return lo - slack <= value <= hi + slack
+
+
+class _Membership:
+    """What both kinds of family answer from their :meth:`check`."""
+
+    def check(self, description: InstrumentDescription) -> None:
+        raise NotImplementedError
+
+    def contains(self, description: InstrumentDescription) -> bool:
+        try:
+            self.check(description)
+        except FamilyError:
+            return False
+        return True
+
+
 @dataclass(frozen=True)
-class InstrumentFamily:
+class InstrumentFamily(_Membership):
     """The instruments a model serves: ``structure`` and a closed range ``[low, high]`` per parameter.
 
     :param nominal: the description the family is built around (what training names).
@@ -137,18 +160,10 @@ class InstrumentFamily:
                               f"({', '.join(self.structure)}), the description has {description.dof} ({got})")
         for name, value in parameters(description).items():
             lo, hi = self.ranges[name]
-            slack = _SLACK * max(1.0, abs(lo), abs(hi))
-            if not lo - slack <= value <= hi + slack:
+            if not _in_range(value, lo, hi):
                 unit = _unit(name, self.structure)
                 span = f"{lo:.6g}" if lo == hi else f"[{lo:.6g}, {hi:.6g}]"
                 raise FamilyError(name, f"{name} = {value:.6g} {unit} is outside the model's range {span} {unit}")
-
-    def contains(self, description: InstrumentDescription) -> bool:
-        try:
-            self.check(description)
-        except FamilyError:
-            return False
-        return True
 
     def sample(self, rng: np.random.Generator) -> InstrumentDescription:
         """One instrument of the family: every parameter uniform in its range, independently."""
@@ -182,3 +197,117 @@ class InstrumentFamily:
         if missing:
             raise ValueError(f"family: no range for {sorted(missing)}")
         return cls(nominal, ranges, Spread(**raw.get("spread", {})))
+
+
+STRUCTURES_KIND = "structures"
+STRAIGHT_SLACK = 0.2  # how far from straight at rest a member may be: a θ spread of 0.02 rad a joint, over 8 joints
+
+
+@dataclass(frozen=True)
+class StructureFamily(_Membership):
+    """The instruments a model shared across joints serves: any chain of ``joint_counts`` joints of the three
+    types that is an instrument's (straight at rest, each axis a bend or a roll, no two rolls in a row:
+    :func:`service.core.structure.rest_axes`), its numbers inside ``ranges``; and every member of ``instrument``
+    (the run's own family, Table I's).
+
+    :param joint_counts: the fewest and the most joints, ``(3, 8)``.
+    :param ranges: ``link_mm`` (every ``a`` and ``d``), ``rolling_radius_mm``, ``rotational_limit_rad`` (the
+        size of each rotational limit, either side), ``insertion_mm`` (a prismatic joint's upper limit, its lower
+        0), ``tool_length_mm``: ``(low, high)`` each.
+    :param instrument: the family trained beside the structures; its nominal is the model's :attr:`nominal`.
+    """
+
+    joint_counts: tuple[int, int]
+    ranges: dict[str, tuple[float, float]]
+    instrument: InstrumentFamily
+
+    @property
+    def nominal(self) -> InstrumentDescription:
+        return self.instrument.nominal
+
+    @classmethod
+    def of_pool(cls, joint_counts: tuple[int, ...], ranges: dict[str, tuple[float, float]], spread: Spread,
+                instrument: InstrumentFamily) -> StructureFamily:
+        """The family of random structures drawn with ``ranges`` (``training/structures.py``'s), each with the family
+        ``spread`` around it (lengths and limits scaled by ``1 ± spread``), and ``instrument``."""
+        widened = {}
+        for name, (lo, hi) in ranges.items():
+            s = spread.limits if name == "rotational_limit_rad" else spread.lengths
+            widened[name] = (0.0 if lo == 0.0 else lo * (1 - s), hi * (1 + s))
+        return cls((min(joint_counts), max(joint_counts)), widened, instrument)
+
+    def rows(self) -> list[tuple[str, float, float, str]]:
+        """``(parameter, low, high, unit)``, for people."""
+        lo, hi = self.joint_counts
+        return [("joints", float(lo), float(hi), "count"),
+                *((name, *self.ranges[name], name.rsplit("_", 1)[-1]) for name in sorted(self.ranges))]
+
+    def check(self, description: InstrumentDescription) -> None:
+        """Pass when ``description`` is in the family (the instrument family's member, or a chain inside the ranges).
+
+        :raises FamilyError: naming what is outside (``structure``, or the parameter and its range).
+        """
+        if self.instrument.contains(description):
+            return
+        lo, hi = self.joint_counts
+        if not lo <= description.dof <= hi:
+            raise FamilyError("structure", f"structure: the model serves chains of {lo} to {hi} joints, the "
+                              f"description has {description.dof}")
+        axes = rest_axes(Instrument(description), STRAIGHT_SLACK)
+        if axes is None:
+            raise FamilyError("structure", "structure: the model serves chains straight at rest (every joint on the "
+                              "instrument's axis at q = 0, each axis a bend or a roll); this one is not")
+        if any(a == b == "roll" for a, b in itertools.pairwise(axes)):
+            raise FamilyError("structure", "structure: two rolls in a row (one degree of freedom twice)")
+        for i, j in enumerate(description.joints):
+            values = [(f"joints[{i}].a", "link_mm", j.a), (f"joints[{i}].d", "link_mm", j.d)]
+            if j.type == "rolling":
+                values.append((f"joints[{i}].rolling_radius", "rolling_radius_mm", j.rolling_radius))
+            if j.type == "prismatic":
+                values.append((f"joints[{i}].upper", "insertion_mm", j.upper))
+                if j.lower != 0.0:
+                    raise FamilyError(f"joints[{i}].lower", f"joints[{i}].lower = {j.lower:.6g} mm: the model serves "
+                                      "insertions from 0")
+            else:
+                values += [(f"joints[{i}].lower", "rotational_limit_rad", -j.lower),
+                           (f"joints[{i}].upper", "rotational_limit_rad", j.upper)]
+            for parameter, name, value in values:
+                self._within(parameter, name, float(value), allow_zero=name == "link_mm")
+        self._within("tool_length", "tool_length_mm", float(description.tool_length), allow_zero=False)
+
+    def _within(self, parameter: str, name: str, value: float, allow_zero: bool) -> None:
+        lo, hi = self.ranges[name]
+        if not (_in_range(value, lo, hi) or (allow_zero and value == 0.0)):
+            unit = name.rsplit("_", 1)[-1]
+            what = (f"{parameter} = {-value:.6g} {unit}: its size {value:.6g} {unit}" if parameter.endswith(".lower")
+                    and name == "rotational_limit_rad" else f"{parameter} = {value:.6g} {unit}")
+            raise FamilyError(parameter, f"{what} is outside the model's range [{lo:.6g}, {hi:.6g}] {unit}")
+
+    def to_json(self) -> str:
+        return json.dumps({"version": FAMILY_VERSION, "kind": STRUCTURES_KIND, "joint_counts": list(self.joint_counts),
+                           "ranges": {k: list(v) for k, v in self.ranges.items()},
+                           "instrument": json.loads(self.instrument.to_json())}, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> StructureFamily:
+        raw: dict[str, Any] = json.loads(text)
+        if raw.get("version") != FAMILY_VERSION or raw.get("kind") != STRUCTURES_KIND:
+            raise ValueError(f"family: expected {FAMILY_VERSION!r} of kind {STRUCTURES_KIND!r}")
+        lo, hi = (int(v) for v in raw["joint_counts"])
+        ranges = {k: (float(v[0]), float(v[1])) for k, v in raw["ranges"].items()}
+        names = {"link_mm", "rolling_radius_mm", "rotational_limit_rad", "insertion_mm", "tool_length_mm"}
+        missing = names - set(ranges)
+        if missing:
+            raise ValueError(f"family: no range for {sorted(missing)}")
+        return cls((lo, hi), ranges, InstrumentFamily.from_json(json.dumps(raw["instrument"])))
+
+
+Family = InstrumentFamily | StructureFamily
+
+
+def family_from_json(text: str) -> Family:
+    """The family a model's metadata names: of one structure (:class:`InstrumentFamily`) or of many
+    (:class:`StructureFamily`)."""
+    if json.loads(text).get("kind") == STRUCTURES_KIND:
+        return StructureFamily.from_json(text)
+    return InstrumentFamily.from_json(text)

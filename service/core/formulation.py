@@ -63,6 +63,38 @@ entries and everything after it moves along; the descent direction takes ``J``: 
 
     A policy that copies it takes a Newton step; the same kernel computes it for both paths.
 
+``joints`` (``12 + 14·J`` floats: one model for any chain; the shared model's)
+    ====== ================================================ =====================
+    index  value                                            range
+    ====== ================================================ =====================
+    0-2    unit direction of the position error             [-1, 1]
+    3      log10(position error / 1 mm) / 3                 ≈ [-3, 0.6]
+    4-6    unit direction of the orientation error          [-1, 1]
+    7      log10(orientation error / 1°) / 3                ≈ [-3, 0.8]
+    8      on goal now (1.0 or 0.0)                         {0, 1}
+    9-10   log10 of the tolerance shown (mm, °) / 3         current tolerance
+    11     as ``descent``'s last float                      ≈ [-3, 1]
+    ====== ================================================ =====================
+
+    then, for each joint ``j`` base to tip, 14 floats at ``12 + 14·j``:
+
+    ====== ================================================ =====================
+    +0     present: 1.0 (a training batch pads a shorter    {0, 1}
+           chain with joints of all zeros)
+    +1     q mapped linearly from [lower, upper] to [-1, 1] [-1, 1]
+    +2     its component of the ``descent`` direction       [-1, 1]
+    +3     its Newton action / 4                            [-1, 1]
+    +4-6   its type: prismatic, rolling, revolute (one-hot) {0, 1}
+    +7-9   the tip's linear motion per full action of the   mm / 10
+           joint (Jacobian column × ε), base frame
+    +10-12 the tip's rotation per full action, base frame   rad
+    +13    its place along the chain, ``j / (J − 1)``       [0, 1]
+    ====== ================================================ =====================
+
+    Every float is of one joint or of the error, none of a joint's index: a network that reads each joint's
+    block with the same weights serves any number of joints in any order (``training/shared.py``). The step
+    is the residual one (``newton_residual``): the model corrects each joint's Newton action.
+
 The step: ``q ← clamp(q + clip(a, -1, 1)·ε·s·g)`` (with ``newton_residual``, ``clip(clip(a, -1, 1) + a_N,
 -1, 1)`` in place of ``clip(a, -1, 1)``: the policy corrects the Newton action it observes) with ``ε`` the
 per-joint step size (``step_size_rad`` for rotational joints, ``trans_step_size_mm`` for the prismatic one)
@@ -91,12 +123,18 @@ from service.core import libm
 from service.core.goals import Goal
 from service.core.instrument_batch import InstrumentBatch, kernel_chains
 from service.core.kernels import (
+    JOINT_FEATURES,
+    JOINT_GLOBALS,
+    NEWTON_DAMPING,
     OBS_DESCENT,
+    OBS_JOINTS,
     OBS_NEWTON,
     OBS_PAPER,
     OBS_SCALED,
+    P_ACTIVE,
     P_ADAPTIVE,
     P_CANCELLATION,
+    P_DAMPING,
     P_GAIN,
     P_GAIN_MIN,
     P_GOAL,
@@ -119,10 +157,10 @@ from service.core.kernels import (
     T_SIZE,
 )
 from service.core.kinematics import Array, Instrument, pose_error
-from service.core.loop_kernels import descent_batch
+from service.core.loop_kernels import descent_batch, joints_observation_batch
 
 FORMULATION_VERSION = "endo-ik-formulation/1"
-ObservationKind = Literal["paper", "scaled", "descent", "newton"]
+ObservationKind = Literal["paper", "scaled", "descent", "newton", "joints"]
 PolicyGoal = Literal["pose", "position"]  # what a policy is trained to meet (Formulation.goal)
 POLICY_GOALS: tuple[PolicyGoal, ...] = ("pose", "position")
 # the request goals each serves: position priority is the position policy, then the orientation at that position
@@ -133,13 +171,15 @@ Kinematics = Instrument | InstrumentBatch  # one instrument, or one per row (the
 
 def _observation_width(kind: str, dof: int) -> int:
     """``J + 8`` (paper), ``J + 11`` (scaled), ``2·J + 12`` (descent: ``scaled``, then ``J + 1`` descent features),
-    ``3·J + 12`` (newton: ``descent``, then the ``J`` floats of the Newton action)."""
-    return {"paper": dof + 8, "scaled": dof + 11, "descent": 2 * dof + 12, "newton": 3 * dof + 12}[kind]
+    ``3·J + 12`` (newton: ``descent``, then the ``J`` floats of the Newton action), ``JOINT_GLOBALS + J·JOINT_FEATURES``
+    (joints: what every joint shares, then each joint's own)."""
+    return {"paper": dof + 8, "scaled": dof + 11, "descent": 2 * dof + 12, "newton": 3 * dof + 12,
+            "joints": JOINT_GLOBALS + dof * JOINT_FEATURES}[kind]
 
 
-OBSERVATION_KINDS = ("paper", "scaled", "descent", "newton")
+OBSERVATION_KINDS = ("paper", "scaled", "descent", "newton", "joints")
 OBSERVATION_CODE = {"paper": OBS_PAPER, "scaled": OBS_SCALED, "descent": OBS_DESCENT,
-                    "newton": OBS_NEWTON}  # the kernels' kind
+                    "newton": OBS_NEWTON, "joints": OBS_JOINTS}  # the kernels' kind
 _LOG_FLOOR = 1e-9  # below any error the float64 kinematics resolves, keeps log10 finite
 
 
@@ -178,6 +218,17 @@ class Formulation:
         best effort (0: it runs to ``max_steps``). The solvers' loops only: a training episode runs to
         ``max_steps`` (what the policy learns is unchanged; the stop saves the steps of a best effort that
         would not have improved).
+    :param restarts: a pose solve that ends as a best effort runs the loop again from up to this many other starts
+        (fixed for the instrument, :func:`restart_starts`), and answers with the first that reaches, or else the
+        best of all, its path a bounded move from the request's start to that attempt's start, then the attempt
+        (0: none). The solvers' loops only, like ``stall_steps``: a local solver's answer from a start in another
+        basin of a chain with many solutions (measured in docs/results/shared_model).
+    :param newton_active_set: the Newton action leaves out a joint at a limit that the error pushes outward (its
+        action 0, the others solved without it): on chains whose joints often sit at a limit, the free joints
+        then take a step that the clamp does not undo (the shared model's; measured in
+        docs/results/structures).
+    :param newton_damping: the Newton action's damping ``λ`` (mm), ``None``: ``NEWTON_DAMPING`` (1e-3, the
+        shipped pose model's).
     :param goal: what the policy is trained to meet: ``pose`` (position and orientation) or ``position``
         (the position alone: the orientation error is not measured, so neither the observation, the step
         scale, the reach check nor the best-effort pick sees it; :func:`measure`). A ``position`` model
@@ -204,6 +255,9 @@ class Formulation:
     command_trans_step_mm: float | None = None
     newton_residual: bool = False
     stall_steps: int = 0
+    newton_active_set: bool = False
+    newton_damping: float | None = None
+    restarts: int = 0
 
     def __post_init__(self) -> None:
         if self.goal not in POLICY_GOALS:
@@ -219,6 +273,8 @@ class Formulation:
             raise ValueError(f"on_goal_num and max_steps: expected >= 1, got {self.on_goal_num}, {self.max_steps}")
         if not (isinstance(self.stall_steps, int) and self.stall_steps >= 0):
             raise ValueError(f"stall_steps: expected an integer >= 0 (0: off), got {self.stall_steps!r}")
+        if not (isinstance(self.restarts, int) and self.restarts >= 0):
+            raise ValueError(f"restarts: expected an integer >= 0 (0: none), got {self.restarts!r}")
         if not (np.isfinite(self.best_effort_norm) and self.best_effort_norm >= 1.0):
             raise ValueError(f"best_effort_norm: expected a finite number >= 1, got {self.best_effort_norm!r}")
         w = self.best_effort_mm_per_deg
@@ -228,11 +284,17 @@ class Formulation:
         if c is not None:
             if not (np.isfinite(c) and c > 0):
                 raise ValueError(f"cancellation_scale: expected a positive finite number or null, got {c!r}")
-            if self.observation not in ("descent", "newton") or w is None:
-                raise ValueError("cancellation_scale: needs observation 'descent' or 'newton' and "
+            if self.observation not in ("descent", "newton", "joints") or w is None:
+                raise ValueError("cancellation_scale: needs observation 'descent', 'newton' or 'joints' and "
                                  "best_effort_mm_per_deg")
-        if self.newton_residual and self.observation != "newton":
-            raise ValueError("newton_residual: needs observation 'newton'")
+        if self.newton_residual and self.observation not in ("newton", "joints"):
+            raise ValueError("newton_residual: needs observation 'newton' or 'joints'")
+        if self.observation == "joints" and (self.gain_action or not self.newton_residual):
+            raise ValueError("observation 'joints': one action per joint, a correction to the Newton action "
+                             "(newton_residual true, gain_action false)")
+        d = self.newton_damping
+        if d is not None and not (isinstance(d, int | float) and np.isfinite(d) and d > 0):
+            raise ValueError(f"newton_damping: expected a positive finite number or null, got {d!r}")
         for name in ("command_step_rad", "command_trans_step_mm"):
             value = getattr(self, name)
             if value is not None and not (np.isfinite(value) and value > 0):
@@ -251,8 +313,10 @@ class Formulation:
 
     def to_json(self) -> str:
         fields_ = asdict(self)
-        if self.goal == "pose":  # the default, left out: a pose model's formulation reads as it did before goals
-            del fields_["goal"]
+        # at their defaults, left out: a model's formulation reads as it did before they existed
+        for name in ("goal", "newton_active_set", "newton_damping", "restarts"):
+            if fields_[name] == getattr(Formulation, name):
+                del fields_[name]
         return json.dumps({"version": FORMULATION_VERSION, **fields_}, sort_keys=True)
 
     @property
@@ -279,6 +343,15 @@ def step_sizes(formulation: Formulation, instrument: Kinematics) -> Array:
         formulation.trans_step_size_mm if kind == "prismatic" else formulation.step_size_rad
         for kind in instrument.joint_types
     ])
+
+
+RESTART_SEED = 0  # the restarts' starts: the same for every request (a solve is a function of its request)
+
+
+def restart_starts(formulation: Formulation, instrument: Instrument) -> Array:
+    """The starts a best effort's restarts run from, ``(restarts, J)``: uniform inside the limits, drawn from
+    ``RESTART_SEED``, the same for every request to the instrument."""
+    return instrument.random_q(np.random.default_rng(RESTART_SEED), formulation.restarts)
 
 
 def command_steps(formulation: Formulation, instrument: Kinematics) -> Array:
@@ -310,6 +383,8 @@ def step_params(formulation: Formulation, instrument: Kinematics) -> Array:
     params[P_GOAL] = GOAL_CODE[f.goal]
     params[P_RESIDUAL] = float(f.newton_residual)
     params[P_STALL] = float(f.stall_steps)
+    params[P_ACTIVE] = float(f.newton_active_set)
+    params[P_DAMPING] = NEWTON_DAMPING if f.newton_damping is None else f.newton_damping
     params[P_STEP:] = step_sizes(f, instrument)
     return params
 
@@ -382,6 +457,17 @@ def observe(
     if formulation.observation == "paper":
         obs = np.concatenate([q, m.error[:, :3], m.position_mm[:, None], m.error[:, 3:], on_goal[:, None]], axis=1)
         return obs.astype(np.float32)
+    if formulation.observation == "joints":  # the loop's own kernel, row by row
+        s_p, s_r = error_scales(formulation, tol_p, tol_r)
+        n = q.shape[0]
+        return joints_observation_batch(
+            np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(m.error, dtype=np.float64),
+            np.ascontiguousarray(m.position_mm, dtype=np.float64),
+            np.ascontiguousarray(m.orientation_deg, dtype=np.float64), np.ascontiguousarray(on_goal > 0.5),
+            np.ascontiguousarray(tol_p, dtype=np.float64), np.ascontiguousarray(tol_r, dtype=np.float64),
+            kernel_chains(instrument), step_params(formulation, instrument),
+            np.ascontiguousarray(np.broadcast_to(s_p, (n,)), dtype=np.float64),
+            np.ascontiguousarray(np.broadcast_to(s_r, (n,)), dtype=np.float64))
     parts = [_scaled_observation(instrument, q, m, on_goal, tol_p, tol_r)]
     if formulation.observation in ("descent", "newton"):
         s_p, s_r = error_scales(formulation, tol_p, tol_r)

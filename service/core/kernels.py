@@ -43,7 +43,11 @@ C_TOOL = 23  # the tool length along the last z, mm, the same in every column
 C_ROWS = 24
 
 # The observation kinds (service.core.formulation's module docstring has their layouts).
-OBS_PAPER, OBS_SCALED, OBS_DESCENT, OBS_NEWTON = 0, 1, 2, 3
+OBS_PAPER, OBS_SCALED, OBS_DESCENT, OBS_NEWTON, OBS_JOINTS = 0, 1, 2, 3, 4
+# The joints observation (formulation's module docstring): JOINT_GLOBALS floats shared by every joint, then
+# JOINT_FEATURES per joint; its Jacobian columns in units of JOINT_LEVER_MM per full action (the lever's part).
+JOINT_GLOBALS, JOINT_FEATURES = 12, 14
+JOINT_LEVER_MM = 10.0
 # The newton observation's Gauss-Newton step (formulation's module docstring): DLS's weighting, a small damping,
 # and the action it asks for clipped to this many full steps.
 NEWTON_MM_PER_RAD = 10.0
@@ -63,7 +67,9 @@ P_OBSERVATION = 8  # OBS_PAPER, OBS_SCALED or OBS_DESCENT
 P_GOAL = 9  # formulation.goal: 0.0 pose, 1.0 position (the orientation rows of the error not measured)
 P_RESIDUAL = 10  # newton_residual, 1.0 or 0.0: the Newton action is added to the policy's
 P_STALL = 11  # stall_steps: a solve stops when its best is this many steps old (0.0: off)
-P_STEP = 12  # P_STEP + j: joint j's largest step (mm or rad), formulation.step_sizes
+P_ACTIVE = 12  # newton_active_set, 1.0 or 0.0: a joint at a limit that the error pushes outward: out of the Newton step
+P_DAMPING = 13  # the Newton step's damping λ (newton_damping, else NEWTON_DAMPING)
+P_STEP = 14  # P_STEP + j: joint j's largest step (mm or rad), formulation.step_sizes
 
 # The tolerances of one request (formulation.tolerance_array), T_SIZE floats.
 T_REACH_MM = 0  # the reach tolerance: when the loop stops and whether the result is reached

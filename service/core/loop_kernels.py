@@ -15,16 +15,23 @@ from numba import njit
 
 from service.core.kernels import (
     C_LOWER,
+    C_PRISMATIC,
+    C_TWO_R,
     C_UPPER,
     F32,
+    JOINT_FEATURES,
+    JOINT_GLOBALS,
+    JOINT_LEVER_MM,
     NEWTON_CLIP,
-    NEWTON_DAMPING,
     NEWTON_MM_PER_RAD,
     OBS_DESCENT,
+    OBS_JOINTS,
     OBS_NEWTON,
     OBS_PAPER,
+    P_ACTIVE,
     P_ADAPTIVE,
     P_CANCELLATION,
+    P_DAMPING,
     P_GAIN,
     P_GAIN_MIN,
     P_GOAL,
@@ -67,9 +74,13 @@ from service.core.kinematics import Array
 def _observe(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: bool, tol_p: float, tol_r: float,
              chain: Array, kind: int, desc: Array, obs: F32) -> None:
     """The observation of ``kind`` (``OBS_*``, layouts in service.core.formulation) into ``obs`` (1, width)
-    float32; ``desc`` (2·J + 2,) is :func:`_descent_of`'s: the descent features (``OBS_DESCENT``, ``OBS_NEWTON``),
-    σ, then the Newton action (``OBS_NEWTON``)."""
+    float32; ``desc`` (8·J + 2,) is :func:`_descent_of`'s: the descent features (``OBS_DESCENT``, ``OBS_NEWTON``,
+    ``OBS_JOINTS``), σ, the Newton action (``OBS_NEWTON``, ``OBS_JOINTS``), then the Jacobian's columns
+    (``OBS_JOINTS``, :func:`_columns`)."""
     dof = q.shape[0]
+    if kind == OBS_JOINTS:
+        _observe_joints(q, e, pos_mm, rot_deg, on_goal, tol_p, tol_r, chain, desc, obs)
+        return
     if kind == OBS_PAPER:  # q, position error, its norm, rotation vector, on goal
         for j in range(dof):
             obs[0, j] = q[j]
@@ -99,6 +110,54 @@ def _observe(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: bool, t
     if kind == OBS_NEWTON:
         for j in range(dof):
             obs[0, 2 * dof + 12 + j] = desc[dof + 2 + j]
+
+
+@njit(cache=True, fastmath=False)
+def _observe_joints(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: bool, tol_p: float, tol_r: float,
+                    chain: Array, desc: Array, obs: F32) -> None:
+    """The ``joints`` observation into ``obs`` (1, JOINT_GLOBALS + J·JOINT_FEATURES): what every joint shares (the
+    error's direction and size, the tolerance, the descent's size), then each joint's own (layouts in
+    service.core.formulation's module docstring)."""
+    dof = q.shape[0]
+    floor = 1e-9
+    pn = max(pos_mm, floor)
+    rn = max(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]), floor)
+    for i in range(3):
+        obs[0, i] = e[i] / pn
+        obs[0, 4 + i] = e[3 + i] / rn
+    obs[0, 3] = math.log10(pn) / 3.0
+    obs[0, 7] = math.log10(max(rot_deg, floor)) / 3.0
+    obs[0, 8] = 1.0 if on_goal else 0.0
+    obs[0, 9] = math.log10(tol_p) / 3.0
+    obs[0, 10] = math.log10(tol_r) / 3.0
+    obs[0, 11] = desc[dof]
+    for j in range(dof):
+        base = JOINT_GLOBALS + j * JOINT_FEATURES
+        lower = chain[C_LOWER, j]
+        obs[0, base] = 1.0  # present (a padded joint in a training batch is all zeros)
+        obs[0, base + 1] = 2.0 * (q[j] - lower) / (chain[C_UPPER, j] - lower) - 1.0
+        obs[0, base + 2] = desc[j]
+        obs[0, base + 3] = desc[dof + 2 + j] / NEWTON_CLIP
+        prismatic = chain[C_PRISMATIC, j] > 0.5
+        rolling = chain[C_TWO_R, j] > 0.0
+        obs[0, base + 4] = 1.0 if prismatic else 0.0
+        obs[0, base + 5] = 1.0 if rolling else 0.0
+        obs[0, base + 6] = 0.0 if prismatic or rolling else 1.0
+        for i in range(6):
+            obs[0, base + 7 + i] = desc[2 * dof + 2 + 6 * j + i]
+        obs[0, base + 13] = j / (dof - 1.0) if dof > 1 else 0.0
+
+
+@njit(cache=True, fastmath=False)
+def _columns(J: Array, params: Array, out: Array) -> None:
+    """The Jacobian's columns as the ``joints`` observation shows them, into ``out`` (6·J,): joint ``j``'s tip
+    motion per full action ``J[:, j]·ε_j``, the linear part in ``JOINT_LEVER_MM`` (mm), the angular in rad."""
+    dof = J.shape[1]
+    for j in range(dof):
+        eps = params[P_STEP + j]
+        for i in range(3):
+            out[6 * j + i] = J[i, j] * eps / JOINT_LEVER_MM
+            out[6 * j + 3 + i] = J[3 + i, j] * eps
 
 
 @njit(cache=True, fastmath=False)
@@ -153,22 +212,31 @@ def step_scale_at(pos: float, rot: float, params: Array) -> float:
 
 
 @njit(cache=True, fastmath=False)
-def _newton(e: Array, J: Array, params: Array, out: Array) -> None:
+def _newton(q: Array, e: Array, J: Array, chain: Array, params: Array, out: Array) -> None:
     """The ``newton`` observation's J floats into ``out[:J]``: the damped Gauss-Newton step
     ``Δq = (JᵀWJ + λ²I)⁻¹JᵀWe`` (``W``: DLS's weighting, ``NEWTON_MM_PER_RAD``; the rotation rows weigh 0 for a
-    position policy) as the action that would take it, ``Δq / (ε·s)`` (``s`` the adaptive step's fraction now),
-    clipped to ``±NEWTON_CLIP``."""
+    position policy; ``λ`` the formulation's, ``P_DAMPING``) as the action that would take it, ``Δq / (ε·s)``
+    (``s`` the adaptive step's fraction now), clipped to ``±NEWTON_CLIP``. With ``P_ACTIVE``, a joint at a limit
+    that ``JᵀWe`` pushes outward is left out of the solve (its column 0, its action 0): the free joints take the
+    step alone instead of planning on a motion the clamp will refuse."""
     dof = J.shape[1]
     w = 0.0 if params[P_GOAL] == 1.0 else NEWTON_MM_PER_RAD * NEWTON_MM_PER_RAD
+    damping = params[P_DAMPING]
     A = np.empty((dof, dof))
     b = np.empty(dof)
+    free = np.ones(dof)
     for i in range(dof):
         b[i] = J[0, i] * e[0] + J[1, i] * e[1] + J[2, i] * e[2] + w * (J[3, i] * e[3] + J[4, i] * e[4]
                                                                     + J[5, i] * e[5])
+        if params[P_ACTIVE] > 0.5 and ((q[i] <= chain[C_LOWER, i] and b[i] < 0.0)
+                                       or (q[i] >= chain[C_UPPER, i] and b[i] > 0.0)):
+            free[i] = 0.0
+    for i in range(dof):
+        b[i] = b[i] * free[i]
         for k in range(dof):
-            A[i, k] = J[0, i] * J[0, k] + J[1, i] * J[1, k] + J[2, i] * J[2, k] + w * (
-                J[3, i] * J[3, k] + J[4, i] * J[4, k] + J[5, i] * J[5, k])
-        A[i, i] += NEWTON_DAMPING * NEWTON_DAMPING
+            A[i, k] = free[i] * free[k] * (J[0, i] * J[0, k] + J[1, i] * J[1, k] + J[2, i] * J[2, k] + w * (
+                J[3, i] * J[3, k] + J[4, i] * J[4, k] + J[5, i] * J[5, k]))
+        A[i, i] += damping * damping
     if not _cholesky_solve(A, b):  # a non-finite error or Jacobian: no Newton action
         for j in range(dof):
             out[j] = 0.0
@@ -219,10 +287,11 @@ def _cholesky_solve(A: Array, b: Array) -> bool:
 def descent_batch(Q: Array, E: Array, chains: Array, params: Array, s_p: Array, s_r: Array) -> Array:
     """:func:`_descent` of each row of ``Q`` ``(N, J)`` with its pose error ``E`` ``(N, 6)`` and the error
     scales ``s_p``, ``s_r`` ``(N,)`` (mm, deg): ``(N, J + 2)``; row ``r`` on instrument ``chains[r]``
-    (``chains`` ``(N, C_ROWS, J)``, or ``(1, C_ROWS, J)`` for all rows); with a ``newton`` observation
-    ``(N, 2·J + 2)``, the Newton action (:func:`_newton`) last."""
+    (``chains`` ``(N, C_ROWS, J)``, or ``(1, C_ROWS, J)`` for all rows); with a ``newton`` or ``joints``
+    observation ``(N, 2·J + 2)``, the Newton action (:func:`_newton`) last."""
     n, dof = Q.shape
-    newton = params[P_OBSERVATION] == OBS_NEWTON
+    kind = params[P_OBSERVATION]
+    newton = kind == OBS_NEWTON or kind == OBS_JOINTS
     out = np.empty((n, 2 * dof + 2 if newton else dof + 2))
     tip = np.empty((4, 4))
     frames = np.empty((dof, 4, 4))
@@ -233,26 +302,56 @@ def descent_batch(Q: Array, E: Array, chains: Array, params: Array, s_p: Array, 
         J = jacobian(q, tip, frames, chain)
         _descent(q, E[r], J, chain, params, s_p[r], s_r[r], out[r])
         if newton:
-            _newton(E[r], J, params, out[r, dof + 2:])
+            _newton(q, E[r], J, chain, params, out[r, dof + 2:])
+    return out
+
+
+@njit(cache=True, fastmath=False)
+def joints_observation_batch(Q: Array, E: Array, pos: Array, rot: Array, on_goal: Array, tol_p: Array,
+                             tol_r: Array, chains: Array, params: Array, s_p: Array, s_r: Array) -> F32:
+    """The ``joints`` observation of each row of ``Q`` ``(N, J)`` (its pose error ``E`` ``(N, 6)``, the error
+    norms ``pos``, ``rot`` (mm, deg), the on-goal flags and the tolerances shown, ``(N,)``, the error scales
+    ``s_p``, ``s_r``), ``(N, JOINT_GLOBALS + J·JOINT_FEATURES)`` float32: the loop's own :func:`_observe_joints`
+    on the features :func:`_descent_of` computes, so training and the service see the same numbers."""
+    n, dof = Q.shape
+    out = np.empty((n, JOINT_GLOBALS + dof * JOINT_FEATURES), dtype=np.float32)
+    tip = np.empty((4, 4))
+    frames = np.empty((dof, 4, 4))
+    desc = np.zeros(8 * dof + 2)
+    row = np.empty((1, out.shape[1]), dtype=np.float32)
+    for r in range(n):
+        chain = chains[r if chains.shape[0] > 1 else 0]
+        q = Q[r].copy()
+        e = E[r].copy()
+        fk_frames(q, chain, tip, frames)
+        J = jacobian(q, tip, frames, chain)
+        _descent(q, e, J, chain, params, s_p[r], s_r[r], desc)
+        _newton(q, e, J, chain, params, desc[dof + 2:])
+        _columns(J, params, desc[2 * dof + 2:])
+        _observe_joints(q, e, pos[r], rot[r], on_goal[r], tol_p[r], tol_r[r], chain, desc, row)
+        out[r] = row[0]
     return out
 
 
 @njit(cache=True, fastmath=False)
 def _descent_of(q: Array, e: Array, tip: Array, frames: Array, chain: Array, params: Array, tols: Array,
                 state: Array) -> Array:
-    """:func:`_descent` at ``q`` (the frames of its measure) for a ``descent`` or ``newton`` observation (then
-    :func:`_newton` after σ), else zeros and σ = 1; σ is kept in the state for the next step's scale."""
+    """:func:`_descent` at ``q`` (the frames of its measure) for a ``descent``, ``newton`` or ``joints`` observation
+    (then :func:`_newton` after σ, and for ``joints`` the Jacobian's columns, :func:`_columns`), else zeros and
+    σ = 1; σ is kept in the state for the next step's scale."""
     dof = q.shape[0]
-    desc = np.zeros(2 * dof + 2)
+    desc = np.zeros(8 * dof + 2)
     desc[dof + 1] = 1.0
     kind = params[P_OBSERVATION]
-    if kind == OBS_DESCENT or kind == OBS_NEWTON:
+    if kind == OBS_DESCENT or kind == OBS_NEWTON or kind == OBS_JOINTS:
         J = jacobian(q, tip, frames, chain)
         _descent(q, e, J, chain, params, tols[T_SHOWN_SCALE_MM], tols[T_SHOWN_SCALE_DEG], desc)
-        if kind == OBS_NEWTON:
-            _newton(e, J, params, desc[dof + 2:])
+        if kind == OBS_NEWTON or kind == OBS_JOINTS:
+            _newton(q, e, J, chain, params, desc[dof + 2:])
             for j in range(dof):  # kept for the step: a residual step adds it to the policy's action
                 state[S_NEWTON + j] = desc[dof + 2 + j]
+        if kind == OBS_JOINTS:
+            _columns(J, params, desc[2 * dof + 2:])
     state[S_SIGMA] = desc[dof + 1]
     return desc
 

@@ -29,7 +29,8 @@ def polish(q: Array, target: Array, chain: Array, weight: float, norm: float, da
     a limit that the step would push further out is held there (an active bound), the step is clamped
     to the limits and halved up to eleven times until it lowers the cost (a best effort against the
     limits can need that many); when none does, it ends. So the cost never rises, and a best effort
-    against the limits converges to the bounded optimum as a reach does to ~1e-9 mm.
+    against the limits converges to the bounded optimum as a reach does to ~1e-9 mm. Where the normal equations
+    are singular to machine precision it ends with the configuration it has (it never raises).
     """
     dof = q.shape[0]
     e = np.empty(6)
@@ -66,7 +67,10 @@ def polish(q: Array, target: Array, chain: Array, weight: float, norm: float, da
                     A[k, i] = 0.0
                 A[i, i] = 1.0
                 b[i] = 0.0
-        dq = np.linalg.solve(A, b)
+        try:
+            dq = np.linalg.solve(A, b)
+        except Exception:  # singular to machine precision: a chain of more than six joints whose weights have
+            break  # grown with a vanishing error component (k < 2); no step can be computed, the answer stands
         scale = 1.0
         improved = False
         new_cost = cost

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from service.core.formulation import RESTART_SEED
 from service.core.goal_kernels import LEAST_MOTION_ITERATIONS, least_motion, position_goal, position_priority
 from service.core.goals import GOALS, Goal
 from service.core.kernels import chain_array, errors_of
@@ -31,12 +32,16 @@ from service.solvers.result import SolveResult, Tolerance, finish
 class GaussNewtonConfig:
     """:param weight_mm_per_rad: mm of position error that weigh as much as 1 rad of orientation error (DLS's).
     :param damping: λ of the damped step (mm). :param max_iterations: iteration cap.
-    :param tolerance: the default reach tolerance (a request's own replaces it)."""
+    :param tolerance: the default reach tolerance (a request's own replaces it).
+    :param pose_restarts: a pose it does not reach from the request's start is tried again from this many other
+        starts (:func:`~service.core.formulation.restart_starts`' draws, as the policy's restarts; 0: single start,
+        the default peer)."""
 
     weight_mm_per_rad: float = 10.0
     damping: float = 1e-3
     max_iterations: int = 100
     tolerance: Tolerance = field(default_factory=Tolerance)
+    pose_restarts: int = 0
 
     def __post_init__(self) -> None:
         for name in ("weight_mm_per_rad", "damping"):
@@ -68,9 +73,10 @@ class GaussNewtonSolver:
         """The request's start, then (for the goals below a pose only) restarts, as TRAC-IK does: the position
         can be stuck against the limits where a pose's six constraints are not."""
         yield start
-        if goal == "pose":
-            return
         inst = self.instrument
+        if goal == "pose":  # restarts only where asked for, from the policy's restart starts
+            yield from inst.random_q(np.random.default_rng(RESTART_SEED), self.config.pose_restarts)
+            return
         yield 0.5 * (inst.lower + inst.upper)
         rng = np.random.default_rng(0)
         for _ in range(self.restarts - 1):
@@ -106,6 +112,13 @@ class GaussNewtonSolver:
                 iterations += polish(q, target, self.chain, c.weight_mm_per_rad, 2.0, c.damping, c.max_iterations,
                                      tol.position_mm, stop_rad)
             errors = errors_of(q, target, self.chain)
+            if goal == "pose":  # reached, else the lowest of DLS's measure
+                if attempt == 0 or _pose_cost(errors, c.weight_mm_per_rad) < _pose_cost(best_errors,
+                                                                                       c.weight_mm_per_rad):
+                    best_q, best_errors = q, errors
+                if best_errors[0] <= tol.position_mm and best_errors[1] <= tol.orientation_deg:
+                    break
+                continue
             if attempt == 0 or errors[0] < best_errors[0]:
                 best_q, best_errors = q, errors
             if best_errors[0] <= tol.position_mm:
@@ -113,3 +126,8 @@ class GaussNewtonSolver:
         q, errors = best_q, best_errors
         return finish(self.instrument, self.name, np.stack([start, q]), target2base, tol, int(iterations),
                       start_errors, errors, goal)
+
+
+def _pose_cost(errors: tuple[float, float], weight_mm_per_rad: float) -> float:
+    """DLS's measure of a pose's errors (mm, deg): ``hypot(e_p, w·e_r)``, ``e_r`` in rad."""
+    return math.hypot(errors[0], weight_mm_per_rad * math.radians(errors[1]))

@@ -27,7 +27,7 @@ import numpy as np
 import onnxruntime as ort
 
 from service.core.description import parse_description
-from service.core.family import FamilyError, InstrumentFamily
+from service.core.family import Family, FamilyError, InstrumentFamily, StructureFamily, family_from_json
 from service.core.formulation import FORMULATION_VERSION, Formulation
 from service.core.kinematics import Array, Instrument
 
@@ -97,9 +97,11 @@ def goal_models_for(instrument: Instrument) -> list[Path]:
 
 
 def _shipped_covering(instrument: Instrument, pose: bool) -> list[Path]:
-    """The shipped models whose family covers ``instrument`` and that solve pose goals (``pose``) or not."""
-    return [path for path, info in _shipped_infos()
-            if ("pose" in info.goals) == pose and info.family.contains(instrument.description)]
+    """The shipped models whose family covers ``instrument`` and that solve pose goals (``pose``) or not: a model of
+    the instrument's own structure before the model shared across structures (:class:`StructureFamily`)."""
+    covering = [(path, info) for path, info in _shipped_infos()
+                if ("pose" in info.goals) == pose and info.family.contains(instrument.description)]
+    return [path for path, info in sorted(covering, key=lambda c: isinstance(c[1].family, StructureFamily))]
 
 
 @functools.cache
@@ -132,10 +134,11 @@ class ModelInfo:
         return Formulation.from_json(self.metadata["endo_ik.formulation"]).goals
 
     @property
-    def family(self) -> InstrumentFamily:
-        """The instruments the model serves: its family, or (an older model) its one description."""
+    def family(self) -> Family:
+        """The instruments the model serves: its family (of one structure, or of many for a model shared across
+        joints), or (an older model) its one description."""
         if "endo_ik.family" in self.metadata:
-            return InstrumentFamily.from_json(self.metadata["endo_ik.family"])
+            return family_from_json(self.metadata["endo_ik.family"])
         return InstrumentFamily.exact(parse_description(json.loads(self.metadata["endo_ik.instrument"])))
 
 
@@ -150,6 +153,7 @@ class OnnxPolicy:
         self.session, self.info, self.formulation, self.data = session, info, formulation, data
         self._input = session.get_inputs()[0].name
         self._output = session.get_outputs()[0].name
+        self._one_row = session.get_inputs()[0].shape[0] == 1  # a shared model's graph (training/shared.py)
 
     @classmethod
     def load(cls, path: str | Path | None, instrument: Instrument, check_family: bool = True) -> OnnxPolicy:
@@ -199,15 +203,21 @@ class OnnxPolicy:
             )
         formulation = Formulation.from_json(metadata["endo_ik.formulation"])
         dim = session.get_inputs()[0].shape[-1]
+        if formulation.observation == "joints" and not isinstance(dim, int):  # a dynamic axis: any joint count
+            dim = formulation.observation_width(instrument)
         if dim != formulation.observation_width(instrument):
             raise ModelMismatchError(
                 f"{where}: input width {dim}, formulation needs {formulation.observation_width(instrument)}")
         width = session.get_outputs()[0].shape[-1]
+        if formulation.observation == "joints" and not isinstance(width, int):
+            width = formulation.action_size(instrument)
         if width != formulation.action_size(instrument):
             raise ModelMismatchError(f"{where}: output width {width}, formulation needs "
                                      f"{formulation.action_size(instrument)}")
         return cls(session, info, formulation, data)
 
     def __call__(self, observation: np.ndarray) -> Array:
+        if self._one_row and len(observation) > 1:  # a graph that takes one observation at a time: row by row
+            return np.concatenate([self(row[None]) for row in observation])
         out = self.session.run([self._output], {self._input: observation})[0]
         return np.asarray(out, dtype=np.float64)

@@ -14,9 +14,11 @@ from service.core.formulation import (
     command_steps,
     error_scales,
     measure,
+    norm_k,
     observe,
     path_bounds,
     relative_error,
+    restart_starts,
     step,
     tolerance_array,
     update_on_goal,
@@ -69,11 +71,12 @@ class PolicySolver:
         self._tolerance_arrays: dict[tuple[float, float], Array] = {}
         self._command_bounds = command_steps(formulation, self.instrument)  # what one command may move a joint
         self._bounds = path_bounds(formulation, self.instrument)  # a policy step needs the points between
+        self._restart_starts = restart_starts(formulation, self.instrument)
 
     @classmethod
     def load(cls, path: str | Path | None = None, instrument: Instrument | None = None, fused: bool = True,
-             polish: PolishConfig | None = BEST_EFFORTS, goal_models: Sequence[str | Path] | None = None
-             ) -> PolicySolver:
+             polish: PolishConfig | None = BEST_EFFORTS, goal_models: Sequence[str | Path] | None = None,
+             restarts: int | None = None) -> PolicySolver:
         """The ONNX policy at ``path`` (default: the shipped model) for ``instrument`` (default: Table I).
 
         :param fused: run the compiled loop (:mod:`service.solvers.fused`, the service's path); else the plain one.
@@ -83,14 +86,16 @@ class PolicySolver:
             the policy's answers as they are.
         :param goal_models: models for the goals the first lacks (:meth:`with_goal_models`); default the shipped
             ones whose family covers ``instrument`` (:func:`~service.solvers.onnx_policy.goal_models_for`).
+        :param restarts: a best effort's restarts in place of the model's (``formulation.restarts``), for studies.
         """
         from service.solvers.onnx_policy import OnnxPolicy, goal_models_for
 
         instrument = instrument or Instrument.default()
         model = OnnxPolicy.load(path, instrument)
-        loop = FusedLoop(instrument, model.formulation, model.session, model.data) if fused else None
+        form = model.formulation if restarts is None else replace(model.formulation, restarts=restarts)
+        loop = FusedLoop(instrument, form, model.session, model.data) if fused else None
         polisher = Polisher(instrument, polish) if polish is not None else None
-        solver = cls(model, model.formulation, instrument, model.info.model_id, loop, polisher, model.info.goals)
+        solver = cls(model, form, instrument, model.info.model_id, loop, polisher, model.info.goals)
         others = goal_models_for(instrument) if goal_models is None else [Path(p) for p in goal_models]
         return solver.with_goal_models([cls.load(p, instrument, fused, goal_models=()) for p in others])
 
@@ -128,14 +133,9 @@ class PolicySolver:
                 raise ValueError(f"goal {goal!r}: model {self.model_id} solves {', '.join(self.goals)} only")
             return self.goal_models[goal].solve(target2base, q_start, tolerance, goal)
         tolerance = tolerance or self.tolerance
-        if self.fused is None:
-            result = self.solve_reference(target2base, q_start, tolerance, goal)
-        else:
-            path, steps, errors, start_errors = self.fused.run(target2base, q_start, self._tolerances(tolerance))
-            if self.formulation.goal != "pose":  # the loop's errors lack the orientation it does not measure
-                errors, start_errors = self._errors(path[-1], target2base), self._errors(path[0], target2base)
-            result = finish(self.instrument, "policy", path, target2base, tolerance, steps, start_errors, errors,
-                            goal)
+        result = self._loop(target2base, q_start, tolerance, goal)
+        if result.status == "unreachable" and goal == "pose" and self.formulation.restarts:
+            result = self._restarted(result, target2base, tolerance)
         if result.status == "failed":
             return result
         if goal != "pose":
@@ -147,6 +147,43 @@ class PolicySolver:
         if cap <= 0:
             return result
         return self._polished(result, target2base, tolerance, cap)
+
+    def _loop(self, target2base: Array, q_start: Array, tolerance: Tolerance, goal: Goal) -> SolveResult:
+        """One run of the loop from ``q_start``: the fused one, or the plain one without it."""
+        if self.fused is None:
+            return self.solve_reference(target2base, q_start, tolerance, goal)
+        path, steps, errors, start_errors = self.fused.run(target2base, q_start, self._tolerances(tolerance))
+        if self.formulation.goal != "pose":  # the loop's errors lack the orientation it does not measure
+            errors, start_errors = self._errors(path[-1], target2base), self._errors(path[0], target2base)
+        return finish(self.instrument, "policy", path, target2base, tolerance, steps, start_errors, errors, goal)
+
+    def _restarted(self, first: SolveResult, target2base: Array, tolerance: Tolerance) -> SolveResult:
+        """A best effort's restarts (``formulation.restarts``, :func:`restart_starts`): the first attempt that
+        reaches, else the best of all by the measure best efforts are ranked by; its path the bounded move from the
+        request's start to that attempt's start, then the attempt's; ``steps`` all the attempts' together."""
+        f = self.formulation
+        s_p, s_r = error_scales(f, tolerance.position_mm, tolerance.orientation_deg)
+
+        def rank(r: SolveResult) -> float:
+            return float(norm_k(np.array(r.position_error_mm / float(s_p)),
+                                np.array(r.orientation_error_deg / float(s_r)), f.best_effort_norm))
+
+        best, steps = first, first.steps
+        for q0 in self._restart_starts:
+            attempt = self._loop(target2base, q0, tolerance, "pose")
+            steps += attempt.steps
+            if attempt.status == "failed":
+                continue
+            if attempt.status == "reached" or rank(attempt) < rank(best):
+                best = attempt
+            if best.status == "reached":
+                break
+        if best is first:
+            return replace(first, steps=steps)
+        move = interpolate_path(np.stack([first.path[0], best.path[0]]), self._command_bounds)
+        path = np.vstack([move, best.path[1:]])
+        return replace(best, path=path, steps=steps, start_position_error_mm=first.start_position_error_mm,
+                       start_orientation_error_deg=first.start_orientation_error_deg)
 
     def _finished(self, r: SolveResult, target2base: Array, tolerance: Tolerance, goal: Goal) -> SolveResult:
         """The position model's answer finished for ``goal``: the least motion from the start (position), the

@@ -211,6 +211,8 @@ def step_cost(solver: Any, target2base: np.ndarray, q_start: np.ndarray, n: int 
             run(binding)
     ort_us = (time.perf_counter_ns() - t0) / 1e3 / n
     start(q, target, loop.chain, loop.params, tols, loop._e, loop.obs, loop._state)
+    # compiled (or loaded from numba's cache) for a call from Python before the clock starts
+    advance(1, q, loop.action, target, loop.chain, loop.params, tols, loop._e, loop.obs, loop.path, loop._state)
     t0 = time.perf_counter_ns()
     for _ in range(n):  # step 1 again and again: the same arithmetic as any step
         advance(1, q, loop.action, target, loop.chain, loop.params, tols, loop._e, loop.obs, loop.path, loop._state)
