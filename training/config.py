@@ -1,12 +1,14 @@
 """Training configuration: every parameter in one place, loaded from a JSON file.
 
-Six presets ship in ``training/configs/``: ``paper.json`` (section II.C.8 taken literally),
+Seven presets ship in ``training/configs/``: ``paper.json`` (section II.C.8 taken literally),
 ``shipped.json`` (the shipped pose model, ``policy.onnx``: the ``newton`` observation, the residual Newton step
 without the gain action, its correction paid for, policy steps of 0.5 rad / 10 mm commanded as bounded moves;
 5 steps median), ``descent.json`` (``policy_descent.onnx``, the pose model shipped before it, and ``snake6.onnx``:
 the ``descent`` observation, steps of 0.05 rad / 1 mm), ``position.json`` (the shipped position model:
 ``descent`` with the position goal and the displacement cost), ``fast.json`` and ``fast_residual.json`` (the
-speed levers measured on the way to ``shipped``, no shipped model; docs/performance.md).
+speed levers measured on the way to ``shipped``, no shipped model; docs/performance.md), ``shared.json`` (the model
+shared across joints, ``policy_shared.onnx``: the ``joints`` observation over random chains of 3–8 joints and
+Table I's family, the per-joint network, the Newton action's active set, restarts; ``training/shared.py``).
 A file names only what it changes from the defaults below; unknown keys are refused.
 """
 

@@ -2,10 +2,12 @@
 
 **The network** (:class:`JointsNetwork`) reads the ``joints`` observation (:mod:`service.core.formulation`):
 ``JOINT_GLOBALS`` floats of the error that every joint shares, then ``JOINT_FEATURES`` floats per joint. Each
-joint's block goes through the same layers (a per-joint MLP that also sees the shared floats); the joints' codes
-are pooled (their mean over the joints present); each joint's action is read from its own code and the pool.
-Nothing in it depends on a joint's index or on the number of joints: the exported graph takes
-``(N, JOINT_GLOBALS + J·JOINT_FEATURES)`` for any ``J`` (a dynamic axis) and returns ``(N, J)``. The action is a
+joint's block goes through the same layers (a per-joint MLP that also sees the shared floats); with ``pool`` (the
+``joints`` network) the joints' codes are pooled (their mean over the joints present) and each joint's action is
+read from its own code and the pool, without it (``joints_local``, the shipped model's: the pool measured no
+better, docs/results/shared_model/designs.md) from its own code alone. Nothing in it depends on a joint's index or
+on the number of joints: the exported graph (:class:`ServingGraph`) takes ``(1, JOINT_GLOBALS + J·JOINT_FEATURES)``
+for any ``J`` (a dynamic axis) and returns ``(1, J)``. The action is a
 correction to each joint's Newton action (``newton_residual``), and the last layer starts at zero: before any
 training the model is the Newton loop (``scripts/structure_floor.py``'s floor).
 
@@ -87,8 +89,9 @@ class ServingGraph(torch.nn.Module):
     """The exported graph of a :class:`JointsNetwork`: the same function for one observation ``(1, G + J·F)``
     whose joints are all present (the service's loop: a chain of ``J`` joints, nothing padded), written as matrix
     products over the joints, ``(J, F)``, so that onnxruntime fuses each layer with its bias and activation: 10
-    nodes where the batched form takes 19 (each node of a graph this small costs about as much as its arithmetic;
-    docs/results/shared_model). :class:`service.solvers.onnx_policy.OnnxPolicy` runs a batch through it row by row."""
+    nodes pooled and 8 without the pool, where the batched form takes 19 (each node of a graph this small costs about
+    as much as its arithmetic; docs/results/shared_model). :class:`service.solvers.onnx_policy.OnnxPolicy` runs a
+    batch through it row by row."""
 
     def __init__(self, network: JointsNetwork) -> None:
         super().__init__()
