@@ -70,8 +70,9 @@ class GaussNewtonSolver:
     restarts = 4  # a goal below a pose, stuck against the limits: from the middle of the range, then seeded draws
 
     def _starts(self, start: Array, goal: Goal) -> Iterator[Array]:
-        """The request's start, then (for the goals below a pose only) restarts, as TRAC-IK does: the position
-        can be stuck against the limits where a pose's six constraints are not."""
+        """The request's start, then restarts, as TRAC-IK does: for the goals below a pose always (the position can
+        be stuck against the limits where a pose's six constraints are not), for a pose the ``pose_restarts`` the
+        config asks for (none by default)."""
         yield start
         inst = self.instrument
         if goal == "pose":  # restarts only where asked for, from the policy's restart starts

@@ -4,7 +4,8 @@ This is the only module that runs onnxruntime's Python binding (:mod:`service.so
 library, beside it, from the fused loop). The model carries (``metadata_props``):
 
 - ``endo_ik.family``: the instruments it serves (:class:`service.core.family.InstrumentFamily`, JSON): the
-  structure and a range for every parameter, those it was trained over;
+  structure and a range for every parameter, those it was trained over; for the model shared across joints a
+  :class:`service.core.family.StructureFamily` (joint counts, ranges, and the family it also trained on);
 - ``endo_ik.instrument_sha256`` and ``endo_ik.instrument``: the family's nominal description (a model
   made before families existed has only these, and serves that description alone);
 - ``endo_ik.formulation_version`` and ``endo_ik.formulation``: the observation and step (JSON);
