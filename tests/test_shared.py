@@ -195,8 +195,8 @@ def test_restarts_reach_what_one_start_misses_with_a_bounded_path_from_the_reque
         gn_rescued += gn_again.solve(target, start, TOL).status == "reached"
     assert missed >= 3 and rescued >= 0.8 * missed, (missed, rescued)
     assert gn_rescued >= 1, (gn_missed, gn_rescued)
-    assert len(restart_starts(again.formulation, inst)) == 8
-    np.testing.assert_array_equal(restart_starts(again.formulation, inst), restart_starts(again.formulation, inst))
+    assert len(restart_starts(inst, again.formulation.restarts)) == 8
+    np.testing.assert_array_equal(restart_starts(inst, 8), restart_starts(inst, 8))
     assert bounds.shape == (inst.dof,)
 
 

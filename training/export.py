@@ -91,6 +91,7 @@ def joint_count_parity(actor: torch.nn.Module, onnx_bytes: bytes, config: TrainC
     from service.core.formulation import measure, observe
 
     session = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
+    name = session.get_inputs()[0].name
     rng = np.random.default_rng(7)
     worst = 0.0
     for count in config.structures.joint_counts:
@@ -99,7 +100,6 @@ def joint_count_parity(actor: torch.nn.Module, onnx_bytes: bytes, config: TrainC
         obs = observe(config.formulation, inst, q, measure(inst, q, inst.fk_batch(inst.random_q(rng, n))))
         with torch.no_grad():
             expected = np.clip(actor(torch.as_tensor(obs)).numpy(), -1.0, 1.0)
-        name = session.get_inputs()[0].name
         got = np.clip(np.concatenate([session.run(None, {name: row[None]})[0] for row in obs]), -1.0, 1.0)
         if got.shape != (n, count):
             raise RuntimeError(f"export: the graph gives {got.shape} for {count} joints, expected {(n, count)}")

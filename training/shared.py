@@ -57,7 +57,6 @@ class JointsNetwork(torch.nn.Module):
 
     def __init__(self, width: int = 64, pool: bool = True) -> None:
         super().__init__()
-        self.pool = pool
         self.joint_in = torch.nn.Linear(JOINT_FEATURES, width)
         self.shared_in = torch.nn.Linear(JOINT_GLOBALS, width, bias=False)
         self.joint_hidden = torch.nn.Linear(width, width)

@@ -348,10 +348,11 @@ def step_sizes(formulation: Formulation, instrument: Kinematics) -> Array:
 RESTART_SEED = 0  # the restarts' starts: the same for every request (a solve is a function of its request)
 
 
-def restart_starts(formulation: Formulation, instrument: Instrument) -> Array:
-    """The starts a best effort's restarts run from, ``(restarts, J)``: uniform inside the limits, drawn from
-    ``RESTART_SEED``, the same for every request to the instrument."""
-    return instrument.random_q(np.random.default_rng(RESTART_SEED), formulation.restarts)
+def restart_starts(instrument: Instrument, count: int) -> Array:
+    """The starts a best effort's ``count`` restarts run from, ``(count, J)`` (``formulation.restarts``, or the
+    Gauss-Newton peer's ``pose_restarts``): uniform inside the limits, drawn from ``RESTART_SEED``, the same for
+    every request to the instrument."""
+    return instrument.random_q(np.random.default_rng(RESTART_SEED), count)
 
 
 def command_steps(formulation: Formulation, instrument: Kinematics) -> Array:

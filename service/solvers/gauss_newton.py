@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.core.formulation import RESTART_SEED
+from service.core.formulation import restart_starts
 from service.core.goal_kernels import LEAST_MOTION_ITERATIONS, least_motion, position_goal, position_priority
 from service.core.goals import GOALS, Goal
 from service.core.kernels import chain_array, errors_of
@@ -34,7 +34,7 @@ class GaussNewtonConfig:
     :param damping: λ of the damped step (mm). :param max_iterations: iteration cap.
     :param tolerance: the default reach tolerance (a request's own replaces it).
     :param pose_restarts: a pose it does not reach from the request's start is tried again from this many other
-        starts (:func:`~service.core.formulation.restart_starts`' draws, as the policy's restarts; 0: single start,
+        starts (:func:`~service.core.formulation.restart_starts`, as the policy's restarts; 0: single start,
         the default peer)."""
 
     weight_mm_per_rad: float = 10.0
@@ -76,7 +76,7 @@ class GaussNewtonSolver:
         yield start
         inst = self.instrument
         if goal == "pose":  # restarts only where asked for, from the policy's restart starts
-            yield from inst.random_q(np.random.default_rng(RESTART_SEED), self.config.pose_restarts)
+            yield from restart_starts(inst, self.config.pose_restarts)
             return
         yield 0.5 * (inst.lower + inst.upper)
         rng = np.random.default_rng(0)

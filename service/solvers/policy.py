@@ -71,7 +71,7 @@ class PolicySolver:
         self._tolerance_arrays: dict[tuple[float, float], Array] = {}
         self._command_bounds = command_steps(formulation, self.instrument)  # what one command may move a joint
         self._bounds = path_bounds(formulation, self.instrument)  # a policy step needs the points between
-        self._restart_starts = restart_starts(formulation, self.instrument)
+        self._restart_starts = restart_starts(self.instrument, formulation.restarts)
 
     @classmethod
     def load(cls, path: str | Path | None = None, instrument: Instrument | None = None, fused: bool = True,
