@@ -6,24 +6,29 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= results
 
-.PHONY: setup setup-service setup-test test lint serve train train-paper eval bench image-check clean
+.PHONY: setup setup-service setup-test test test-slow lint serve train train-paper eval bench image-check clean
 
 setup: setup-test
 setup-service: $(VENV)/.installed-service
 setup-test: $(VENV)/.installed-test
 
-$(VENV)/.installed-service: pyproject.toml
+$(VENV)/.installed-service: pyproject.toml requirements/service.txt
 	$(PYTHON) scripts/setup_venv.py $(VENV) service
 
-$(VENV)/.installed-test: pyproject.toml scripts/ajv/package-lock.json
+$(VENV)/.installed-test: pyproject.toml requirements/test.txt scripts/ajv/package-lock.json
 	$(PYTHON) scripts/setup_venv.py $(VENV) test
 
 # The service in the foreground (blocks; Ctrl-C stops it): a peer on tcp/127.0.0.1:7447, the shipped model.
 serve: setup-service
 	$(BIN)/endo-ik serve
 
+# The suite in a few minutes; the slow tests (minutes of compiling from nothing, training, a clean install) apart:
+# CI runs both (.ci/run).
 test: setup-test
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -m "not slow"
+
+test-slow: setup-test
+	$(BIN)/python -m pytest -m slow
 
 lint: setup-test
 	$(BIN)/ruff check service training tests scripts

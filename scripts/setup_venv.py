@@ -4,8 +4,10 @@
     python3 scripts/setup_venv.py .venv service   # the venv, and the project with its core dependencies only
     python3 scripts/setup_venv.py .venv test      # ... with the train and test extras, and Ajv (npm ci)
 
-One venv, one install stamp per use (``.venv/.installed-service``, ``.venv/.installed-test``), newer than
-``pyproject.toml`` (and, for tests, ``scripts/ajv/package-lock.json``) once done. Two setups started at once
+Each use installs the exact versions of its lock (``requirements/service.txt``, ``requirements/test.txt``; made
+by ``scripts/lock.py``), so that CI and a fresh clone run the same tools. One venv, one install stamp per use
+(``.venv/.installed-service``, ``.venv/.installed-test``), newer than ``pyproject.toml`` and the use's lock (and,
+for tests, ``scripts/ajv/package-lock.json``) once done. Two setups started at once
 (``make serve`` and ``make test`` on a fresh clone) do not race: each holds a lock on ``.venv.lock`` (beside the
 venv) while it creates or installs, so the second waits for the first, then finds its part done or adds only
 what it lacks. Standard library only: it runs before the venv exists.
@@ -22,16 +24,18 @@ import venv
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+# Each use installs under its lock (scripts/lock.py): the exact versions CI and every fresh clone get, linters too.
 INSTALLS = {
-    "service": ["-e", "."],  # pyproject's core dependencies: no extra, no torch
-    "test": ["-e", ".[train,test]"],  # the tests train tiny models: torch (pinned), stable-baselines3, pytest, ...
+    "service": ["-e", ".", "-c", "requirements/service.txt"],  # the core dependencies: no extra, no torch
+    # the tests train tiny models: torch (pinned), stable-baselines3, pytest, ruff, mypy, ...
+    "test": ["-e", ".[train,test]", "-c", "requirements/test.txt"],
 }
 AJV = ROOT / "scripts" / "ajv"
 
 
 def inputs(use: str) -> list[Path]:
     """The files whose change makes a stamp stale."""
-    files = [ROOT / "pyproject.toml"]
+    files = [ROOT / "pyproject.toml", ROOT / "requirements" / f"{use}.txt"]
     if use == "test":
         files.append(AJV / "package-lock.json")
     return files

@@ -189,7 +189,7 @@ def _cmd_client(args: argparse.Namespace) -> int:
     import json
     import time
 
-    from service.edge.client import ServiceUnreachable, solve
+    from service.edge.client import ServiceUnreachable, no_answer_hint, solve
     from service.edge.zenoh_config import init_log
 
     request: dict = {"id": args.id or f"cli-{time.time_ns()}"}
@@ -220,11 +220,18 @@ def _cmd_client(args: argparse.Namespace) -> int:
     for c in commands:
         print("joints", json.dumps(c, ensure_ascii=False))
     if result is None:
-        print(f"no result within {settings.timeout_s} s: is the service running and reachable at "
-              f"{list(settings.connect)}?")
+        print(f"endo-ik client: no result within {settings.timeout_s} s: {no_answer_hint(settings)}", file=sys.stderr)
         return 2
-    print("result", json.dumps(result, indent=2, ensure_ascii=False))
+    print("result", _readable(result))
     return 0 if result["status"] in ("reached", "unreachable") else 1
+
+
+def _readable(body: dict) -> str:
+    """A result as indented JSON, one field a line, each list of numbers (q, q_start) on its own line."""
+    import json
+
+    lines = [f"  {json.dumps(k)}: {json.dumps(v, ensure_ascii=False)}" for k, v in body.items()]
+    return "{\n" + ",\n".join(lines) + "\n}"
 
 
 def _cmd_health(args: argparse.Namespace) -> int:
@@ -256,10 +263,21 @@ def _cmd_health(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_router(args: argparse.Namespace) -> int:
+    import logging
+
+    from service.edge.router import route
+
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    listen = args.listen or ([] if args.config is not None else [DEFAULT_LISTEN])
+    try:
+        return route(listen, args.connect, args.config, args.scout)
+    except SettingsError as err:
+        raise CommandError(str(err)) from None
+
+
 def _cmd_warm_up(args: argparse.Namespace) -> int:
     import time
-
-    import numpy as np
 
     from service.solvers.policy import PolicySolver
     from service.solvers.polish import PolishConfig
@@ -270,14 +288,12 @@ def _cmd_warm_up(args: argparse.Namespace) -> int:
         solver = PolicySolver.load(args.model, instrument=instrument, polish=PolishConfig())
     except (ValueError, OSError) as err:
         raise CommandError(str(err)) from None
-    q = np.zeros(instrument.dof)
-    results = [solver.solve(instrument.fk(instrument.clamp(q + 0.1)), q, goal=goal)  # every goal's kernels
-               for goal in solver.goals]
-    result = results[0]
+    results = solver.warm_up()  # every goal's kernels, reached and best effort
+    solved = ", ".join(f"{goal} {near.status} and {far.status}"
+                       for goal, near, far in zip(solver.goals, results[::2], results[1::2], strict=True))
     actor = "C API" if solver.fused is not None and solver.fused.native is not None else "Python binding"
-    print(f"warm-up: {solver.model_id} on {instrument.description.name}: {result.status} in {result.steps} steps; "
-          f"kernels compiled or loaded from their cache in {time.perf_counter() - began:.1f} s; the actor through "
-          f"onnxruntime's {actor}")
+    print(f"warm-up: {solver.model_id} on {instrument.description.name}: {solved}; kernels compiled or loaded from "
+          f"their cache in {time.perf_counter() - began:.1f} s; the actor through onnxruntime's {actor}")
     return 0
 
 
@@ -485,6 +501,18 @@ def build_parser() -> argparse.ArgumentParser:
                          f"or none (default: {d.viz}; they cost solve time; see README)")
     sv.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     sv.set_defaults(func=_cmd_serve)
+
+    ro = sub.add_parser("router", help="a Zenoh router for a fleet (services and clients connect to it; no zenohd "
+                                       "needed), with the access control of --config")
+    ro.add_argument("--listen", action="append", metavar="ENDPOINT",
+                    help=f"listen endpoint (repeatable; default {DEFAULT_LISTEN}, or the --config file's)")
+    ro.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="another router to join (repeatable)")
+    ro.add_argument("--config", type=Path, default=None,
+                    help="Zenoh JSON5 config file, applied first: config/zenoh-secure.json5 for the roles' rules")
+    ro.add_argument("--scout", action="store_true", help="allow multicast scouting (default off)")
+    ro.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    ro.set_defaults(func=_cmd_router)
 
     client = ClientSettings()
 

@@ -162,6 +162,18 @@ def _start(tmp: Path, config: Path, port: int) -> ServiceProcess:
     return service
 
 
+def _shipped_client(name: str, endpoint: str, folder: Path, certs: Path | None = None) -> zenoh.Config:
+    """``config/clients/<name>`` as shipped, its endpoint (and its certificates' folder) those of this test."""
+    text = _replaced((MAKE.CLIENTS / name).read_text(), '"tcp/127.0.0.1:7447"' if certs is None else
+                     '"tls/localhost:7447"', json.dumps(endpoint))
+    if certs is not None:
+        text = text.replace('"certs/', f'"{certs}/')
+        text = text.replace(f'"{certs}/endo-ik-service', f'"{certs}/service')  # the service's files are service*
+    path = folder / name
+    path.write_text(text)
+    return zenoh.Config.from_file(str(path))
+
+
 def _replaced(text: str, old: str, new: str) -> str:
     assert old in text, f"the shipped configuration no longer holds {old!r}: update this test"
     return text.replace(old, new)
@@ -180,6 +192,8 @@ def _user_password(tmp: Path) -> Deployment:
     (tmp / "secure.json5").write_text(text)
 
     def config_for(user: str | None, password: str | None = None) -> zenoh.Config:
+        if user in USERS and password is None:  # the user's shipped client configuration, on this port
+            return _shipped_client(f"{user}.json5", f"tcp/127.0.0.1:{port}", tmp)
         config = client_config(port)
         if user is not None:
             secret = passwords[user] if password is None else password
@@ -227,6 +241,8 @@ def _mutual_tls(tmp: Path) -> Deployment:
     (tmp / "tls.json5").write_text(text)
 
     def config_for(user: str | None, file: str | None = None) -> zenoh.Config:
+        if user in USERS and file is None:  # the user's shipped client configuration, these certificates
+            return _shipped_client(f"{user}.tls.json5", f"tls/localhost:{port}", tmp, certs)
         tls: dict[str, Any] = {"root_ca_certificate": str(certs / "ca.pem")}
         if user is not None:
             file = file or ("service" if user == "endo-ik-service" else user)
@@ -525,4 +541,19 @@ def test_the_command_line_client_reaches_a_secured_service_with_its_own_zenoh_co
     healthy = cli("monitor", "health", "--instrument", "right")
     assert healthy.returncode == 0 and healthy.stdout.startswith("healthy"), healthy.stdout + healthy.stderr
     refused = cli("monitor", "client", "--query", "--instrument", "left", "--position", "0", "0", "56.5")
-    assert refused.returncode == 2 and "no result" in refused.stdout  # a monitor's solve never reaches the service
+    assert refused.returncode == 2 and not refused.stdout  # a monitor's solve never reaches the service
+    assert refused.stderr.startswith("endo-ik client: no result within 5.0 s: is the service running")
+    assert "access control" in refused.stderr and "[]" not in refused.stderr  # the file's endpoint, named
+
+
+def test_refused_credentials_are_said_in_one_line_without_zenohs_log(deployment, tmp_path):
+    """Before: Zenoh's ANSI-coloured ``ERROR … zenoh_transport`` line on stdout, then ``Unable to connect to any
+    of [Single(…)]! at …/orchestrator.rs:447.``; now one line that says the service refused the session."""
+    for why, config in deployment.refused:
+        path = tmp_path / "refused.json5"
+        path.write_text(str(config()))
+        done = subprocess.run([sys.executable, "-m", "service.cli", "client", "--config", str(path), "--timeout", "2",
+                               "--position", "0", "0", "56.5"], capture_output=True, text=True)
+        assert done.returncode == 2 and done.stdout == "", (why, done.stdout)
+        assert len(done.stderr.splitlines()) == 1 and "refused this session" in done.stderr, (why, done.stderr)
+        assert ".rs:" not in done.stderr and "Single(" not in done.stderr

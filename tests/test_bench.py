@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import pytest
+
 from service.tools.bench import bench_service, bench_solvers, service_table, solvers_table
 
 
+@pytest.mark.slow  # every solver over the protocol's targets (about 10 s)
 def test_the_solver_bench_measures_every_solver_and_the_machines_jitter():
     r = bench_solvers(n=12, teleop_n=6, batch_n=6, passes=2)
     assert set(r["solvers"]) == {"policy", "policy+polish", "gn", "dls", "lsq"}

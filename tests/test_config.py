@@ -145,7 +145,7 @@ def test_the_training_commands_come_from_an_entry_point_of_the_training_package(
     from importlib.metadata import entry_points
 
     assert [ep.value for ep in entry_points(group=COMMANDS_GROUP)] == ["training.commands:add_commands"]
-    assert "{serve,client,health,warm-up,model-info,bench,replay,eval,train,export}" in _help(capsys)
+    assert "{serve,router,client,health,warm-up,model-info,bench,replay,eval,train,export}" in _help(capsys)
     assert "--resume" in _help(capsys, "train") and "--checkpoint" in _help(capsys, "export")
 
 
@@ -157,7 +157,17 @@ def test_the_training_commands_come_from_an_entry_point_of_the_training_package(
     (["serve", "--config", "{tmp}/missing.json5", "--recordings", "{tmp}/rec"],
      "endo-ik serve: zenoh config file {tmp}/missing.json5: "),
     (["client", "--connect", "tcp/127.0.0.1:{port}", "--position", "0", "0", "50", "--timeout", "1"],
-     "endo-ik client: cannot reach the service at ['tcp/127.0.0.1:{port}']"),
+     "endo-ik client: cannot reach the service: nothing answers at tcp/127.0.0.1:{port} (no service or router"),
+    # Zenoh's own errors in the product's words: no Rust types, no source locations
+    (["serve", "--listen", "nonsense", "--recordings", "{tmp}/rec"],
+     "endo-ik serve: zenoh settings: not a Zenoh endpoint: 'nonsense' (expected PROTOCOL/ADDRESS:PORT"),
+    (["serve", "--listen", "foo/127.0.0.1:{port}", "--recordings", "{tmp}/rec"],
+     "endo-ik serve: zenoh: cannot open the session (listen foo/127.0.0.1:{port}): no such Zenoh protocol: 'foo'"),
+    (["serve", "--mode", "client", "--connect", "tcp/127.0.0.1:{port}", "--recordings", "{tmp}/rec"],
+     "endo-ik serve: zenoh: cannot open the session (connect tcp/127.0.0.1:{port}): nothing answers at "
+     "tcp/127.0.0.1:{port}"),
+    (["serve", "--goal-model", "left={tmp}/none.onnx", "--recordings", "{tmp}/rec"],
+     "endo-ik serve: instrument 'left': goal model: no such file {tmp}/none.onnx"),
     (["client"], "endo-ik client: give --position"),
     (["eval", "--solvers", "dls,nope"], "endo-ik eval: --solvers: unknown solver 'nope'"),
 ])
@@ -168,6 +178,31 @@ def test_an_expected_failure_is_one_line_and_exit_code_2(tmp_path, capsys, argv,
     err = capsys.readouterr().err
     assert code == 2 and len(err.splitlines()) == 1 and err.startswith(message.format(tmp=tmp_path, port=port)), err
     assert not (tmp_path / "rec").exists()  # refused before anything started
+
+
+def test_a_port_in_use_is_said_in_one_line(tmp_path, capsys):
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        code = main(["serve", "--listen", f"tcp/127.0.0.1:{port}", "--recordings", str(tmp_path / "rec")])
+    err = capsys.readouterr().err
+    assert code == 2 and err == (f"endo-ik serve: zenoh: cannot open the session (listen tcp/127.0.0.1:{port}): "
+                                 f"cannot listen on tcp/127.0.0.1:{port}: the address is in use (another service, "
+                                 "or another program, there)\n")
+    assert not (tmp_path / "rec").exists()
+
+
+def test_no_result_names_the_endpoint_of_a_config_file_and_the_access_rules(tmp_path, capsys):
+    port = free_port()
+    (tmp_path / "client.json5").write_text(json.dumps({"connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]}}))
+    from service.edge.client import no_answer_hint
+
+    hint = no_answer_hint(ClientSettings(connect=(), config_file=tmp_path / "client.json5"))
+    assert f"reachable at tcp/127.0.0.1:{port}?" in hint and "access control" in hint and "role" in hint
+    assert "[]" not in hint
 
 
 def test_the_service_serves_what_its_settings_file_says_and_records_it(tmp_path, instrument):

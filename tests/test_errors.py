@@ -47,7 +47,7 @@ def test_a_second_service_on_a_port_in_use_says_so_and_leaves_no_file(service, t
     out = endo_ik("serve", "--listen", f"tcp/127.0.0.1:{service.port}", "--recordings", str(folder))
     assert out.returncode == 2
     line = one_line(out, "serve")
-    assert "zenoh: cannot open the session" in line and "Address already in use" in line and ".rs:" not in line
+    assert "zenoh: cannot open the session" in line and "the address is in use" in line and ".rs:" not in line
     assert sorted(p.name for p in folder.iterdir()) == ["session.mcap"]  # nothing left behind
     assert endo_ik("replay", "--check", str(folder), "--no-progress").returncode == 0
     fresh = tmp_path / "fresh"

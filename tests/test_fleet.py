@@ -1,6 +1,6 @@
 """Several services behind one Zenoh router, and a health check that asks its own service only.
 
-The router is a Zenoh session in router mode in this process (zenohd in production); two service
+The router is ``endo-ik router`` (a zenoh-python session in router mode, in its own process); two service
 processes, each serving its own instrument, connect to it as clients and listen nowhere; a client
 reaches both through the router alone. When one service dies its liveliness token goes, and a query
 to it ends in a clear time-out rather than a hang, while the other keeps answering.
@@ -12,6 +12,8 @@ import json
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +22,9 @@ import zenoh
 
 from service.core.kinematics import Instrument
 from service.edge.wire import pack, pose_fields
-from service.edge.zenoh_config import zenoh_config
 from tests.zenoh_helpers import client_config, free_port, query, start_service, stop_service
+
+ROOT = Path(__file__).resolve().parents[1]
 
 PREFIX = "endo/ik"
 
@@ -35,11 +38,28 @@ def _alive(session: zenoh.Session, instrument: str, timeout: float = 2.0) -> boo
     return any(r.ok is not None for r in replies)
 
 
+@contextmanager
+def _router(tmp: Path, port: int, *extra: str) -> Iterator[subprocess.Popen]:
+    """``endo-ik router`` on ``127.0.0.1:port``, ready when it says so; stopped with SIGTERM (exit 0)."""
+    log = tmp / f"router-{port}.log"
+    with log.open("w") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "service.cli", "router", "--listen", f"tcp/127.0.0.1:{port}",
+                                 *extra], stdout=out, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 30
+        while "router ready" not in log.read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.05)
+        yield proc
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=10) == 0, log.read_text()
+
+
 @pytest.mark.timeout(180)
 def test_a_client_reaches_two_services_through_a_router_and_a_dead_one_times_out_cleanly(tmp_path):
     port = free_port()
-    router_conf = zenoh_config("router", listen=(f"tcp/127.0.0.1:{port}",))
-    with zenoh.open(router_conf) as _router:
+    with _router(tmp_path, port):
         behind = ("--mode", "client", "--connect", f"tcp/127.0.0.1:{port}")
         # spawn.start waits on its own port: the services listen nowhere, so it is given the router's
         left = start_service(tmp_path / "a", "--instrument", "left", *behind, port=port, recordings=tmp_path / "a")
@@ -106,3 +126,40 @@ def test_the_identity_reads_back_and_reaches_wildcard_listeners_on_loopback(tmp_
     back = Identity.read(tmp_path / "id.json")
     assert back == me
     assert back.loopback_endpoints() == ("tcp/127.0.0.1:7447", "tcp/[::1]:7448", "tls/10.0.0.2:7449")
+
+
+def _client_file(tmp: Path, user: str, port: int) -> Path:
+    """``config/clients/<user>.json5`` as shipped, pointed at the router on ``port``."""
+    text = (ROOT / "config" / "clients" / f"{user}.json5").read_text()
+    assert '"tcp/127.0.0.1:7447"' in text
+    path = tmp / f"{user}.json5"
+    path.write_text(text.replace('"tcp/127.0.0.1:7447"', f'"tcp/127.0.0.1:{port}"'))
+    return path
+
+
+@pytest.mark.timeout(180)
+def test_a_router_with_the_secure_configuration_authenticates_and_holds_each_role_to_its_rules(tmp_path):
+    """``endo-ik router --config config/zenoh-secure.json5``: the service behind it with its own identity, a console
+    and a monitor with their shipped client configurations; an anonymous session is refused at the router, a
+    monitor's target never reaches the service, the console's solve does."""
+    port = free_port()
+    secure = (ROOT / "config" / "zenoh-secure.json5").read_text()
+    (tmp_path / "router.json5").write_text(secure.replace(
+        '"config/credentials.example.txt"', json.dumps(str(ROOT / "config" / "credentials.example.txt"))))
+    with _router(tmp_path, port, "--config", str(tmp_path / "router.json5")):
+        service = start_service(tmp_path / "s", "--mode", "client", "--config",
+                                str(_client_file(tmp_path, "endo-ik-service", port)), port=port,
+                                recordings=tmp_path / "s", probe_config=_client_file(tmp_path, "monitor", port))
+        try:
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(client_config(port)).close()  # no credentials: the router refuses the session
+            q = np.array([8.0, 0.2, -0.1, 0.3, 0.1])
+            with zenoh.open(zenoh.Config.from_file(str(_client_file(tmp_path, "monitor", port)))) as monitor:
+                monitor.put(f"{PREFIX}/left/target", _target("from-monitor", q))
+            with zenoh.open(zenoh.Config.from_file(str(_client_file(tmp_path, "console-left", port)))) as console:
+                ok, result = query(console, f"{PREFIX}/left/solve", _target("from-console", q))
+                assert ok and result["status"] == "reached"
+                ok, status = query(console, f"{PREFIX}/left/status", b"")
+                assert ok and status["requests"] == 1  # the console's solve; the monitor's target never arrived
+        finally:
+            stop_service(service)

@@ -238,6 +238,7 @@ def test_gauss_newton_with_position_priority_holds_the_position_and_turns_as_clo
     assert np.median(mine) <= 1.02 * np.median(best)
 
 
+@pytest.mark.slow  # the goal evaluation of four solvers against the optimum (about 30 s)
 def test_eval_compares_the_policy_with_its_goal_peers(tmp_path, capsys):
     from service.cli import main
 

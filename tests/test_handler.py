@@ -188,7 +188,8 @@ def test_a_requested_tolerance_is_the_reach_test_and_a_missing_bound_stays_the_m
 def test_a_reached_target_is_commanded_and_says_in_how_many_steps(handler):
     out = handler.handle(request("r-1", Q_GOAL), "target", 1, home())
     r = body(out)
-    assert r["status"] == "reached" and r["commanded"] and r["message"] == f"reached in {r['steps']} steps"
+    steps = f"{r['steps']} step{'' if r['steps'] == 1 else 's'}"
+    assert r["status"] == "reached" and r["commanded"] and r["message"] == f"reached in {steps}"
     assert out.ok and out.count == Count(requests=1, verdict="reached", commands=len(out.commands), solve_us=250.0)
     assert r["solve_time_us"] == 250.0 and r["model"] == handler.solver.model_id and r["instrument"] == "left"
     assert commands(out)[-1]["q"] == r["q"] and commands(out)[-1]["final"]

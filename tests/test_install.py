@@ -57,6 +57,7 @@ def test_dockerfile_is_exec_form_non_root_and_serves_endo_ik():
     assert d["env"]["ENDO_IK_RUNTIME_FILE"] and d["env"]["NUMBA_CACHE_DIR"]
 
 
+@pytest.mark.slow  # a clean virtual environment installed from the lock (about 70 s)
 @pytest.mark.timeout(900)
 def test_the_images_install_start_and_health_commands_work_in_a_clean_venv(tmp_path):
     d = dockerfile()

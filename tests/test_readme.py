@@ -63,8 +63,9 @@ SKIPPED = {
         "a second service in the foreground (tests/test_instruments.py serves recalibrated descriptions)",
     "endo-ik train --config shipped --instrument service/data/snake6.json --name snake6 --export my_snake6.onnx":
         "training, minutes (the model card has its output; tests/test_training.py trains small runs)",
-    "endo-ik serve --instrument left --instrument snake=snake-6dof":
-        "a second service in the foreground (tests/test_instruments.py serves both)",
+    "endo-ik serve --instrument left --instrument snake=snake-6dof --model snake=my_snake6.onnx":
+        "a second service in the foreground, with the model just trained (tests/test_instruments.py serves both "
+        "shipped descriptions, tests/test_training.py solves with a model it trained)",
     "endo-ik train --config shipped --out runs --export service/data/policy.onnx": "training, minutes",
     "endo-ik train --config shared --out runs --export service/data/policy_shared.onnx":
         "training over many structures, about an hour (tests/test_shared.py trains a tiny run and exports it)",
@@ -77,7 +78,8 @@ SKIPPED = {
     "docker run --net=host endo-ik-service": "Docker or podman: scripts/image_check.py",
     'mkdir -p recordings && docker run -p 7447:7447 --user "$(id -u):$(id -g)" -v "$PWD/recordings:/data/recordings" '
     "endo-ik-service": "Docker or podman: scripts/image_check.py",
-    "zenohd --listen tcp/0.0.0.0:7447": "needs zenohd (tests/test_fleet.py runs the fleet with a router session)",
+    "endo-ik router --listen tcp/0.0.0.0:7447": "a router in the foreground on every interface (tests/test_fleet.py "
+                                                "runs `endo-ik router` on loopback, with and without access control)",
     "endo-ik serve --mode client --connect tcp/ROUTER:7447 --instrument left  --runtime-file /run/endo-ik/left.json":
         "needs a Zenoh router at ROUTER (tests/test_fleet.py)",
     "endo-ik serve --mode client --connect tcp/ROUTER:7447 --instrument right --runtime-file /run/endo-ik/right.json":
@@ -181,6 +183,7 @@ def test_the_readmes_commands_run_as_printed(tmp_path):
     port = free_port()
     proc = _serve(work, port, tmp_path / "serve.log")
     ran = []
+    outputs: dict[str, str] = {}
     try:
         with ExitStack() as stack:
             subscriber = None
@@ -195,6 +198,7 @@ def test_the_readmes_commands_run_as_printed(tmp_path):
                         continue
                     lines = zenoh_examples.run(_on_port(command, port))
                     _check_example(command, lines)
+                    outputs[command] = "\n".join(lines)
                     ran.append(command)
                     continue
                 code, fragments = EXPECTED[command]
@@ -205,6 +209,7 @@ def test_the_readmes_commands_run_as_printed(tmp_path):
                 missing = [f for f in fragments if f not in text]
                 assert not missing, f"{command}: {missing} not in\n{text[-3000:]}"
                 assert "Traceback" not in text, f"{command}\n{text[-3000:]}"
+                outputs[command] = out.stdout
                 ran.append(command)
             assert subscriber is not None
             time.sleep(0.3)
@@ -216,8 +221,80 @@ def test_the_readmes_commands_run_as_printed(tmp_path):
         proc.wait(timeout=15)
     assert proc.returncode == 0, (tmp_path / "serve.log").read_text()
     assert set(EXPECTED) <= set(ran)
+    _check_samples(outputs)
     assert (work / "diff.json").exists() and (work / "viz.mcap").exists()
     assert list((work / "recordings").glob("endo-ik_*.mcap")), "the service recorded to recordings/ as the README says"
+
+
+FIRST_CLIENT = next(c for c in EXPECTED if c.startswith("endo-ik client --position"))
+VOLATILE = ("id", "stamp_ns", "solve_time_us", "solve_us_p50", "solve_us_p99")  # differ from run to run
+
+
+def first_solve_sample(stdout: str) -> str:
+    """What the README shows of the first ``endo-ik client`` run: its first and last joint commands (each up to
+    ``final``), then the result as printed."""
+    joints = [line for line in stdout.splitlines() if line.startswith("joints ")]
+    shown = [joints[0], "…", joints[-1]] if len(joints) > 2 else joints
+
+    def cut(line: str) -> str:
+        command = json.loads(line.removeprefix("joints "))
+        head = {k: command[k] for k in ("id", "step", "q", "final")}
+        return "joints " + json.dumps(head, ensure_ascii=False)[:-1] + ", …}"
+
+    result = stdout[stdout.index("result {"):].rstrip()
+    return "\n".join(line if line == "…" else cut(line) for line in shown) + "\n" + result
+
+
+def _masked(text: str) -> str:
+    """``text`` with what differs from run to run masked, and every number to 6 significant digits."""
+    for key in VOLATILE:
+        text = re.sub(rf'("{key}":\s*)("[^"]*"|-?[\d.e+-]+)', r"\1<…>", text)
+    return re.sub(r"-?\d+\.\d+(?:e[+-]?\d+)?|-?\d+e[+-]?\d+", lambda m: f"{float(m.group()):.6g}", text)
+
+
+def _check_samples(outputs: dict[str, str]) -> None:
+    """The README's sample outputs are this run's: the first solve's whole block, and every value the stock
+    examples' transcript shows (its replies are cut with ``…``). With ``README_SAMPLES=write`` in the
+    environment the first block is rewritten from this run instead (then read the diff)."""
+    text = README.read_text()
+    block = re.search(r"then the result:\n\n```text\n(.*?)\n```", text, flags=re.S)
+    assert block, "the README shows the first solve's output after 'then the result:'"
+    fresh = first_solve_sample(outputs[FIRST_CLIENT])
+    if os.environ.get("README_SAMPLES") == "write":
+        README.write_text(text.replace(block.group(1), fresh))
+    else:
+        assert _masked(block.group(1)) == _masked(fresh), f"the README's first solve is stale; this run's:\n{fresh}"
+    text = README.read_text()
+    transcript = re.search(r"What they print.*?```text\n(.*?)```", text, flags=re.S)
+    assert transcript
+    fresh_transcript = transcript.group(1)
+    for line in re.findall(r"^>> Received \('[\w/]+': '\{.*\}'\)$", transcript.group(1), flags=re.M):
+        key = line.split("'")[1]
+        reply = next(o.splitlines()[-1] for c, o in outputs.items() if f"-s {key}" in c or f"-s '{key}" in c)
+        fresh_line = _abridged(reply)
+        if os.environ.get("README_SAMPLES") == "write":
+            fresh_transcript = fresh_transcript.replace(line, fresh_line)
+        else:
+            assert _masked(line) == _masked(fresh_line), f"the README's {key} reply is stale; this run's:\n{fresh_line}"
+    if os.environ.get("README_SAMPLES") == "write":
+        README.write_text(text.replace(transcript.group(1), fresh_transcript))
+
+
+def _abridged(line: str) -> str:
+    """A stock example's reply line as the README shows it: a solve's ``q_start`` and a status's ``recording``
+    cut after their first entries (``…``), the rest as printed."""
+    head, body = line.split("': '", 1)
+    reply = json.loads(body.removesuffix("')"))
+    parts = []
+    for name, value in reply.items():
+        if name == "q_start":
+            parts.append(f'"{name}":[{json.dumps(value[0])},…]')
+        elif name == "recording":
+            shown = ",".join(f'"{k}":{json.dumps(v, separators=(",", ":"))}' for k, v in list(value.items())[:2])
+            parts.append(f'"{name}":{{{shown},…}}')
+        else:
+            parts.append(f'"{name}":{json.dumps(value, separators=(",", ":"), ensure_ascii=False)}')
+    return f"{head}': '{{{','.join(parts)}}}')"
 
 
 def _check_example(command: str, lines: list[str]) -> None:
@@ -266,8 +343,9 @@ def test_make_serve_installs_what_the_service_needs_and_make_test_what_the_tests
         import setup_venv
     finally:
         sys.path.pop(0)
-    assert setup_venv.INSTALLS["service"] == ["-e", "."]
-    assert setup_venv.INSTALLS["test"] == ["-e", ".[train,test]"]
+    # each under its lock: the exact versions CI and a fresh clone both get (tests/test_lock.py keeps them current)
+    assert setup_venv.INSTALLS["service"] == ["-e", ".", "-c", "requirements/service.txt"]
+    assert setup_venv.INSTALLS["test"] == ["-e", ".[train,test]", "-c", "requirements/test.txt"]
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     assert not [d for d in project["dependencies"] if d.startswith("torch")]
     assert "torch==2.13.0" in project["optional-dependencies"]["train"]
@@ -313,3 +391,32 @@ def test_the_readme_speaks_to_users():
              ("Setup", "The first solve", "Any Zenoh client", "The service", "Recordings", "When something fails",
               "Deployment", "What the service guarantees")]
     assert order == sorted(order), headings
+
+
+def _table(path: Path) -> dict[str, dict[str, str]]:
+    """A results file's first Markdown table: row label → column header → cell."""
+    lines = [line for line in path.read_text().splitlines() if line.startswith("|")]
+    header = [c.strip() for c in lines[0].strip("|").split("|")]
+    rows = {}
+    for line in lines[2:]:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        rows[cells[0]] = dict(zip(header[1:], cells[1:], strict=True))
+    return rows
+
+
+def test_the_figures_the_readme_quotes_are_those_of_docs_results():
+    """The prose's figures of the goals and teleoperation are read from the results they come from (they were
+    copied by hand and went stale: "94 % … not commanded" where the results said 0.2 % commanded)."""
+    text = " ".join(README.read_text().split())
+    teleop = _table(ROOT / "docs" / "results" / "teleop" / "teleop.md")
+    position = _table(ROOT / "docs" / "results" / "goals" / "eval_position.md")
+    priority = _table(ROOT / "docs" / "results" / "goals" / "eval_position_priority.md")
+    ratio = teleop["orientation / optimum, ratio of medians"]["position priority"]
+    not_commanded = 100 - float(teleop["commanded (%)"]["pose (default)"])
+    pose_median = float(teleop["position error mm, median"]["pose (default)"])
+    quoted = [f"the orientation {ratio}× the optimum at that position",
+              f"(median {pose_median:.2g} mm, {not_commanded:.1f} % of the answers unreachable and not commanded)",
+              f"a median joint motion {position['policy']['ratio']}× the least there is",
+              f"the orientation {priority['policy']['ratio']}× the best there is at that position"]
+    missing = [q for q in quoted if q not in text]
+    assert not missing, missing

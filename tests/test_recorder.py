@@ -70,6 +70,31 @@ def test_a_file_cut_after_a_flush_is_repaired_with_everything_flushed(tmp_path):
     assert [m.data for m in messages] == [bytes([i]) for i in range(10)] and not truncated
 
 
+def test_a_file_another_recorder_is_writing_is_neither_repaired_nor_removed(tmp_path):
+    import pytest
+
+    from service.edge import retention
+    from service.edge.live_files import LiveRecording, is_live
+
+    writing = Recorder(RecorderConfig(tmp_path, flush_seconds=0.05), {"who": "first"}).start()
+    try:
+        writing.write("left", "request", b"live", 0)
+        writing.flush()
+        live = writing.path
+        assert is_live(live) and not is_finished(live)
+        with pytest.raises(LiveRecording):
+            repair(live)
+        second = Recorder(RecorderConfig(tmp_path, flush_seconds=0.05), {"who": "second"}).start()  # repairs no file
+        second.close()
+        assert live.exists() and not is_finished(live)
+        assert retention.apply(tmp_path, keep_bytes=1, keep_seconds=None, open_path=None) == [second.path]
+        assert live.exists()
+    finally:
+        writing.close()
+    assert not is_live(live) and is_finished(live)
+    assert [m.data for m in read_complete_records(live)[2]] == [b"live"]
+
+
 def test_copy_records_keeps_what_it_is_told_with_its_schemas_times_and_sequences(tmp_path):
     from mcap.writer import Writer
 

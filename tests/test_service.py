@@ -235,6 +235,75 @@ def test_a_kill_9_mid_session_leaves_the_file_readable_to_its_last_flush_and_a_r
     assert ids[:5] == [f"k-{i}" for i in range(5)]
 
 
+@pytest.mark.slow  # it compiles every kernel from nothing (about 40 s)
+def test_ready_means_every_kernel_a_request_can_reach_is_compiled(tmp_path, monkeypatch):
+    """On a fresh clone (an empty compiled-kernel cache) nothing compiles after the ready line: a compile writes
+    the cache, and the first best effort, position goal and position priority write nothing to it. (Before the
+    warm-up covered every path, the first best effort after ready compiled for 5-9 s.)"""
+    cache = tmp_path / "numba-cache"
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(cache))
+    svc = start_service(tmp_path, port=None)
+    try:
+        compiled = sorted(p.name for p in cache.rglob("*") if p.is_file())
+        assert compiled, "the service compiled nothing into NUMBA_CACHE_DIR before ready"
+        requests = [target_msg("far", [0, 0, 0, 0, 0]) | {"position": [12.0, 0.0, 50.0]},
+                    {"id": "position", "position": [3.0, 2.0, 55.0]},
+                    target_msg("priority", [9.0, 0.2, -0.1, 0.1, 0.1], priority="position"),
+                    target_msg("polished", [9.0, 0.2, -0.1, 0.1, 0.1], seed=[1.0, 0, 0, 0, 0])]
+        with client(svc.port) as (session, _joints, _results):
+            for request in requests:
+                ok, reply = query(session, "endo/ik/left/solve", pack(request))
+                assert ok and reply["status"] in ("reached", "unreachable"), reply
+                assert reply["id"] != "far" or reply["status"] == "unreachable"
+    finally:
+        stop_service(svc)
+    assert sorted(p.name for p in cache.rglob("*") if p.is_file()) == compiled
+
+
+def test_two_services_share_a_folder_and_a_kill_9_of_one_loses_neither_ones_requests(tmp_path):
+    """A live file belongs to its writer: the second service's start leaves the first one's open file alone (it
+    used to "repair" it, and the first moved to a new file); once the first is killed, the next start repairs it."""
+    folder = tmp_path / "recordings"
+    rng = np.random.default_rng(5)
+    first = start_service(tmp_path, recordings=folder)
+    second = None
+    sent: dict[str, list[str]] = {"first": [], "second": []}
+
+    def solve_on(svc, who: str, count: int) -> None:
+        with client(svc.port) as (session, _joints, _results):
+            for _ in range(count):
+                rid = f"{who}-{len(sent[who])}"
+                ok, reply = query(session, "endo/ik/left/solve", pack(target_msg(rid, INST.random_q(rng))))
+                assert ok and reply["id"] == rid
+                sent[who].append(rid)
+
+    try:
+        solve_on(first, "first", 3)
+        second = start_service(tmp_path, recordings=folder)
+        solve_on(first, "first", 3)
+        solve_on(second, "second", 3)
+        time.sleep(0.5)  # both flush (0.2 s): what the first has answered is on disk before it dies
+    finally:
+        stop_service(first, sig=signal.SIGKILL)
+    try:
+        solve_on(second, "second", 3)
+        third = start_service(tmp_path, recordings=folder)  # the first's writer is gone: its file is repaired
+        stop_service(third)
+    finally:
+        if second is not None:
+            stop_service(second)
+    assert "repaired" not in second.log() and "recording fails" not in first.log() + second.log()
+    assert "left to it" in second.log()  # it saw the first's live file and let it be
+    assert "repaired unfinished recording" in third.log()
+    files = sorted(folder.glob("*.mcap"))
+    assert len(files) == 3 and all(is_finished(p) for p in files)  # one file each, all complete now
+    answered = [msgpack.unpackb(d)["id"] for t, _, d in read_recording(folder) if t == "/endo_ik/left/result"]
+    assert sorted(answered) == sorted(sent["first"] + sent["second"])
+    from service.cli import main
+
+    assert main(["replay", "--check", str(folder)]) == 0
+
+
 def test_a_stream_of_targets_is_conflated_and_every_drop_is_recorded(tmp_path):
     svc = start_service(tmp_path)
     n = 200

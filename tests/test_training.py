@@ -26,6 +26,8 @@ from training.export import export, parity_check, parity_observations
 from training.train import train
 
 TINY = 16_384  # two rollouts of 64 envs × 128 steps
+# The tests of the trained run are `slow` (make test-slow, CI): the command line's refusals, the config and the
+# reproducibility stay in `make test`.
 
 
 @pytest.fixture(scope="module")
@@ -41,6 +43,7 @@ def run(tmp_path_factory) -> Path:
     return out / "tiny"
 
 
+@pytest.mark.slow  # the module\'s tiny training run (about 35 s) and what it exports
 def test_training_writes_metrics_checkpoints_and_the_learning_curve(run):
     assert (run / "model.zip").exists()
     assert (run / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
@@ -53,6 +56,7 @@ def test_training_writes_metrics_checkpoints_and_the_learning_curve(run):
     assert sorted((run / "checkpoints").glob("step_*.zip"))
 
 
+@pytest.mark.slow  # the module\'s tiny training run (about 35 s) and what it exports
 def test_export_matches_the_sb3_policy_on_10000_observations(run):
     model = PPO.load(run / "model.zip", device="cpu")
     onnx_path = run.parent / "tiny.onnx"
@@ -62,6 +66,7 @@ def test_export_matches_the_sb3_policy_on_10000_observations(run):
     assert parity_check(model, onnx_path.read_bytes(), observations) <= 1e-5
 
 
+@pytest.mark.slow  # the module\'s tiny training run (about 35 s) and what it exports
 def test_exported_model_has_dynamic_batch_and_metadata(run):
     graph = onnx.load(str(run.parent / "tiny.onnx"))
     meta = {p.key: p.value for p in graph.metadata_props}
@@ -77,6 +82,7 @@ def test_exported_model_has_dynamic_batch_and_metadata(run):
     assert np.all(np.abs(policy(np.random.default_rng(0).normal(size=(100, size)).astype(np.float32))) <= 1.0)
 
 
+@pytest.mark.slow  # the module\'s tiny training run (about 35 s) and what it exports
 def test_the_exported_model_carries_the_family_it_was_trained_over(run):
     graph = onnx.load(str(run.parent / "tiny.onnx"))
     meta = {p.key: p.value for p in graph.metadata_props}
@@ -88,6 +94,7 @@ def test_the_exported_model_carries_the_family_it_was_trained_over(run):
     assert json.loads((run / "config.json").read_text())["instrument"]["description"]["name"] == "i2snake-5dof"
 
 
+@pytest.mark.slow  # the module\'s tiny training run (about 35 s) and what it exports
 def test_loader_refuses_an_instrument_outside_the_models_family(run, tmp_path):
     raw = json.loads(Path("service/data/instrument.json").read_text())
     raw["joints"][2]["a"] = 13.0  # inside: +6 %
@@ -105,6 +112,7 @@ def test_loader_refuses_an_instrument_outside_the_models_family(run, tmp_path):
         PolicySolver.load(run.parent / "tiny.onnx", instrument=Instrument.from_file(other))
 
 
+@pytest.mark.slow  # the module\'s tiny training run (about 35 s) and what it exports
 def test_loader_refuses_another_formulation_version_and_foreign_models(run, tmp_path):
     graph = onnx.load(str(run.parent / "tiny.onnx"))
     for prop in graph.metadata_props:
@@ -122,6 +130,7 @@ def test_loader_refuses_another_formulation_version_and_foreign_models(run, tmp_
         OnnxPolicy.load(tmp_path / "missing.onnx", Instrument.default())
 
 
+@pytest.mark.slow  # the module\'s tiny training run (about 35 s) and what it exports
 def test_resume_continues_from_the_latest_checkpoint(run, tmp_path):
     config = replace(load_config(run / "config.json"), total_timesteps=TINY + 8192)
     before = (run / "progress.csv").read_text().splitlines()
@@ -143,6 +152,7 @@ def test_training_is_reproducible_on_one_thread(tmp_path):
         torch.testing.assert_close(pa[key], pb[key], rtol=0, atol=0)
 
 
+@pytest.mark.slow  # the module\'s tiny training run (about 35 s) and what it exports
 def test_export_refuses_when_parity_fails(run, tmp_path, monkeypatch):
     import training.export as ex
 

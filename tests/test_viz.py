@@ -99,6 +99,7 @@ def _schemas_and_channels(path: Path) -> tuple[list[str], dict[int, str]]:
     return schemas, used
 
 
+@pytest.mark.slow  # two exports of the regression set (about 20 s)
 def test_the_export_writes_each_schema_once_and_only_those_its_channels_use(tmp_path, capsys):
     once = tmp_path / "once.mcap"
     twice = tmp_path / "twice.mcap"  # an export of an export: its viewer channels derived anew, not repeated

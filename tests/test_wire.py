@@ -74,6 +74,16 @@ def test_bad_targets_are_refused_naming_the_field(instrument, workspace, case, p
     assert fragment in str(err.value)
 
 
+@pytest.mark.parametrize(("value", "shown"), [(None, "null"), (True, "true"), ("1", "'1'")])
+def test_a_value_of_the_wrong_type_is_named_as_the_sender_wrote_it(instrument, workspace, value, shown):
+    """JSON's ``null`` (msgpack's nil) reads ``null``, not Python's ``None``."""
+    for payload in (pack({**valid(), "position": [value, 0.0, 56.5]}),
+                    json.dumps({**valid(), "position": [value, 0.0, 56.5]}).encode()):
+        with pytest.raises(WireError) as err:
+            decode_target(payload, instrument, workspace)
+        assert str(err.value) == f"position[0]: {shown} is not of type 'number'"
+
+
 def test_improper_and_skewed_matrices_are_refused(instrument, workspace):
     with pytest.raises(WireError, match="determinant"):
         mirrored = instrument.fk(np.zeros(5))

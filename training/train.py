@@ -207,9 +207,9 @@ def train(config: TrainConfig, out: Path, resume: bool = False, progress: bool =
     else:
         model = make_model(config, env, run_dir)
     csv_path = run_dir / "progress.csv"
-    previous = csv_path.read_text() if checkpoint is not None and csv_path.exists() else ""
+    previous_csv = csv_path.read_text() if checkpoint is not None and csv_path.exists() else ""
     logger = configure(str(run_dir), ["csv", "tensorboard"])  # SB3's CSV writer starts progress.csv afresh
-    continue_csv(logger, previous)
+    continue_csv(logger, previous_csv)
     model.set_logger(logger)
     done_steps = model.num_timesteps
     remaining = max(config.total_timesteps - done_steps, 0)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import re
 import signal
 import threading
 import time
@@ -26,11 +25,11 @@ from service.core.description import resolve_description
 from service.core.kinematics import Instrument
 from service.edge.config import InstrumentSettings, ServiceConfig, SettingsError
 from service.edge.foxglove import LiveViz
-from service.edge.identity import Identity, listen_endpoints
+from service.edge.identity import Identity
 from service.edge.memory import TRIM_SECONDS, trim
 from service.edge.node import InstrumentNode, _Sequence
 from service.edge.recorder import Recorder
-from service.edge.zenoh_config import init_log
+from service.edge.zenoh_config import endpoints, error_text, init_log
 from service.solvers.policy import PolicySolver
 from service.solvers.polish import BEST_EFFORTS, PolishConfig
 
@@ -79,11 +78,6 @@ def load_instrument(settings: InstrumentSettings) -> tuple[Instrument, Instrumen
     return instrument, settings.resolved(instrument)
 
 
-def zenoh_error_text(err: BaseException) -> str:
-    """A Zenoh error as one readable line: without the Rust source locations (`` at …/tcp.rs:61.``) it carries."""
-    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(err)).strip()
-
-
 def load_solver(settings: InstrumentSettings, instrument: Instrument) -> PolicySolver:
     """The policy of one served instrument.
 
@@ -114,20 +108,21 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
         zenoh_config = config.zenoh.build()
     except zenoh.ZError as err:
         where = f"zenoh config file {config.zenoh.config_file}" if config.zenoh.config_file else "zenoh settings"
-        raise SettingsError(f"{where}: {err}") from None
+        raise SettingsError(f"{where}: {error_text(err)}") from None
+    listen, connect = endpoints(zenoh_config, "listen"), endpoints(zenoh_config, "connect")
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     solvers = {name: load_solver(settings, instrument) for name, (instrument, settings) in loaded.items()}
-    for name, solver in solvers.items():  # compile (or load the compiled) kernels before anyone waits on them
-        home = np.array(loaded[name][1].home_q)
-        for goal in solver.goals:  # each goal's model and finish
-            solver.solve(solver.instrument.fk(home), home, goal=goal)
+    warm_s = time.perf_counter()
+    for name, solver in solvers.items():  # compile (or load the compiled) kernels before anyone waits on them:
+        solver.warm_up(np.array(loaded[name][1].home_q))  # every goal's, reached and best effort, before ready
+    warm_s = time.perf_counter() - warm_s
     try:  # before the recorder: a start that fails here (a port in use) leaves no file behind
         session = zenoh.open(zenoh_config)
     except zenoh.ZError as err:
-        raise SettingsError(f"zenoh: cannot open the session (listen {list(config.zenoh.listen_endpoints)}, connect "
-                            f"{list(config.zenoh.connect)}): {zenoh_error_text(err)}") from None
+        where = ", ".join([*(f"listen {e}" for e in listen), *(f"connect {e}" for e in connect)]) or "no endpoint"
+        raise SettingsError(f"zenoh: cannot open the session ({where}): {error_text(err, connect)}") from None
     try:
         recorder = Recorder(config.recorder, _metadata(config, solvers)).start()
     except OSError as err:
@@ -146,11 +141,11 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
                                         recorder, sequence, viz).start())
         if config.runtime_file is not None:  # who answers health --self: this session, on these endpoints
             Identity(str(session.zid()), os.getpid(), config.prefix, tuple(i.name for i in config.instruments),
-                     listen_endpoints(zenoh_config.get_json("listen/endpoints"), config.zenoh.mode)
-                     ).write(config.runtime_file)
-        log.info("endo-ik %s ready: zenoh %s, listen %s, connect %s, prefix %s, recordings %s",
-                 service_version(), config.zenoh.mode, list(config.zenoh.listen_endpoints),
-                 list(config.zenoh.connect), config.prefix, config.recorder.folder)
+                     listen).write(config.runtime_file)
+        log.info("endo-ik %s ready: zenoh %s, listen %s, connect %s, prefix %s, recordings %s (every goal's "
+                 "kernels compiled or loaded in %.1f s)", service_version(), config.zenoh.mode,
+                 ", ".join(listen) or "nowhere", ", ".join(connect) or "none", config.prefix, config.recorder.folder,
+                 warm_s)
         last = last_trim = time.monotonic()
         while not stop.wait(0.2):
             for node in nodes:  # the …/recording token follows the recorder's state

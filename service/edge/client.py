@@ -17,12 +17,34 @@ import zenoh
 
 from service.edge.config import ClientSettings
 from service.edge.wire import ENCODING, pack
+from service.edge.zenoh_config import endpoints, error_text
 
-__all__ = ["ClientSettings", "ServiceUnreachable", "health", "solve"]
+__all__ = ["ClientSettings", "ServiceUnreachable", "health", "no_answer_hint", "solve"]
 
 
 class ServiceUnreachable(ConnectionError):
     """No Zenoh session could be opened to the service's endpoints."""
+
+
+def _open(settings: ClientSettings) -> zenoh.Session:
+    """A session to the service's endpoints.
+
+    :raises ServiceUnreachable: in the product's words (:func:`~service.edge.zenoh_config.error_text`)."""
+    config = settings.zenoh_config()
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as err:
+        raise ServiceUnreachable(f"cannot reach the service: {error_text(err, endpoints(config, 'connect'))}") from None
+
+
+def no_answer_hint(settings: ClientSettings) -> str:
+    """Why a session that opened may get no answer: the endpoint it reached, and access when it is configured."""
+    reached = ", ".join(endpoints(settings.zenoh_config(), "connect")) or "the configured endpoints"
+    text = f"is the service running, serving {settings.key('*')}, and reachable at {reached}?"
+    if settings.config_file is not None:
+        text += (f" With access control ({settings.config_file}), a user whose role may not do this on "
+                 f"{settings.instrument!r} is ignored without an answer: check its role and instruments")
+    return text
 
 
 def solve(settings: ClientSettings, request: dict[str, Any], query: bool) -> tuple[dict[str, Any] | None, list[dict]]:
@@ -45,11 +67,7 @@ def solve(settings: ClientSettings, request: dict[str, Any], query: bool) -> tup
             results.append(msg)
             done.set()
 
-    try:
-        session_cm = zenoh.open(settings.zenoh_config())
-    except zenoh.ZError as err:
-        raise ServiceUnreachable(f"cannot reach the service at {list(settings.connect)}: {err}") from None
-    with session_cm as session:
+    with _open(settings) as session:
         session.declare_subscriber(settings.key("joints"), on_joints)
         session.declare_subscriber(settings.key("result"), on_result)
         time.sleep(0.3)  # let the subscriptions reach the service before the target does
@@ -75,9 +93,9 @@ def health(settings: ClientSettings, zid: str | None = None) -> tuple[bool, str]
     :param zid: count only an answer from this Zenoh session (``endo-ik health --self``: the service of this
         host or container, whatever else answers on its endpoint)."""
     try:
-        session_cm = zenoh.open(settings.zenoh_config())
-    except zenoh.ZError as err:
-        return False, f"cannot reach {list(settings.connect)}: {err}"
+        session_cm = _open(settings)
+    except ServiceUnreachable as err:
+        return False, str(err)
     with session_cm as session:
         tokens = list(session.liveliness().get(settings.key("alive"), timeout=settings.timeout_s))
         if not any(t.ok is not None for t in tokens):

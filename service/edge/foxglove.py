@@ -71,15 +71,17 @@ def _pose(T: Array) -> dict[str, Any]:
 
 
 def frame_transforms(instrument: Instrument, name: str, q: Array, stamp_ns: int) -> dict[str, Any]:
-    frames = instrument.link_frames(q)
+    frames = np.asarray(instrument.link_frames(q))  # (J + 1, 4, 4), each in the base frame
     names = [f"{name}/link_{j + 1}" for j in range(instrument.dof)] + [f"{name}/tip"]
-    transforms, parent, parent_T = [], f"{name}/base", np.eye(4)
-    for child, T in zip(names, frames, strict=True):
-        rel = np.linalg.inv(parent_T) @ T
-        pose = _pose(rel)
-        transforms.append({"timestamp": _stamp(stamp_ns), "parent_frame_id": parent, "child_frame_id": child,
-                           "translation": pose["position"], "rotation": pose["orientation"]})
-        parent, parent_T = child, T
+    parents = np.concatenate([np.eye(4)[None], frames[:-1]])
+    rel = np.linalg.inv(parents) @ frames  # each frame in its parent's, all at once
+    positions, rotations = rel[:, :3, 3] * MM_TO_M, quaternion_from_matrix(rel[:, :3, :3])
+    stamp = _stamp(stamp_ns)
+    transforms = [{"timestamp": stamp, "parent_frame_id": parent, "child_frame_id": child,
+                   "translation": dict(zip("xyz", map(float, p), strict=True)),
+                   "rotation": dict(zip("xyzw", map(float, r), strict=True))}
+                  for parent, child, p, r in zip([f"{name}/base", *names[:-1]], names, positions, rotations,
+                                                 strict=True)]
     return {"transforms": transforms}
 
 

@@ -212,10 +212,11 @@ def commanded_steps(path_length: int, near: bool) -> Sequence[int]:
 
 def verdict_message(r: SolveResult, commanded: bool) -> str:
     """The IKResult's ``message`` for a solved request."""
+    steps = f"{r.steps} step{'' if r.steps == 1 else 's'}"
     if r.status == "reached":
-        return f"reached in {r.steps} steps"
+        return f"reached in {steps}"
     if r.status == "unreachable":
-        return (f"best effort after {r.steps} steps: {r.position_error_mm:.3g} mm, "
+        return (f"best effort after {steps}: {r.position_error_mm:.3g} mm, "
                 f"{r.orientation_error_deg:.3g}° from the target; "
                 + ("commanded (allow_approximate)" if commanded else "not commanded"))
     return "no usable solution; the instrument does not move"

@@ -60,11 +60,3 @@ class Identity:
             raise ValueError(f"{path}: not a service identity file ({err})") from None
 
 
-def listen_endpoints(config_json: str | None, mode: str) -> tuple[str, ...]:
-    """The ``listen/endpoints`` of a Zenoh configuration (as :meth:`zenoh.Config.get_json` gives them) for ``mode``."""
-    if not config_json:
-        return ()
-    value = json.loads(config_json)
-    if isinstance(value, dict):  # Zenoh's defaults hold them per mode: {"router": [...], "peer": [...]}
-        value = value.get(mode)
-    return tuple(value or ())

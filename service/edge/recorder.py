@@ -54,6 +54,7 @@ from mcap.writer import CompressionType, Writer
 
 from service.edge import retention
 from service.edge.config import RecorderConfig, SettingsError
+from service.edge.live_files import LiveRecording, create_held, hold
 from service.edge.recording_state import RecordingState, cause_of
 from service.edge.wire import schema
 
@@ -123,7 +124,10 @@ class Recorder:
         self.messages_written = 0
         config.folder.mkdir(parents=True, exist_ok=True)
         for unfinished in find_unfinished(config.folder):
-            repair(unfinished)
+            try:
+                repair(unfinished)
+            except LiveRecording:  # another service on this folder is writing it: it is not ours to touch
+                log.info("%s is being written by another process: left to it", unfinished)
         self._flusher = threading.Thread(target=self._flush_loop, name="mcap-flush", daemon=True)
 
     @property
@@ -161,9 +165,14 @@ class Recorder:
 
     def _open(self, gap: dict[str, str] | None = None) -> None:
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-        self._count += 1
-        path = self.config.folder / f"endo-ik_{stamp}_{os.getpid()}_{self._count:03d}.mcap"
-        self._file = self._opener(path)
+        while True:  # a name no file has (another recorder of this process may have taken this second's)
+            self._count += 1
+            path = self.config.folder / f"endo-ik_{stamp}_{os.getpid()}_{self._count:03d}.mcap"
+            try:
+                self._file = create_held(path, self._opener)  # locked while written: no other service repairs it
+                break
+            except FileExistsError:
+                continue
         self.path = path
         writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=512 * 1024)
         self._writer, self._channels, self._schemas = writer, {}, {}
@@ -526,21 +535,31 @@ def copy_records(writer: Writer, schemas: Iterable[Schema], channels: Iterable[C
 def repair(path: Path) -> Path:
     """Rewrite an unfinished recording as a complete MCAP file with every record it holds.
 
-    The original bytes are kept beside it as ``<name>.unfinished`` until the rewrite is on disk.
+    The original bytes are kept beside it as ``<name>.unfinished`` until the rewrite is on disk. The file's writer
+    lock (:mod:`service.edge.live_files`) is held throughout.
+
+    :raises LiveRecording: when another process is writing it (it holds the lock): it is left as it is.
     """
-    schemas, channels, messages, metas, _ = read_complete_records(path)
-    backup = path.with_name(path.name + ".unfinished")
-    os.replace(path, backup)
-    tmp = path.with_name(path.name + ".repairing")
-    with tmp.open("wb") as f:
-        writer = Writer(f, compression=CompressionType.ZSTD)
-        writer.start(profile="", library="endo-ik (repaired)")
-        kept = copy_records(writer, schemas, channels, messages, metas)
-        writer.add_metadata("endo_ik.repair", {"from": backup.name, "messages": str(kept)})
-        writer.finish()
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    backup.unlink()
+    with path.open("rb") as held:
+        try:  # the writer's lock, held until the rewrite is in place: a second repairer skips it too
+            hold(held)
+        except BlockingIOError:
+            raise LiveRecording(path) from None
+        if is_finished(path):  # finished by its writer, or repaired by another process, since it was listed
+            return path
+        schemas, channels, messages, metas, _ = read_complete_records(path)
+        backup = path.with_name(path.name + ".unfinished")
+        os.replace(path, backup)
+        tmp = path.with_name(path.name + ".repairing")
+        with tmp.open("wb") as f:
+            writer = Writer(f, compression=CompressionType.ZSTD)
+            writer.start(profile="", library="endo-ik (repaired)")
+            kept = copy_records(writer, schemas, channels, messages, metas)
+            writer.add_metadata("endo_ik.repair", {"from": backup.name, "messages": str(kept)})
+            writer.finish()
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        backup.unlink()
     log.warning("repaired unfinished recording %s: %d messages kept", path, kept)
     return path

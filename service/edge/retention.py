@@ -1,7 +1,8 @@
 """Retention of the recordings folder: a bound by size and by age, oldest files removed first, never the open one.
 
 :func:`to_remove` is the rule (pure: files in, files out); :func:`apply` reads the folder and removes what
-the rule says. Only the service's own files count (``endo-ik_*.mcap`` directly in the folder): a
+the rule says, except a file another service is writing (:mod:`service.edge.live_files`). Only the service's own
+files count (``endo-ik_*.mcap`` directly in the folder): a
 regression set in a subfolder, or anything else kept there, is never touched.
 """
 
@@ -12,6 +13,8 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+from service.edge.live_files import is_live
 
 log = logging.getLogger("endo_ik.recorder")
 PATTERN = "endo-ik_*.mcap"
@@ -61,6 +64,8 @@ def apply(folder: Path, keep_bytes: int | None, keep_seconds: float | None, open
         return []
     removed = []
     for path in to_remove(listing(folder), keep_bytes, keep_seconds, time.time(), open_path):
+        if is_live(path):  # another service on this folder is writing it
+            continue
         try:
             size = path.stat().st_size
             os.unlink(path)

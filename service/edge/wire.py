@@ -102,7 +102,11 @@ def check_schema(name: str, message: Any) -> None:
         if not errors:  # the two validators disagree: refuse all the same, with the compiled one's reason
             raise WireError("payload", str(fast_error)) from None
     err = errors[0]
-    text = err.message if len(err.message) <= 200 else err.message[:200] + "…"
+    text = err.message
+    if err.validator == "type" and (err.instance is None or isinstance(err.instance, bool)):
+        # jsonschema names the value as Python does (None, True); the sender wrote JSON's or msgpack's nil
+        text = json.dumps(err.instance) + text[len(repr(err.instance)):]
+    text = text if len(text) <= 200 else text[:200] + "…"
     raise WireError(_field_path(err.absolute_path), text)
 
 

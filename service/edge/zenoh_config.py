@@ -9,13 +9,17 @@ bench, the spawn harness, tests and scripts) is configured here.
 from __future__ import annotations
 
 import json
+import re
+import socket
 from collections.abc import Sequence
 from pathlib import Path
 
 import zenoh
 
 MODES = ("peer", "client", "router")
-LOG_LEVEL = "error"  # Zenoh's own log (to stdout) when RUST_LOG does not say otherwise
+# Zenoh's own log (to stdout) when RUST_LOG does not say otherwise: off, since every error a user can meet comes
+# back to the product as an exception and is said once in its words (error_text); RUST_LOG=zenoh=debug to dig
+LOG_LEVEL = "off"
 
 _log_started = False
 
@@ -49,3 +53,65 @@ def init_log(level: str = LOG_LEVEL) -> None:
     if not _log_started:
         zenoh.init_log_from_env_or(level)
         _log_started = True
+
+
+def _plain(text: str) -> str:
+    """Zenoh's error text without its Rust source locations (`` at …/tcp.rs:61.``) and debug wrappers."""
+    text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", text)
+    m = re.search(r'Json5Err\(Message \{ msg: "(.*?)"', text)
+    if m:
+        text = m.group(1)
+    return " ".join(text.split()).strip(" .")
+
+
+def _host_port(endpoint: str) -> tuple[str, int] | None:
+    m = re.fullmatch(r"(?:tcp|tls|quic|udp)/\[?([^\]]+?)\]?:(\d+)(?:[?#].*)?", endpoint)
+    return (m.group(1), int(m.group(2))) if m else None
+
+
+def _listens(endpoint: str) -> bool:
+    """Whether anything accepts a TCP connection at ``endpoint`` (a TCP or TLS one; others: unknown, False)."""
+    where = _host_port(endpoint)
+    if where is None or not endpoint.startswith(("tcp/", "tls/")):
+        return False
+    try:
+        with socket.create_connection(where, timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
+def error_text(err: BaseException, connect: Sequence[str] = ()) -> str:
+    """A Zenoh error as one line in the product's words: what was wrong and what to change.
+
+    :param connect: the endpoints the session tried to reach: a refused session is told apart from an endpoint
+        where nothing listens (a TCP connection to it is tried).
+    """
+    text = _plain(str(err))
+    if m := re.match(r"Endpoints must be of the form (\S+): (.*)", text):
+        return f"not a Zenoh endpoint: {m.group(2)!r} (expected PROTOCOL/ADDRESS:PORT, such as tcp/HOST:PORT)"
+    if m := re.match(r"Unicast not supported for (\S+) protocol", text):
+        return f"no such Zenoh protocol: {m.group(1)!r} (expected tcp, tls, udp or quic, as in tcp/HOST:PORT)"
+    if m := re.match(r"Can not create a new \w+ listener bound to (\S+): .*Address already in use", text):
+        return f"cannot listen on {m.group(1)}: the address is in use (another service, or another program, there)"
+    if text.startswith("Unable to connect to any of"):
+        endpoints = list(connect) or re.findall(r"Single\(([^)]+)\)", text)
+        listening = [e for e in endpoints if _listens(e)]
+        if listening:
+            return (f"{', '.join(listening)} refused this session: it accepts connections but not these credentials "
+                    "(missing or wrong transport/auth/usrpwd user or password, or TLS certificate: see --config)")
+        return f"nothing answers at {', '.join(endpoints) or 'the configured endpoints'} (no service or router " \
+               "listens there, or it cannot be reached from here)"
+    return text
+
+
+def endpoints(config: zenoh.Config, which: str) -> tuple[str, ...]:
+    """The ``listen`` or ``connect`` endpoints a configuration holds for its own mode (a client listens on none),
+    wherever they came from: the options or a ``--config`` file."""
+    mode = json.loads(config.get_json("mode") or '"peer"')
+    if which == "listen" and mode == "client":
+        return ()
+    value = json.loads(config.get_json(f"{which}/endpoints") or "[]")
+    if isinstance(value, dict):  # Zenoh's defaults hold them per mode: {"router": [...], "peer": [...]}
+        value = value.get(mode)
+    return tuple(value or ())

@@ -405,6 +405,7 @@ def replay(paths: Iterable[Path], solver: PolicySolver | ReplaySolvers | None, t
     problems: list[dict[str, Any]] = []
     files = []
     workspaces: dict[str, Workspace] = {}
+    per_instrument: dict[tuple[Path, str], tuple[PolicySolver | None, Instrument, Workspace, Formulation | None]] = {}
     total = sum(len(r.requests) for r in recordings)
     with tqdm(total=total, desc="replay", unit="req", disable=not progress) as bar:
         for rec in recordings:
@@ -416,15 +417,24 @@ def replay(paths: Iterable[Path], solver: PolicySolver | ReplaySolvers | None, t
                 bar.update(1)
                 if is_joint_state(req):
                     continue  # counted in its file's line and the summary
-                active = None if check else (
-                    solver if isinstance(solver, PolicySolver) else chooser.solver(rec.metadata, req.instrument))
-                instrument = active.instrument if active is not None else chooser.instrument(rec.metadata,
-                                                                                             req.instrument)
-                sha = instrument.description.sha256
-                workspace = workspaces.setdefault(sha, Workspace.of(instrument))
+                # what a request is checked or replayed with, chosen once per file and instrument: the
+                # description's parse, its workspace (a forward kinematics of 20,000 samples) and the recorded
+                # formulation cost far more than one request's check
+                chosen = per_instrument.get((rec.path, req.instrument))
+                if chosen is None:
+                    active = None if check else (
+                        solver if isinstance(solver, PolicySolver) else chooser.solver(rec.metadata, req.instrument))
+                    instrument = active.instrument if active is not None else chooser.instrument(rec.metadata,
+                                                                                                 req.instrument)
+                    sha = instrument.description.sha256
+                    if sha not in workspaces:
+                        workspaces[sha] = Workspace.of(instrument)
+                    chosen = per_instrument[(rec.path, req.instrument)] = (
+                        active, instrument, workspaces[sha], _formulation(rec.metadata, req.instrument))
+                active, instrument, workspace, formulation = chosen
                 if check:
                     rid = req.result.get("id") if req.result else None
-                    for p in check_request(req, instrument, workspace, _formulation(rec.metadata, req.instrument)):
+                    for p in check_request(req, instrument, workspace, formulation):
                         problems.append({"file": req.file, "sequence": req.sequence, "id": rid, "problem": p})
                     outcomes.append(Outcome(req.file, req.sequence, req.instrument, rid, "checked"))
                 else:

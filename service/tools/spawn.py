@@ -69,10 +69,13 @@ class ServiceProcess:
 
 def start(recordings: Path, *extra: str, port: int | None = None, log_path: Path | None = None,
           flush_seconds: float = 0.2, timeout_s: float = 30.0, prefix: str | None = None,
-          instrument: str | None = None) -> ServiceProcess:
+          instrument: str | None = None, probe_config: Path | None = None) -> ServiceProcess:
     """``endo-ik serve`` on ``127.0.0.1:port`` (a free one by default), ready when it returns: when the
     status of ``prefix``/``instrument`` answers (by default those of ``--prefix`` and the first
-    ``--instrument`` among ``extra``, else the defaults; name them when a ``--settings`` file says)."""
+    ``--instrument`` among ``extra``, else the defaults; name them when a ``--settings`` file says).
+
+    :param probe_config: the Zenoh client configuration the readiness probe opens its session with (a user's,
+        where access control refuses an anonymous one); default a plain client of ``127.0.0.1:port``."""
     port = port or free_port()
     log_path = log_path or recordings.parent / f"service-{port}-{time.monotonic_ns()}.log"
     log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -89,7 +92,8 @@ def start(recordings: Path, *extra: str, port: int | None = None, log_path: Path
             stop(service)
             raise RuntimeError(f"service did not listen on {port} (exit {proc.returncode}):\n{service.log()}")
         time.sleep(0.05)
-    with zenoh.open(client_config(port)) as session:
+    probe = zenoh.Config.from_file(str(probe_config)) if probe_config is not None else client_config(port)
+    with zenoh.open(probe) as session:
         while time.monotonic() < deadline:
             if proc.poll() is not None:
                 raise RuntimeError(f"service exited with {proc.returncode}:\n{service.log()}")
