@@ -1,7 +1,8 @@
 # endo-ik service image: the ONNX policy served over Zenoh. No torch: the service needs none.
 #   docker build -t endo-ik-service .                                   # BASE_IMAGE: any Debian-like Python 3.11
-#   docker run --net=host endo-ik-service                               # a peer on the host's network
-#   docker run -p 7447:7447 --user "$(id -u):$(id -g)" -v "$PWD/recordings:/data/recordings" endo-ik-service
+#   docker run ... --entrypoint endo-ik endo-ik-service site init site   # a site: CA, certificates, configs
+#   docker run -p 7447:7447 --user "$(id -u):$(id -g)" -v "$PWD/site/services/service-left:/etc/endo-ik:ro" \
+#       -v "$PWD/recordings:/data/recordings" endo-ik-service --instrument left      (README, Deployment)
 # scripts/image_check.py builds and runs it exactly so (with podman); tests/test_install.py runs its install,
 # start and health commands in a clean virtual environment.
 ARG BASE_IMAGE=python:3.11-slim
@@ -15,7 +16,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PATH=/opt/endo-ik/bin:$PATH \
     NUMBA_CACHE_DIR=/opt/endo-ik-cache/numba \
     ENDO_IK_RECORDINGS=/data/recordings \
-    ENDO_IK_RUNTIME_FILE=/tmp/endo-ik-serve.json
+    ENDO_IK_RUNTIME_FILE=/tmp/endo-ik-serve.json \
+    ZENOH_CONFIG=/etc/endo-ik/service.json5
 
 RUN python3 -m venv /opt/endo-ik \
     && useradd --no-create-home --home-dir /data --uid 10001 endo \
@@ -39,8 +41,12 @@ USER 10001
 VOLUME ["/data/recordings"]
 EXPOSE 7447/tcp
 STOPSIGNAL SIGTERM
-# Asks the service of this container, on whatever endpoint it listens (it writes ENDO_IK_RUNTIME_FILE).
+# Secure by default: the service serves the site's identity mounted at /etc/endo-ik (ZENOH_CONFIG above: a folder
+# of `endo-ik site init`, services/<service>/, its service.json5, certificate and key), mutual TLS on every link
+# and the site's access rules; without it, it says what to mount and exits 2. Arguments after the image name
+# (`--instrument left`) replace CMD, not that. The health check asks the service of this container, on whatever
+# endpoint it listens (it writes ENDO_IK_RUNTIME_FILE), with the same identity.
 HEALTHCHECK --interval=15s --timeout=5s --start-period=20s --retries=3 \
-    CMD ["endo-ik", "health", "--self", "--timeout", "3"]
+    CMD ["endo-ik", "health", "--self", "--config", "/etc/endo-ik/client.json5", "--timeout", "3"]
 ENTRYPOINT ["endo-ik", "serve"]
-CMD ["--listen", "tcp/0.0.0.0:7447", "--recordings", "/data/recordings"]
+CMD ["--recordings", "/data/recordings"]

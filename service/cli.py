@@ -135,7 +135,8 @@ def serve_config(args: argparse.Namespace) -> ServiceConfig:
     instruments = tuple(replace(i, polish=True) if i.name in args.polish or "all" in args.polish else i
                         for i in instruments)
     zenoh = _given(config.zenoh, mode=args.mode, listen=tuple(args.listen) if args.listen else None,
-                   connect=tuple(args.connect) if args.connect else None, config_file=args.config, scout=args.scout)
+                   connect=tuple(args.connect) if args.connect else None, config_file=args.config, scout=args.scout,
+                   insecure=True if args.insecure else None)
     recorder = _given(config.recorder, folder=args.recordings, flush_seconds=args.flush_seconds,
                       max_bytes=args.rotate_mb * MIB if args.rotate_mb is not None else None,
                       max_seconds=args.rotate_minutes * 60.0 if args.rotate_minutes is not None else None,
@@ -179,9 +180,16 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         raise CommandError(str(err)) from None
 
 
-def _client_settings(args: argparse.Namespace) -> ClientSettings:
-    connect = tuple(args.connect) if args.connect else (() if args.config is not None else None)
-    return _given(ClientSettings(), connect=connect, config_file=args.config, prefix=args.prefix,
+def _client_settings(args: argparse.Namespace, user: str = "console") -> ClientSettings:
+    """The client's settings; without ``--config``, the local demo's ``user`` when a service made one on this host
+    (:mod:`service.edge.site`)."""
+    from service.edge.site import existing_local_site
+
+    config = args.config
+    connect = tuple(args.connect) if args.connect else (() if config is not None else None)
+    if config is None and (site := existing_local_site()) is not None:
+        config = site.client_config(user)
+    return _given(ClientSettings(), connect=connect, config_file=config, prefix=args.prefix,
                   instrument=args.instrument, timeout_s=args.timeout)
 
 
@@ -241,7 +249,7 @@ def _cmd_health(args: argparse.Namespace) -> int:
 
     init_log()
     if not args.self_:
-        ok, text = health(_client_settings(args))
+        ok, text = health(_client_settings(args, "monitor"))
         print(("healthy: " if ok else "unhealthy: ") + text)
         return 0 if ok else 1
     path = args.runtime_file or default_runtime_file()
@@ -253,13 +261,44 @@ def _cmd_health(args: argparse.Namespace) -> int:
         print(f"unhealthy: {err}")
         return 1
     connect = tuple(args.connect) if args.connect else me.loopback_endpoints()
+    config = _client_settings(args, "monitor").config_file
     for name in ([args.instrument] if args.instrument else me.instruments):
         settings = _given(ClientSettings(), connect=connect, prefix=me.prefix, instrument=name, timeout_s=args.timeout,
-                          config_file=args.config)
+                          config_file=config)
         ok, text = health(settings, zid=me.zid)
         print(("healthy: " if ok else "unhealthy: ") + f"{name}: {text}")
         if not ok:
             return 1
+    return 0
+
+
+def _cmd_site_init(args: argparse.Namespace) -> int:
+    from service.edge.access import load_access
+    from service.edge.site import TLS_PORT, init_site
+
+    try:
+        access = load_access(args.access) if args.access is not None else None
+        written = init_site(args.folder, args.host or ["localhost"], access, tuple(args.instrument) or
+                            ("left", "right"), args.port or TLS_PORT)
+    except (OSError, ValueError) as err:
+        raise CommandError(str(err)) from None
+    services = sorted({p.parent.name for p in written if p.name == "service.json5"})
+    print(f"wrote {len(written)} files in {args.folder} (private: owner only). Serve each instrument with its own "
+          f"identity: endo-ik serve --config {args.folder}/services/{services[0]}/service.json5 --instrument "
+          f"{services[0].removeprefix('service-')}; give each user its folder of {args.folder}/clients/ "
+          f"(endo-ik client --config {args.folder}/clients/USER/client.json5)")
+    return 0
+
+
+def _cmd_site_client(args: argparse.Namespace) -> int:
+    from service.edge.site import LOCAL_USERS, existing_local_site
+
+    site = existing_local_site()
+    if site is None:
+        raise CommandError("no local demo on this host yet: `endo-ik serve` makes it at its first start")
+    if args.user not in LOCAL_USERS:
+        raise CommandError(f"{args.user!r}: the local demo's users are {', '.join(LOCAL_USERS)}")
+    print(site.client_config(args.user))
     return 0
 
 
@@ -271,7 +310,7 @@ def _cmd_router(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     listen = args.listen or ([] if args.config is not None else [DEFAULT_LISTEN])
     try:
-        return route(listen, args.connect, args.config, args.scout)
+        return route(listen, args.connect, args.config, args.scout, insecure=args.insecure)
     except SettingsError as err:
         raise CommandError(str(err)) from None
 
@@ -462,6 +501,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"Zenoh mode (default {d.zenoh.mode})")
     sv.add_argument("--config", type=Path, default=None,
                     help=f"Zenoh JSON5 config file, applied first (default: ${ZENOH_CONFIG_ENV})")
+    sv.add_argument("--insecure", action="store_true", default=None,
+                    help="no access control and no authentication: anyone who reaches the service may command the "
+                         "instrument (a lab bench; said at every start). Default: the local demo's users on this "
+                         "host, or --config's")
     sv.add_argument("--scout", action=argparse.BooleanOptionalAction, default=None,
                     help=f"allow multicast scouting (default {'on' if d.zenoh.scout else 'off'})")
     sv.add_argument("--recordings", type=Path, default=None,
@@ -511,8 +554,32 @@ def build_parser() -> argparse.ArgumentParser:
     ro.add_argument("--config", type=Path, default=None,
                     help="Zenoh JSON5 config file, applied first: config/zenoh-secure.json5 for the roles' rules")
     ro.add_argument("--scout", action="store_true", help="allow multicast scouting (default off)")
+    ro.add_argument("--insecure", action="store_true",
+                    help="route beyond this host without access control or encryption (a lab bench; said loudly)")
     ro.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     ro.set_defaults(func=_cmd_router)
+
+    si = sub.add_parser("site", help="the files a deployment needs to run with access control: a site with mutual "
+                                     "TLS (init), or the local demo's client configurations")
+    site_sub = si.add_subparsers(dest="site_command", required=True)
+    init = site_sub.add_parser("init", help="a new site in FOLDER: a CA, per user a certificate, a key and a Zenoh "
+                                            "configuration; the service's and the router's (private files)")
+    init.add_argument("folder", type=Path)
+    init.add_argument("--host", action="append", default=[], metavar="HOST",
+                      help="a name or address the service and the router are reached at (repeatable; the first is "
+                           "the clients' endpoint; localhost and 127.0.0.1 are added)")
+    init.add_argument("--instrument", action="append", default=[], metavar="ID",
+                      help="an instrument of the site (repeatable; default left and right): a service, a console and "
+                           "a robot each, and one monitor of all")
+    init.add_argument("--access", type=Path, default=None, metavar="FILE",
+                      help="the users instead: an access table such as config/access.json")
+    init.add_argument("--port", type=int, default=None, help="the TLS port (default: the port of the default listen "
+                                                              f"endpoint, {DEFAULT_LISTEN.rsplit(':', 1)[1]})")
+    init.set_defaults(func=_cmd_site_init)
+    local = site_sub.add_parser("client", help="print the path of a user's Zenoh client configuration of the local "
+                                               "demo (made by the first `endo-ik serve` on this host)")
+    local.add_argument("user", nargs="?", default="console", help="console (default), robot, monitor")
+    local.set_defaults(func=_cmd_site_client)
 
     client = ClientSettings()
 

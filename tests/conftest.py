@@ -1,8 +1,16 @@
-"""Shared fixtures: the shipped instrument, reference data, and seeded generators."""
+"""Shared fixtures: the shipped instrument, reference data, and seeded generators.
+
+The suite's own endo-ik home (``ENDO_IK_HOME``, a temporary folder): the local demo that every service started
+with no Zenoh configuration serves, and whose users the tests' clients are (:func:`service.tools.spawn.client_config`),
+made once for the session; the user's own ``~/.config/endo-ik`` is never touched.
+"""
 
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +19,24 @@ import pytest
 from service.core.kinematics import Instrument
 
 DATA = Path(__file__).parent / "data"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    from service.edge.site import HOME_ENV, local_site
+
+    home = Path(tempfile.mkdtemp(prefix="endo-ik-home-"))
+    os.environ[HOME_ENV] = str(home)
+    config.stash[_HOME] = home
+    local_site(home)
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    home = config.stash.get(_HOME, None)
+    if home is not None:
+        shutil.rmtree(home, ignore_errors=True)
+
+
+_HOME = pytest.StashKey[Path]()
 
 
 @pytest.fixture(scope="session")

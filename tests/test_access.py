@@ -55,7 +55,7 @@ def _script() -> ModuleType:
 
 
 MAKE = _script()
-ACCESS = MAKE.load_access()
+ACCESS = MAKE.load_access(MAKE.ACCESS)
 USERS: dict[str, dict[str, Any]] = ACCESS["users"]
 
 
@@ -99,7 +99,7 @@ def test_the_shipped_configurations_are_the_generators_output_default_deny_and_t
         for user, entry in USERS.items():
             expected_puts = {"service": {"joints", "result"}, "console": {"target"}, "robot": {"joint_state"},
                              "monitor": set()}[entry["role"]]
-            expected_queries = {"service": set(), "console": {"solve", "status"}, "robot": set(),
+            expected_queries = {"service": {"status"}, "console": {"solve", "status", "ping"}, "robot": set(),
                                 "monitor": {"status"}}[entry["role"]]
             assert puts[user] == expected_puts and queries[user] == expected_queries, user
             # only the service's own identity may declare what answers or announces as the service
@@ -188,7 +188,7 @@ def _user_password(tmp: Path) -> Deployment:
     dictionary.write_text("".join(f"{u}:{p}\n" for u, p in passwords.items()))
     port = free_port()
     text = _replaced(MAKE.SECURE.read_text(), "tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
-    text = _replaced(text, "config/credentials.example.txt", str(dictionary))
+    text = _replaced(text, '"credentials.example.txt"', json.dumps(str(dictionary)))
     (tmp / "secure.json5").write_text(text)
 
     def config_for(user: str | None, password: str | None = None) -> zenoh.Config:
@@ -387,7 +387,9 @@ def test_a_console_commands_its_instruments_and_nothing_else(deployment):
         console.put(key("right", "target"), target("console-right"))
         assert denied(console, key("right", "solve"), target("console-right-solve"))
         assert denied(console, key("right", "status"))
-        assert denied(console, key("left", "ping"), b"ping")
+        echo = list(console.get(key("left", "ping"), payload=b"ping", timeout=5.0))  # the bare round trip: allowed
+        assert echo and echo[0].ok is not None and echo[0].ok.payload.to_bytes() == b"ping"
+        assert denied(console, key("right", "ping"), msgpack.packb("ping"))
         console.put(key("left", "joint_state"), pack({"q": [reply["q"][0] + 1.0, *reply["q"][1:]]}))
         forge(console, "left")
         fake = console.declare_queryable(key("left", "status"), lambda q: q.reply(q.key_expr, pack({"fake": 1})))
@@ -472,7 +474,7 @@ def test_a_monitor_sees_the_services_results_and_queries_status_only(deployment)
         left = counters(status(monitor, "left"))
         monitor.put(key("left", "target"), target("monitor-put"))
         assert denied(monitor, key("left", "solve"), target("monitor-solve"))
-        assert denied(monitor, key("left", "ping"), b"ping")
+        assert denied(monitor, key("left", "ping"), msgpack.packb("ping"))
         monitor.put(key("left", "joint_state"), pack({"q": next_start(reply)[1]}))
         forge(monitor, "left")
         time.sleep(SETTLE_S)  # none of it may arrive: see the module's docstring

@@ -16,6 +16,7 @@ import zenoh
 from mcap.reader import make_reader
 
 from service.cli import main
+from service.edge.site import existing_local_site
 from service.edge.wire import check_schema
 from tests import zenoh_examples
 from tests.zenoh_helpers import client, client_config, start_service, stop_service
@@ -31,9 +32,13 @@ def service(tmp_path_factory):
     stop_service(svc)
 
 
-def stock(svc) -> list[str]:
-    """The stock examples' options for this service: a client of its endpoint, multicast scouting off."""
-    return ["-e", f"tcp/127.0.0.1:{svc.port}", "-m", "client", "--no-multicast-scouting"]
+def stock(svc, user: str = "console") -> list[str]:
+    """The stock examples' options for this service: the local demo's user's configuration (``-c``), a client of
+    the service's endpoint, multicast scouting off."""
+    site = existing_local_site()
+    assert site is not None
+    return ["-c", str(site.client_config(user)), "-e", f"tcp/127.0.0.1:{svc.port}", "-m", "client",
+            "--no-multicast-scouting"]
 
 
 def received(line: str) -> tuple[str, str]:
@@ -42,8 +47,11 @@ def received(line: str) -> tuple[str, str]:
     return head, text.removesuffix("')")
 
 
-def test_z_put_of_a_json_target_is_solved_and_z_sub_sees_the_target(service):
-    with zenoh_examples.z_sub([*stock(service), "-k", "endo/ik/left/**"]) as sub, \
+def test_z_put_of_a_json_target_is_solved_and_no_other_user_sees_the_target(service):
+    """A stock z_put with a console's configuration is solved; a stock z_sub of the target key, a console's or a
+    monitor's, sees nothing: targets are for the service alone (the access rules)."""
+    with zenoh_examples.z_sub([*stock(service), "-k", "endo/ik/left/target"]) as console_sub, \
+            zenoh_examples.z_sub([*stock(service, "monitor"), "-k", "endo/ik/left/target"]) as monitor_sub, \
             client(service.port) as (_, joints, results):
         time.sleep(0.5)
         out = zenoh_examples.z_put([*stock(service), "-k", "endo/ik/left/target", "-p", json.dumps(TARGET)])
@@ -53,9 +61,7 @@ def test_z_put_of_a_json_target_is_solved_and_z_sub_sees_the_target(service):
         assert result["status"] == "reached" and result["commanded"], result
         joints.wait_for(lambda m: any(c["id"] == "json-1" and c["final"] for c in m))
         time.sleep(0.3)
-    assert f">> [Subscriber] Received SampleKind.PUT ('endo/ik/left/target': '{json.dumps(TARGET)}')" in sub
-    # what the service publishes is msgpack, for every subscriber: to_string() cannot show it
-    assert any(line.startswith("callback error") for line in sub)
+    assert not [line for line in console_sub + monitor_sub if "Received" in line]
 
 
 def test_z_get_of_a_json_target_gets_a_json_result(service):
@@ -115,9 +121,10 @@ def test_status_is_readable_as_json(service):
 
 
 def test_a_json_joint_state_is_a_start(service):
-    with zenoh.open(client_config(service.port)) as session:
-        session.put("endo/ik/left/joint_state", json.dumps({"q": [10.0, 0.0, 0.0, 0.0, 0.0]}))
+    with zenoh.open(client_config(service.port, "robot")) as robot:
+        robot.put("endo/ik/left/joint_state", json.dumps({"q": [10.0, 0.0, 0.0, 0.0, 0.0]}))
         time.sleep(0.5)
+    with zenoh.open(client_config(service.port)) as session:
         reply = next(iter(session.get("endo/ik/left/solve", payload=json.dumps({**TARGET, "id": "after-js"}),
                                       timeout=20.0)))
     assert json.loads(reply.ok.payload.to_bytes())["start_source"] == "joint_state"

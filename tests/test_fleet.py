@@ -59,13 +59,13 @@ def _router(tmp: Path, port: int, *extra: str) -> Iterator[subprocess.Popen]:
 @pytest.mark.timeout(180)
 def test_a_client_reaches_two_services_through_a_router_and_a_dead_one_times_out_cleanly(tmp_path):
     port = free_port()
-    with _router(tmp_path, port):
-        behind = ("--mode", "client", "--connect", f"tcp/127.0.0.1:{port}")
+    with _router(tmp_path, port):  # no access control: loopback alone, so the services behind it are --insecure too
+        behind = ("--mode", "client", "--connect", f"tcp/127.0.0.1:{port}", "--insecure")
         # spawn.start waits on its own port: the services listen nowhere, so it is given the router's
         left = start_service(tmp_path / "a", "--instrument", "left", *behind, port=port, recordings=tmp_path / "a")
         right = start_service(tmp_path / "b", "--instrument", "right", *behind, port=port, recordings=tmp_path / "b")
         try:
-            with zenoh.open(client_config(port)) as session:
+            with zenoh.open(client_config(port, None)) as session:
                 assert _alive(session, "left") and _alive(session, "right")
                 q = np.array([8.0, 0.2, -0.1, 0.3, 0.1])
                 for name in ("left", "right"):
@@ -145,14 +145,14 @@ def test_a_router_with_the_secure_configuration_authenticates_and_holds_each_rol
     port = free_port()
     secure = (ROOT / "config" / "zenoh-secure.json5").read_text()
     (tmp_path / "router.json5").write_text(secure.replace(
-        '"config/credentials.example.txt"', json.dumps(str(ROOT / "config" / "credentials.example.txt"))))
+        '"credentials.example.txt"', json.dumps(str(ROOT / "config" / "credentials.example.txt"))))
     with _router(tmp_path, port, "--config", str(tmp_path / "router.json5")):
         service = start_service(tmp_path / "s", "--mode", "client", "--config",
                                 str(_client_file(tmp_path, "endo-ik-service", port)), port=port,
                                 recordings=tmp_path / "s", probe_config=_client_file(tmp_path, "monitor", port))
         try:
             with pytest.raises(zenoh.ZError):
-                zenoh.open(client_config(port)).close()  # no credentials: the router refuses the session
+                zenoh.open(client_config(port, None)).close()  # no credentials: the router refuses the session
             q = np.array([8.0, 0.2, -0.1, 0.3, 0.1])
             with zenoh.open(zenoh.Config.from_file(str(_client_file(tmp_path, "monitor", port)))) as monitor:
                 monitor.put(f"{PREFIX}/left/target", _target("from-monitor", q))

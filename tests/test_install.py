@@ -1,9 +1,9 @@
 """The Docker image's commands, run outside Docker.
 
 No Docker engine runs here, so this test reads the Dockerfile and runs its own `RUN python -m pip
-install`, `ENTRYPOINT` + `CMD` and `HEALTHCHECK` commands in a fresh virtual environment (only the
-listen port differs, so that the test never collides with anything on 7447); there, without torch,
-`endo-ik --help` still lists the training commands and `endo-ik train` says what to install.
+install`, `ENTRYPOINT` + `CMD` and `HEALTHCHECK` commands in a fresh virtual environment (a site made by it in
+place of the mounted one, and a free loopback port, so that the test never collides with anything on 7447);
+there, without torch, `endo-ik --help` still lists the training commands and `endo-ik train` says what to install.
 """
 
 from __future__ import annotations
@@ -50,8 +50,9 @@ def dockerfile() -> dict[str, Any]:
 def test_dockerfile_is_exec_form_non_root_and_serves_endo_ik():
     d = dockerfile()
     assert d["entrypoint"] == ["endo-ik", "serve"]
-    assert "tcp/0.0.0.0:7447" in d["cmd"]
-    assert d["health"][:3] == ["endo-ik", "health", "--self"]
+    assert "ZENOH_CONFIG=/etc/endo-ik/service.json5" in (ROOT / "Dockerfile").read_text()  # a site's, mounted
+    assert d["cmd"] == ["--recordings", "/data/recordings"]  # what arguments after the image name replace
+    assert d["health"][:5] == ["endo-ik", "health", "--self", "--config", "/etc/endo-ik/client.json5"]
     assert d["installs"][0][-2:] == ["-r", "requirements/service.txt"]  # exact versions first
     assert d["installs"][-1][-2:] == ["--no-deps", "."]  # then the project, resolving nothing again
     assert d["env"]["ENDO_IK_RUNTIME_FILE"] and d["env"]["NUMBA_CACHE_DIR"]
@@ -73,7 +74,8 @@ def test_the_images_install_start_and_health_commands_work_in_a_clean_venv(tmp_p
     for install in d["installs"]:
         subprocess.run([str(bin_ / "python"), *install[1:]], cwd=app, check=True, capture_output=True, timeout=800)
     # the image's environment: its kernel cache and runtime file, here under tmp_path
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba"), "ENDO_IK_RUNTIME_FILE": str(tmp_path / "id.json")}
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba"), "ENDO_IK_RUNTIME_FILE": str(tmp_path / "id.json"),
+           "ZENOH_CONFIG": str(tmp_path / "site" / "services" / "service-left" / "service.json5")}
     warm = subprocess.run([str(bin_ / "endo-ik"), "warm-up"], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert warm.returncode == 0 and "reached" in warm.stdout, warm.stdout + warm.stderr
     assert list((tmp_path / "numba").rglob("*.nbc")), "warm-up wrote no compiled kernels into NUMBA_CACHE_DIR"
@@ -86,8 +88,13 @@ def test_the_images_install_start_and_health_commands_work_in_a_clean_venv(tmp_p
                            cwd=tmp_path)
     assert train.returncode == 2 and train.stdout == ""
     assert len(train.stderr.splitlines()) == 1 and "pip install 'endo-ik[train]'" in train.stderr, train.stderr
+    site = tmp_path / "site"  # the site the image is given: made by the clean install, mounted in its place
+    made = subprocess.run([str(bin_ / "endo-ik"), "site", "init", str(site)], capture_output=True, text=True)
+    assert made.returncode == 0, made.stderr
+    identity = str(site / "services" / "service-left")
     port = free_port()
-    cmd = [c.replace(":7447", f":{port}").replace("/data/recordings", str(tmp_path / "rec")) for c in d["cmd"]]
+    cmd = [c.replace("/data/recordings", str(tmp_path / "rec")) for c in d["cmd"]]
+    cmd += ["--listen", f"tls/127.0.0.1:{port}", "--instrument", "left"]
     log = (tmp_path / "serve.log").open("w")
     proc = subprocess.Popen([str(bin_ / d["entrypoint"][0]), *d["entrypoint"][1:], *cmd], cwd=tmp_path,
                             stdout=log, stderr=subprocess.STDOUT, env=env)
@@ -96,7 +103,7 @@ def test_the_images_install_start_and_health_commands_work_in_a_clean_venv(tmp_p
         while not accepts(port):
             assert proc.poll() is None and time.monotonic() < deadline, (tmp_path / "serve.log").read_text()
             time.sleep(0.1)
-        health = [str(bin_ / d["health"][0]), *d["health"][1:]]  # the endpoint comes from the runtime file
+        health = [str(bin_ / d["health"][0]), *(c.replace("/etc/endo-ik", identity) for c in d["health"][1:])]
         for _ in range(20):
             ok = subprocess.run(health, capture_output=True, text=True, env=env)
             if ok.returncode == 0:

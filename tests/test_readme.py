@@ -12,8 +12,8 @@ the test fail. How they run:
   ``$(BIN)/endo-ik serve``), in that folder, recording to its default ``recordings/``; the one substitution is
   the port: a free one instead of 7447 (``tcp/127.0.0.1:7447`` in a command becomes it, and ``endo-ik
   client``/``health`` without ``--connect`` get ``--connect`` to it), so the test runs beside anything else;
-- the stock zenoh-python examples (``z_put.py``, ``z_get.py``, ``z_sub.py``; not in this repository) through
-  :mod:`tests.zenoh_examples`, the same zenoh-python calls with the same options, ``z_sub`` around the others;
+- the stock zenoh-python examples (``z_put.py``, ``z_get.py``; not in this repository) through
+  :mod:`tests.zenoh_examples`, the same zenoh-python calls with the same options (``-c``: the local demo's console);
 - the README's in-process Python block as a script (its Zenoh client block: ``tests/test_service.py``).
 """
 
@@ -74,18 +74,23 @@ SKIPPED = {
     "endo-ik train --config paper --out runs": "training, minutes",
     "endo-ik train --config shipped --resume": "training, minutes (and an interrupted run to resume)",
     "endo-ik export runs/shipped --out my_policy.onnx": "needs a training run (tests/test_training.py exports one)",
-    "docker build -t endo-ik-service .": "Docker or podman: scripts/image_check.py runs the three (make image-check)",
-    "docker run --net=host endo-ik-service": "Docker or podman: scripts/image_check.py",
-    'mkdir -p recordings && docker run -p 7447:7447 --user "$(id -u):$(id -g)" -v "$PWD/recordings:/data/recordings" '
-    "endo-ik-service": "Docker or podman: scripts/image_check.py",
-    "endo-ik router --listen tcp/0.0.0.0:7447": "a router in the foreground on every interface (tests/test_fleet.py "
-                                                "runs `endo-ik router` on loopback, with and without access control)",
-    "endo-ik serve --mode client --connect tcp/ROUTER:7447 --instrument left  --runtime-file /run/endo-ik/left.json":
-        "needs a Zenoh router at ROUTER (tests/test_fleet.py)",
-    "endo-ik serve --mode client --connect tcp/ROUTER:7447 --instrument right --runtime-file /run/endo-ik/right.json":
-        "needs a Zenoh router at ROUTER (tests/test_fleet.py)",
-    "endo-ik client --connect tcp/ROUTER:7447 --instrument right --query --position 0 0 56.5":
-        "needs a Zenoh router at ROUTER (tests/test_fleet.py)",
+    "docker build -t endo-ik-service .": "Docker or podman: scripts/image_check.py runs the four (make image-check)",
+    'docker run --rm --user "$(id -u):$(id -g)" -v "$PWD:/work" -w /work --entrypoint endo-ik endo-ik-service site '
+    "init site --host localhost": "Docker or podman: scripts/image_check.py (tests/test_security.py makes sites)",
+    'docker run --net=host --user "$(id -u):$(id -g)" -v "$PWD/site/services/service-left:/etc/endo-ik:ro" '
+    "endo-ik-service --instrument left": "Docker or podman: scripts/image_check.py",
+    'mkdir -p recordings && docker run -p 7447:7447 --user "$(id -u):$(id -g)" -v '
+    '"$PWD/site/services/service-left:/etc/endo-ik:ro" -v "$PWD/recordings:/data/recordings" endo-ik-service '
+    "--instrument left": "Docker or podman: scripts/image_check.py",
+    "endo-ik router --config site/router/router.json5":
+        "a router in the foreground on every interface (tests/test_fleet.py runs `endo-ik router` on loopback, with "
+        "and without access control)",
+    "endo-ik serve --config site/services/service-left/service.json5 --mode client --connect tls/ROUTER:7447 "
+    "--instrument left": "needs a Zenoh router at ROUTER and a site (tests/test_fleet.py, tests/test_security.py)",
+    "endo-ik serve --config site/services/service-right/service.json5 --mode client --connect tls/ROUTER:7447 "
+    "--instrument right": "needs a Zenoh router at ROUTER and a site (tests/test_fleet.py, tests/test_security.py)",
+    "endo-ik client --config site/clients/console-right/client.json5 --connect tls/ROUTER:7447 --instrument right "
+    "--query --position 0 0 56.5": "needs a Zenoh router at ROUTER (tests/test_fleet.py)",
 }
 
 # command as printed → (exit code, fragments its output must hold)
@@ -128,7 +133,7 @@ def test_every_command_is_run_or_skipped_for_a_reason():
     assert not [c for c in commands if c not in handled], "add to EXPECTED or SKIPPED (with why)"
     assert not [c for c in list(EXPECTED) + list(SKIPPED) if c not in commands], "listed but not in the README"
     assert all(why for why in SKIPPED.values())
-    assert {zenoh_examples.split(c)[0] for c in zenoh_lines} == {"z_sub", "z_put", "z_get"}
+    assert {zenoh_examples.split(c)[0] for c in zenoh_lines} == {"z_put", "z_get"}
     # make serve is the service the other commands talk to: what its recipe runs
     makefile = (ROOT / "Makefile").read_text()
     recipe = re.search(r"^serve: .*\n\t(.*)$", makefile, flags=re.M)
@@ -169,8 +174,14 @@ def _serve(work: Path, port: int, log: Path) -> subprocess.Popen:
 
 
 def _on_port(command: str, port: int) -> str:
-    """The one substitution: the service's port."""
+    """The one substitution: the service's port (and, where no shell runs, what ``$(endo-ik site client USER)``
+    prints: the local demo's path)."""
+    from service.edge.site import existing_local_site
+
     command = command.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
+    site = existing_local_site()
+    if site is not None:
+        command = re.sub(r'"\$\(endo-ik site client (\w+)\)"', lambda m: str(site.client_config(m.group(1))), command)
     words = shlex.split(command)
     if words[:2] in (["endo-ik", "client"], ["endo-ik", "health"]) and "--connect" not in words:
         command += f" --connect tcp/127.0.0.1:{port}"
@@ -185,17 +196,11 @@ def test_the_readmes_commands_run_as_printed(tmp_path):
     ran = []
     outputs: dict[str, str] = {}
     try:
-        with ExitStack() as stack:
-            subscriber = None
+        with ExitStack():
             for tag, command in readme_commands():
                 if command in SKIPPED or command in (ACTIVATE, SERVE):
                     continue
                 if tag == "zenoh-examples":
-                    tool, argv = zenoh_examples.split(_on_port(command, port))
-                    if tool == "z_sub":
-                        subscriber = stack.enter_context(zenoh_examples.z_sub(argv))
-                        time.sleep(0.5)
-                        continue
                     lines = zenoh_examples.run(_on_port(command, port))
                     _check_example(command, lines)
                     outputs[command] = "\n".join(lines)
@@ -211,11 +216,6 @@ def test_the_readmes_commands_run_as_printed(tmp_path):
                 assert "Traceback" not in text, f"{command}\n{text[-3000:]}"
                 outputs[command] = out.stdout
                 ran.append(command)
-            assert subscriber is not None
-            time.sleep(0.3)
-            put = next(c for t, c in readme_commands() if t == "zenoh-examples" and "z_put.py" in c)
-            payload = zenoh_examples.parse("z_put", zenoh_examples.split(put)[1]).payload
-            assert f"('endo/ik/left/target': '{payload}')" in "\n".join(subscriber), subscriber
     finally:
         proc.terminate()
         proc.wait(timeout=15)

@@ -9,13 +9,14 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 from mcap.reader import make_reader
 
 from service.core.kinematics import Instrument, orientation_error_deg, position_error_mm
 from service.edge.recorder import is_finished, read_complete_records
 from service.edge.wire import check_schema, pack, pose_fields
 from service.edge.wire_examples import BAD
-from tests.zenoh_helpers import client, query, start_service, stop_service
+from tests.zenoh_helpers import client, client_config, query, start_service, stop_service
 
 INST = Instrument.default()
 
@@ -108,7 +109,8 @@ def test_a_seed_is_the_start_and_a_joint_state_beats_the_last_command(service):
     with client(service.port) as (session, _, _):
         ok, r = query(session, "endo/ik/left/solve", pack(target_msg("s-1", q_goal, seed=[5.0, 0.1, 0.1, 0.1, 0.1])))
         assert ok and r["start_source"] == "seed" and r["q_start"] == [5.0, 0.1, 0.1, 0.1, 0.1]
-        session.put("endo/ik/left/joint_state", msgpack.packb({"q": [3.0, 0.0, 0.0, 0.0, 0.0]}))
+        with zenoh.open(client_config(service.port, "robot")) as robot:  # only the robot reports joint states
+            robot.put("endo/ik/left/joint_state", msgpack.packb({"q": [3.0, 0.0, 0.0, 0.0, 0.0]}))
         # the joint state travels on another key: solve again until it has arrived (a seed-less solve
         # before then starts from the last command)
         def solved_from_the_joint_state() -> dict | None:
@@ -242,7 +244,7 @@ def test_ready_means_every_kernel_a_request_can_reach_is_compiled(tmp_path, monk
     warm-up covered every path, the first best effort after ready compiled for 5-9 s.)"""
     cache = tmp_path / "numba-cache"
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(cache))
-    svc = start_service(tmp_path, port=None)
+    svc = start_service(tmp_path, timeout_s=300.0)  # it compiles before it listens
     try:
         compiled = sorted(p.name for p in cache.rglob("*") if p.is_file())
         assert compiled, "the service compiled nothing into NUMBA_CACHE_DIR before ready"
@@ -342,12 +344,15 @@ def test_the_readmes_plain_zenoh_client_works_against_the_service(tmp_path):
 
     readme = (Path(__file__).parents[1] / "README.md").read_text()
     blocks = re.findall(r"```python\n(.*?)```", readme, flags=re.S)
-    block = next(b for b in blocks if "import json, threading, msgpack, zenoh" in b)
-    assert "service" not in block and "endo_ik" not in block
+    block = next(b for b in blocks if "import json, subprocess, threading, msgpack, zenoh" in b)
+    assert "import service" not in block and "from service" not in block and "endo_ik" not in block
     svc = start_service(tmp_path)
     try:
         code = block.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{svc.port}")
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+        import os
+
+        env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env)
     finally:
         stop_service(svc)
     assert out.returncode == 0, out.stderr

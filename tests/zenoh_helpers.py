@@ -24,13 +24,13 @@ Service = ServiceProcess
 
 
 def start_service(tmp: Path, *extra: str, port: int | None = None, recordings: Path | None = None,
-                  prefix: str | None = None, instrument: str | None = None, probe_config: Path | None = None
-                  ) -> Service:
+                  prefix: str | None = None, instrument: str | None = None, probe_config: Path | None = None,
+                  timeout_s: float = 30.0) -> Service:
     """``endo-ik serve`` on a free loopback port, recording to ``tmp/recordings`` unless told otherwise;
     ready when ``prefix``/``instrument``'s status answers (see :func:`service.tools.spawn.start`)."""
     return start(recordings or tmp / "recordings", *extra, port=port,
                  log_path=tmp / f"service-{time.monotonic_ns()}.log", prefix=prefix, instrument=instrument,
-                 probe_config=probe_config)
+                 probe_config=probe_config, timeout_s=timeout_s)
 
 
 def stop_service(service: Service, sig: int = signal.SIGTERM, timeout: float = 10.0) -> float:

@@ -23,12 +23,16 @@ import zenoh
 
 from service.core.description import resolve_description
 from service.core.kinematics import Instrument
-from service.edge.config import InstrumentSettings, ServiceConfig, SettingsError
+from service.edge.config import DEFAULT_LISTEN, InstrumentSettings, ServiceConfig, SettingsError
+from service.edge.exposure import config_json, judge
 from service.edge.foxglove import LiveViz
+from service.edge.handler import RequestHandler
 from service.edge.identity import Identity
 from service.edge.memory import TRIM_SECONDS, trim
 from service.edge.node import InstrumentNode, _Sequence
 from service.edge.recorder import Recorder
+from service.edge.site import HOME_ENV, local_site
+from service.edge.wire import Workspace
 from service.edge.zenoh_config import endpoints, error_text, init_log
 from service.solvers.policy import PolicySolver
 from service.solvers.polish import BEST_EFFORTS, PolishConfig
@@ -104,12 +108,36 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
     loaded = {i.name: load_instrument(i) for i in config.instruments}
     config = replace(config, instruments=tuple(settings for _, settings in loaded.values()))
     init_log()
+    zenoh_settings = config.zenoh
+    if zenoh_settings.config_file is None and not zenoh_settings.insecure:  # the embedded default: the local demo
+        try:
+            demo = local_site()
+        except OSError as err:
+            raise SettingsError(f"the local demo's folder (${HOME_ENV}, default ~/.config/endo-ik): {err}; set "
+                                f"{HOME_ENV} to a folder of yours, or give --config") from None
+        zenoh_settings = replace(zenoh_settings, config_file=demo.service_config,
+                                 listen=zenoh_settings.listen or (DEFAULT_LISTEN,))
+    if zenoh_settings.config_file is not None and not zenoh_settings.config_file.exists():
+        raise SettingsError(f"zenoh config file {zenoh_settings.config_file}: no such file (a site's service "
+                            "configuration: endo-ik site init FOLDER, then --config FOLDER/services/SERVICE/"
+                            "service.json5; in the image, mount FOLDER/services/SERVICE at /etc/endo-ik)")
     try:
-        zenoh_config = config.zenoh.build()
-    except zenoh.ZError as err:
+        zenoh_config = zenoh_settings.build()
+    except zenoh.ZError as err:  # the file is named when the user gave one (the local demo's is ours)
         where = f"zenoh config file {config.zenoh.config_file}" if config.zenoh.config_file else "zenoh settings"
         raise SettingsError(f"{where}: {error_text(err)}") from None
     listen, connect = endpoints(zenoh_config, "listen"), endpoints(zenoh_config, "connect")
+    exposure = judge(config_json(zenoh_config), listen, [i.name for i in config.instruments], config.prefix)
+    if zenoh_settings.insecure:
+        log.warning("INSECURE (--insecure): %s; for a lab bench only",
+                    "; ".join(exposure.refusals + exposure.warnings) or "as asked")
+    elif exposure.refusals:
+        hint = ("serve a site's configuration (endo-ik site init FOLDER; then --config "
+                "FOLDER/services/<service>/service.json5), or --insecure for a lab bench")
+        raise SettingsError(f"zenoh: refusing to listen on {', '.join(listen)}: {'; '.join(exposure.refusals)}; "
+                            f"{hint}")
+    for warning in exposure.warnings if not zenoh_settings.insecure else ():
+        log.warning("%s (this host only: served)", warning)
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
@@ -117,6 +145,8 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
     warm_s = time.perf_counter()
     for name, solver in solvers.items():  # compile (or load the compiled) kernels before anyone waits on them:
         solver.warm_up(np.array(loaded[name][1].home_q))  # every goal's, reached and best effort, before ready
+        instrument, settings = loaded[name]  # then one request of each kind through the handler, as served
+        RequestHandler(solver, settings, Workspace.of(instrument)).warm_up()
     warm_s = time.perf_counter() - warm_s
     try:  # before the recorder: a start that fails here (a port in use) leaves no file behind
         session = zenoh.open(zenoh_config)

@@ -31,6 +31,8 @@ from service.edge.zenoh_config import MODES, client_config, zenoh_config
 DEFAULT_PREFIX = "endo/ik"
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_INSTRUMENT = "left"
+# The keys of an instrument, <prefix>/<instrument>/<kind>: what the node declares and the access rules name.
+KEY_KINDS = ("target", "solve", "joints", "result", "joint_state", "alive", "status", "ping", "recording")
 PRISMATIC_SPEED = 50.0  # mm/s: how fast a joint state may say a prismatic joint moved (max_joint_speed's default)
 ROTATIONAL_SPEED = 6.0  # rad/s: the same for a rotational joint
 DEFAULT_RECORDINGS = Path("recordings")
@@ -61,13 +63,15 @@ class ZenohSettings:
     """:param mode: peer, client or router. :param listen: endpoints (``tcp/host:port``); ``None``:
     :data:`DEFAULT_LISTEN`, or the config file's own when ``config_file`` is given. :param connect:
     endpoints to connect to. :param config_file: a Zenoh JSON5 file applied first (default
-    ``$ZENOH_CONFIG``). :param scout: allow multicast scouting."""
+    ``$ZENOH_CONFIG``; none: the local demo's, :mod:`service.edge.site`). :param scout: allow multicast scouting.
+    :param insecure: no access control and no authentication (a lab bench; said loudly at every start)."""
 
     mode: str = "peer"
     listen: tuple[str, ...] | None = None
     connect: tuple[str, ...] = ()
     config_file: Path | None = field(default_factory=default_zenoh_config_file)
     scout: bool = False
+    insecure: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:

@@ -19,6 +19,7 @@ import numpy as np
 from service.core.goals import Goal, limited_by, orientation_parts_deg
 from service.core.kernels import chain_array, tip_pose
 from service.core.kinematics import Array, Instrument
+from service.core.rotations import quaternion_from_matrix
 from service.edge.config import InstrumentSettings
 from service.edge.counters import Count
 from service.edge.messages import (
@@ -34,6 +35,8 @@ from service.edge.messages import (
 )
 from service.edge.recording_state import RecordingState
 from service.edge.wire import (
+    JSON,
+    MSGPACK,
     RequestedTolerance,
     TargetRequest,
     WireError,
@@ -41,6 +44,8 @@ from service.edge.wire import (
     decode_message,
     decode_target,
     floats,
+    json_bytes,
+    pack,
     request_id_of,
 )
 from service.solvers.result import SolveResult, Tolerance
@@ -298,6 +303,35 @@ class RequestHandler:
         except WireError as err:
             return self.reject(payload, err, key, encoding)
         return self.handle(request, source, received_ns, state)
+
+    def warm_up(self) -> list[Outcome]:
+        """Answer, and forget, one request of every kind a client can send (each goal the solver serves, near and
+        far, reached and beyond reach, with a seed, approximate allowed, msgpack and JSON), so that every kernel
+        the answers reach is compiled (or loaded from its cache) before the service says it is ready.
+
+        :returns: the outcomes, in the order asked (nothing is sent or recorded).
+        """
+        inst = self.solver.instrument
+        state = InstrumentState.home(self.settings, self.clock.perf_ns())
+        home = np.asarray(self.settings.home_q, dtype=np.float64)
+        near = inst.fk(inst.clamp(home + 0.01 * (inst.upper - inst.lower)))
+        away = inst.fk(inst.clamp(home + 0.3 * (inst.upper - inst.lower)))
+        beyond = inst.fk(home).copy()
+        beyond[:3, 3] = self.workspace.upper_mm  # a corner of the box the decoder accepts: beyond reach
+        requests: list[dict[str, object]] = []
+        for i, T in enumerate((near, away, beyond)):
+            pose = {"position": T[:3, 3].tolist(), "orientation": quaternion_from_matrix(T[:3, :3]).tolist()}
+            requests.append({"id": f"warm-{i}", **pose, "allow_approximate": True})
+            requests.append({"id": f"warm-seed-{i}", **pose, "seed": inst.clamp(home + 0.2).tolist()})
+            if "position" in self.solver.goals:
+                requests.append({"id": f"warm-position-{i}", "position": pose["position"]})
+            if "position_priority" in self.solver.goals:
+                requests.append({"id": f"warm-priority-{i}", **pose, "priority": "position"})
+        outcomes = []
+        for n, request in enumerate(requests):
+            payload = json_bytes(request) if n % 2 else pack(request)
+            outcomes.append(self.answer(payload, "solve", "warm-up", 0, state, encoding=JSON if n % 2 else MSGPACK))
+        return outcomes
 
     def handle(self, request: TargetRequest, source: str, received_ns: int, state: InstrumentState) -> Outcome:
         """Solve a valid request from its start state and decide what is commanded."""

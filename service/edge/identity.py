@@ -15,6 +15,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from service.edge.private_files import write_private
+
 RUNTIME_FILE_ENV = "ENDO_IK_RUNTIME_FILE"  # where ``serve`` writes the file and ``health --self`` reads it
 _WILDCARD = re.compile(r"^(tcp|udp|tls|quic|ws)/(0\.0\.0\.0|\[::\])(:\d+)")
 
@@ -41,11 +43,10 @@ class Identity:
                      for e in self.listen)
 
     def write(self, path: Path) -> None:
-        """Write atomically (a reader never sees half a file)."""
+        """Write atomically (a reader never sees half a file), owner-only, never through a planted link
+        (:func:`~service.edge.private_files.write_private`)."""
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}")
-        tmp.write_text(json.dumps(asdict(self)))
-        tmp.replace(path)
+        write_private(path, json.dumps(asdict(self)))
 
     @classmethod
     def read(cls, path: Path) -> Identity:

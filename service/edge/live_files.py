@@ -16,6 +16,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO, Protocol
 
+from service.edge.private_files import create_private
+
 
 class HasFileno(Protocol):
     def fileno(self) -> int: ...
@@ -37,11 +39,12 @@ def create_held(path: Path, opener: Callable[[Path], BinaryIO] | None = None) ->
     """``path`` created for writing and locked before it appears under its name: made as ``<name>.opening``,
     locked, then linked to its name (the lock is the inode's), so that no other process ever sees it unlocked.
 
-    :param opener: opens a path for writing (``path.open("wb")`` by default; tests inject faults there).
+    :param opener: opens a new path for writing (:func:`~service.edge.private_files.create_private` by default:
+        owner-only, never a link; tests inject faults there).
     :raises FileExistsError: when ``path`` exists already (it is never replaced: it may be another's live file).
     """
     opening = path.with_name(path.name + ".opening")
-    f = (opener or (lambda p: p.open("wb")))(opening)
+    f = (opener or create_private)(opening)
     try:
         hold(f)
         try:

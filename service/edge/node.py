@@ -8,9 +8,10 @@ Threads, per instrument: the **target worker** blocks in Zenoh's own FIFO channe
 subscriber (no Python runs on Zenoh's threads for a target, and no hand-off in between: cheaper than
 a callback that wakes a worker, docs/results/design_measurements.md); when it wakes it takes every target
 waiting and solves only the newest (conflation: each older one is recorded with its drop, once the
-newest is answered). The **query worker** answers ``solve`` and ``status`` queries from a bounded
-queue filled by their callbacks. A lock lets one solve run at a time, so commands of two requests
-never interleave, and a waiting query goes before the next target. Every handler catches, records
+newest is answered). The **query worker** answers ``solve`` queries from a bounded queue filled by their
+callback; ``status`` is answered in its callback from a reply cached until the counters change. A lock lets
+one solve run at a time, so commands of two requests never interleave, and a waiting query goes before the
+next target. Every handler catches, records
 and answers its errors and goes on (a worker that must not die).
 """
 
@@ -25,7 +26,7 @@ from typing import Any
 
 import zenoh
 
-from service.edge.config import InstrumentSettings
+from service.edge.config import KEY_KINDS, InstrumentSettings
 from service.edge.counters import Count, Counters, Tally
 from service.edge.foxglove import LiveViz, VizJob
 from service.edge.handler import InstrumentState, Outcome, RequestHandler, conflate
@@ -35,6 +36,7 @@ from service.edge.wire import (
     ENCODING,
     ENCODINGS,
     JSON,
+    MAX_PAYLOAD_BYTES,
     MSGPACK,
     WireError,
     Workspace,
@@ -55,7 +57,7 @@ class _Pending:
     sequence: int
     payload: bytes
     received_ns: int
-    source: str  # "target" | "solve" | "status"
+    source: str  # "target" | "solve"
     query: zenoh.Query | None = None
     recorded: bool = False  # the request's bytes are in the recording
     encoding: str = MSGPACK  # how it is read, answered and recorded: MSGPACK or JSON (wire.wire_format)
@@ -84,13 +86,14 @@ class InstrumentNode:
         self.instrument = solver.instrument
         self.handler = RequestHandler(solver, settings, Workspace.of(self.instrument),
                                       require_recording=recorder.config.require_recording)
-        self.keys = {k: f"{prefix}/{self.name}/{k}" for k in
-                     ("target", "solve", "joints", "result", "joint_state", "alive", "status", "ping", "recording")}
+        self.keys = {k: f"{prefix}/{self.name}/{k}" for k in KEY_KINDS}
         self._recording_token: Any = None  # the …/recording liveliness token, there while recording works
         self._sequence = sequence
         self._cv = threading.Condition()  # guards the query queue, the stop flag and the state
         self._busy = threading.Lock()  # one solve at a time, across both workers
-        self._queries: deque[_Pending] = deque()
+        self._queries: deque[_Pending] = deque()  # solves
+        self._status_version = 0  # counts every change of the counters: the cached status reply's key
+        self._status_cache: tuple[tuple[int, int, str], tuple[bytes, str]] | None = None
         self._stop = False
         # the joint states' speed bound counts from the start, from the home the handler resolved
         self._state = InstrumentState.home(self.handler.settings, self.handler.clock.perf_ns())
@@ -145,12 +148,27 @@ class InstrumentNode:
 
     def _on_solve(self, query: zenoh.Query) -> None:
         try:
+            size = len(query.payload) if query.payload is not None else 0
+            if size > MAX_PAYLOAD_BYTES:  # refused before a byte is copied or queued: memory stays bounded
+                self._refuse_oversized(query, size)
+                return
             payload = query.payload.to_bytes() if query.payload is not None else b""
             item = _Pending(self._sequence.next(), payload, time.time_ns(), "solve", query,
                             encoding=_format_of(payload, query.encoding))
             self._enqueue_query(item)
         except Exception:
             log.exception("%s: solve callback failed", self.name)
+
+    def _refuse_oversized(self, query: zenoh.Query, size: int) -> None:
+        """A query too large to read: answered at once, recorded with its size (not its bytes), counted."""
+        item = _Pending(self._sequence.next(), b"", time.time_ns(), "solve", query)
+        outcome = self.handler.reject(b"", WireError("payload", f"{size} bytes, at most {MAX_PAYLOAD_BYTES} "
+                                                                "accepted"), self.keys["solve"])
+        assert outcome.result is not None
+        with query:
+            query.reply_err(outcome.result.data, encoding=ENCODING)
+        self._count(outcome.count)
+        self._record(item, outcome)
 
     def _on_ping(self, query: zenoh.Query) -> None:
         """Echo at once, in Zenoh's thread: the bare round trip that latency is compared against."""
@@ -161,11 +179,38 @@ class InstrumentNode:
             log.exception("%s: ping failed", self.name)
 
     def _on_status(self, query: zenoh.Query) -> None:
-        """Answered in JSON when asked (``…/status?format=json``, or a JSON payload such as ``{}``), else msgpack."""
-        payload = query.payload.to_bytes() if query.payload is not None else b""
-        asked = query.parameters.get("format")
-        fmt = asked if asked in (JSON, MSGPACK) else (_format_of(payload, query.encoding) if payload else MSGPACK)
-        self._enqueue_query(_Pending(0, b"", time.time_ns(), "status", query, encoding=fmt))
+        """Answered in JSON when asked (``…/status?format=json``, or a JSON payload such as ``{}``), else msgpack.
+
+        Answered at once, in Zenoh's thread, from a reply made once per change of the counters or of the recording's
+        health (:meth:`_status_reply`): a status query waits behind no solve, and a flood of them costs each one a
+        callback and a reply, never a queue slot a target or a solve needs."""
+        try:
+            with query:
+                size = len(query.payload) if query.payload is not None else 0
+                payload = query.payload.to_bytes() if query.payload is not None and size <= MAX_PAYLOAD_BYTES else b""
+                asked = query.parameters.get("format")
+                fmt = asked if asked in (JSON, MSGPACK) else (
+                    _format_of(payload, query.encoding) if payload else MSGPACK)
+                data, encoding = self._status_reply(fmt)
+                query.reply(self.keys["status"], data, encoding=encoding)
+        except Exception:
+            log.exception("%s: status callback failed", self.name)
+
+    def _count(self, count: Count) -> None:
+        self._tally.add(count)
+        self._status_version += 1
+
+    def _status_reply(self, fmt: str) -> tuple[bytes, str]:
+        """The status reply in ``fmt``, made anew only when the counters or the recording's health changed."""
+        recording = self.recorder.state  # replaced as a whole when it changes
+        key = (self._status_version, id(recording), fmt)
+        cached = self._status_cache
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        body = status_body(self.name, self.solver.model_id, self._tally.as_dict(), recording.as_dict())
+        reply = (json_bytes(body), ENCODINGS[JSON]) if fmt == JSON else (pack(body), ENCODING)
+        self._status_cache = (key, reply)
+        return reply
 
     def _enqueue_query(self, item: _Pending) -> None:
         with self._cv:
@@ -178,7 +223,7 @@ class InstrumentNode:
                 item.query.reply_err(data, encoding=encoding)
                 item.query.drop()
                 if item.source == "solve":  # a refused status query is answered, not counted or recorded
-                    self._tally.add(outcome.count)
+                    self._count(outcome.count)
                     self._record(item, outcome)
                 return
             self._queries.append(item)
@@ -193,7 +238,7 @@ class InstrumentNode:
         except WireError as err:
             item = _Pending(self._sequence.next(), payload, time.time_ns(), "joint_state")
             outcome = self.handler.refuse_joint_state(payload, err, self.keys["joint_state"])
-            self._tally.add(outcome.count)
+            self._count(outcome.count)
             self._write(item, outcome)
             log.warning("%s: joint_state refused: %s", self.name, err)
         except Exception:
@@ -234,7 +279,7 @@ class InstrumentNode:
             return
         by_sequence = {item.sequence: item for item in items}
         batch = conflate(list(by_sequence), self._tally.dropped())  # only this worker drops: no race on the total
-        self._tally.add(batch.count)  # counted now (status sees them), recorded once the newest is answered
+        self._count(batch.count)  # counted now (status sees them), recorded once the newest is answered
         with self._busy:
             self._serve(by_sequence[batch.newest])
         for sequence, record in batch.dropped:
@@ -249,11 +294,8 @@ class InstrumentNode:
                 if self._stop:
                     return
                 item = self._queries[0]
-            if item.source == "status":
+            with self._busy:
                 self._serve(item)
-            else:
-                with self._busy:
-                    self._serve(item)
             with self._cv:
                 self._queries.popleft()
                 self._cv.notify_all()
@@ -263,8 +305,7 @@ class InstrumentNode:
             self._handle(item)
         except Exception as exc:  # never let one request end a worker
             log.exception("%s: request %d failed", self.name, item.sequence)
-            if item.source != "status":
-                self._record_request(item)
+            self._record_request(item)
             if item.query is not None:
                 rejection = self.handler.rejection(f"internal error: {exc}")
                 data, encoding = item.reply_of(rejection.body, rejection.data)
@@ -274,24 +315,18 @@ class InstrumentNode:
                 item.query.drop()
 
     def _handle(self, item: _Pending) -> None:
-        if item.source == "status":
-            assert item.query is not None
-            data, encoding = item.reply_of(status_body(self.name, self.solver.model_id, self._tally.as_dict(),
-                                                       self.recorder.state.as_dict()))
-            item.query.reply(self.keys["status"], data, encoding=encoding)
-            return
         with self._cv:
             state = self._state
         try:
             outcome = self.handler.answer(item.payload, item.source, self.keys[item.source], item.received_ns, state,
                                           self.recorder.state, encoding=item.encoding)
         except Exception:
-            self._tally.add(Count(requests=1))  # a request all the same; _serve answers the error
+            self._count(Count(requests=1))  # a request all the same; _serve answers the error
             raise
         if outcome.commanded_q is not None:
             with self._cv:
                 self._state = self._state.with_command(outcome.commanded_q)
-        self._tally.add(outcome.count)  # before the result goes out: a status query after it sees this request
+        self._count(outcome.count)  # before the result goes out: a status query after it sees this request
         self._send(item, outcome)
         if outcome.alarm is not None:
             log.error("%s: request %d %s", self.name, item.sequence, outcome.alarm)

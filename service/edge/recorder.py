@@ -55,6 +55,7 @@ from mcap.writer import CompressionType, Writer
 from service.edge import retention
 from service.edge.config import RecorderConfig, SettingsError
 from service.edge.live_files import LiveRecording, create_held, hold
+from service.edge.private_files import create_private
 from service.edge.recording_state import RecordingState, cause_of
 from service.edge.wire import schema
 
@@ -118,11 +119,11 @@ class Recorder:
         self._lost_before = 0  # records lost before the current failure
         self._retention_due = True
         self._state = RecordingState()
-        self._opener: Callable[[Path], BinaryIO] = lambda path: path.open("wb")  # tests inject faults here
+        self._opener: Callable[[Path], BinaryIO] = create_private  # owner-only, no link; tests inject faults here
         self.path: Path | None = None
         self.files: list[Path] = []
         self.messages_written = 0
-        config.folder.mkdir(parents=True, exist_ok=True)
+        config.folder.mkdir(parents=True, exist_ok=True, mode=0o700)  # a folder it makes is owner-only
         for unfinished in find_unfinished(config.folder):
             try:
                 repair(unfinished)
@@ -551,7 +552,8 @@ def repair(path: Path) -> Path:
         backup = path.with_name(path.name + ".unfinished")
         os.replace(path, backup)
         tmp = path.with_name(path.name + ".repairing")
-        with tmp.open("wb") as f:
+        tmp.unlink(missing_ok=True)  # a rewrite a crash cut short (or anything planted there) goes first
+        with create_private(tmp) as f:
             writer = Writer(f, compression=CompressionType.ZSTD)
             writer.start(profile="", library="endo-ik (repaired)")
             kept = copy_records(writer, schemas, channels, messages, metas)

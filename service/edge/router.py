@@ -18,14 +18,17 @@ from pathlib import Path
 import zenoh
 
 from service.edge.config import SettingsError
+from service.edge.exposure import config_json, judge
 from service.edge.zenoh_config import endpoints, error_text, init_log, zenoh_config
 
 log = logging.getLogger("endo_ik.router")
 
 
 def route(listen: Sequence[str], connect: Sequence[str] = (), config_file: Path | None = None, scout: bool = False,
-          stop: threading.Event | None = None) -> int:
-    """Run a router until ``stop`` is set (or SIGINT/SIGTERM in the main thread); returns the exit code.
+          stop: threading.Event | None = None, insecure: bool = False) -> int:
+    """Run a router until ``stop`` is set (or SIGINT/SIGTERM in the main thread); returns the exit code. Judged as
+    the service is (:mod:`service.edge.exposure`): beyond this host, only with access control and encryption,
+    unless ``insecure``.
 
     :raises SettingsError: for a configuration Zenoh refuses or a session that cannot open (a port in use).
     """
@@ -37,6 +40,13 @@ def route(listen: Sequence[str], connect: Sequence[str] = (), config_file: Path 
         raise SettingsError(f"zenoh config file {config_file}: {error_text(err)}" if config_file else
                             f"zenoh settings: {error_text(err)}") from None
     listening, reaching = endpoints(config, "listen"), endpoints(config, "connect")
+    exposure = judge(config_json(config), listening, (), "")
+    if exposure.refusals and not insecure:
+        raise SettingsError(f"zenoh: refusing to route on {', '.join(listening)}: {'; '.join(exposure.refusals)}; "
+                            "give it a site's configuration (endo-ik site init FOLDER; --config "
+                            "FOLDER/router/router.json5), or --insecure for a lab bench")
+    for warning in exposure.refusals + exposure.warnings if insecure else exposure.warnings:
+        log.warning("%s%s", "INSECURE (--insecure): " if insecure else "", warning)
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())

@@ -33,6 +33,8 @@ def zenoh_config(mode: str, listen: Sequence[str] = (), connect: Sequence[str] =
     if mode not in MODES:
         raise ValueError(f"zenoh mode: expected one of {', '.join(MODES)}, got {mode!r}")
     config = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    if config_file:
+        _files_beside(config, Path(config_file).parent)
     config.insert_json5("mode", json.dumps(mode))
     if listen and mode != "client":
         config.insert_json5("listen/endpoints", json.dumps(list(listen)))
@@ -40,6 +42,24 @@ def zenoh_config(mode: str, listen: Sequence[str] = (), connect: Sequence[str] =
         config.insert_json5("connect/endpoints", json.dumps(list(connect)))
     config.insert_json5("scouting/multicast/enabled", json.dumps(bool(scout)))
     return config
+
+
+FILE_SETTINGS = ("transport/link/tls/root_ca_certificate", "transport/link/tls/listen_certificate",
+                 "transport/link/tls/listen_private_key", "transport/link/tls/connect_certificate",
+                 "transport/link/tls/connect_private_key", "transport/auth/usrpwd/dictionary_file")
+
+
+def _files_beside(config: zenoh.Config, folder: Path) -> None:
+    """A configuration file's relative paths (certificates, keys, the password dictionary) read from the file's own
+    folder when the file is there, so that a site's folder works wherever it is mounted; else as Zenoh reads
+    them (from the working directory)."""
+    for key in FILE_SETTINGS:
+        try:
+            value = json.loads(config.get_json(key))
+        except (zenoh.ZError, ValueError):
+            continue
+        if isinstance(value, str) and value and not Path(value).is_absolute() and (folder / value).exists():
+            config.insert_json5(key, json.dumps(str((folder / value).resolve())))
 
 
 def client_config(endpoints: str | Sequence[str]) -> zenoh.Config:

@@ -23,8 +23,9 @@ import zenoh
 
 from service.core.kinematics import Instrument
 from service.edge.config import DEFAULT_INSTRUMENT, DEFAULT_PREFIX
+from service.edge.site import existing_local_site
 from service.edge.wire import ENCODING, pack, pose_fields
-from service.edge.zenoh_config import client_config
+from service.edge.zenoh_config import client_config, zenoh_config
 from service.tools import spawn as harness
 
 IDLE_GAP_S = 1e-3  # the idle measurement's sleep before each solve: a 1 kHz stream's gap
@@ -103,7 +104,10 @@ def bench_service(n: int = 300, connect: str | None = None, seed: int = 1, instr
     rng = np.random.default_rng(seed)
     out: dict[str, Any] = {}
     try:
-        with zenoh.open(client_config(connect)) as session:
+        site = existing_local_site()  # the local demo's console, which the service it starts admits
+        config = zenoh_config("client", connect=(connect,), config_file=site.client_config("console")) if site \
+            else client_config(connect)
+        with zenoh.open(config) as session:
             results = _Results(session, f"{key}/result")
             targets = session.declare_publisher(f"{key}/target", encoding=ENCODING)
             querier = session.declare_querier(f"{key}/ping", timeout=5.0)

@@ -19,6 +19,7 @@ import zenoh
 
 from service.edge import zenoh_config
 from service.edge.config import DEFAULT_INSTRUMENT, DEFAULT_PREFIX
+from service.edge.site import existing_local_site
 
 
 def free_port() -> int:
@@ -41,9 +42,14 @@ def loopback(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
 
 
-def client_config(port: int) -> zenoh.Config:
-    """A client of the service on ``127.0.0.1:port``."""
-    return zenoh_config.client_config(loopback(port))
+def client_config(port: int, user: str | None = "console") -> zenoh.Config:
+    """A client of the service on ``127.0.0.1:port``: the local demo's ``user`` (``console``, ``robot``,
+    ``monitor``: :mod:`service.edge.site`, what a service started with no Zenoh configuration admits), or an
+    anonymous one (``user`` ``None``, or where no local demo was made: a service started with ``--insecure``)."""
+    site = existing_local_site()
+    if site is None or user is None:
+        return zenoh_config.client_config(loopback(port))
+    return zenoh_config.zenoh_config("client", connect=(loopback(port),), config_file=site.client_config(user))
 
 
 @dataclass
@@ -92,7 +98,8 @@ def start(recordings: Path, *extra: str, port: int | None = None, log_path: Path
             stop(service)
             raise RuntimeError(f"service did not listen on {port} (exit {proc.returncode}):\n{service.log()}")
         time.sleep(0.05)
-    probe = zenoh.Config.from_file(str(probe_config)) if probe_config is not None else client_config(port)
+    probe = zenoh.Config.from_file(str(probe_config)) if probe_config is not None else \
+        client_config(port, None if "--insecure" in extra else "monitor")
     with zenoh.open(probe) as session:
         while time.monotonic() < deadline:
             if proc.poll() is not None:
