@@ -5,7 +5,7 @@
 The session (fixed seed): reachable targets by put and by query, from the last command, a seed and a
 measured joint state; unreachable targets with and without allow_approximate; master poses off the
 instrument's set; a request of every goal kind (position, position priority, pose); every kind of bad input
-of service/wire_examples.py; a teleoperation stream of 300 small moves put as fast as possible (the
+of service/edge/wire_examples.py; a teleoperation stream of 300 small moves put as fast as possible (the
 service conflates it: drops are recorded). When a model is retrained, run this again and read
 `endo-ik replay` of the old set against the new model: that diff is what a reviewer reads.
 """

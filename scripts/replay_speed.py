@@ -1,6 +1,6 @@
 """How fast ``endo-ik replay --check`` (and a replay) reads a long recording: a table of requests per second.
 
-    python scripts/replay_speed.py [--requests 60000] [--replay 2000] [--out docs/results/replay_speed.md]
+    python scripts/replay_speed.py [--requests 60000] [--replay 2000] [--out results/replay_speed.md]
 
 The recording is made as the service makes it, without the network: the service's own request handler, recorder
 and metadata, fed a teleoperation stream (every target a small move along slow sines in joint space, one request

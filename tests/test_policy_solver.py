@@ -28,7 +28,7 @@ def test_the_fused_loop_equals_the_plain_loop_on_1000_targets(instrument, fused,
 
     An unreachable target's best effort moves around its optimum for all 300 steps, where a difference in
     the last bit of one product grows into another path: the equality holds only because the kernels
-    compute every product and transcendental function as the numpy definitions do (service/libm.py).
+    compute every product and transcendental function as the numpy definitions do (service/core/libm.py).
     """
     targets = make_targets(instrument, 1000, seed=11)  # 500 reachable, 500 mostly unreachable
     statuses = []

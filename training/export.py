@@ -5,8 +5,8 @@ three layers alone. Every user of it clips it to [-1, 1], as stable-baselines3 c
 the step (:func:`service.core.formulation.step`, the env's and the service's loop) clips every action and
 takes a non-finite one as 0, so the graph carries neither SB3's flatten of a flat observation nor a
 ``Clip`` (two of seven nodes: ~0.3–0.6 µs of a ~2.6 µs run of the actor, measured through the C API). The
-observation is scaled by construction (:mod:`service.formulation`), so no normalization layer exists
-to fold. Metadata (``metadata_props``): see :data:`service.policy_model.METADATA_KEYS`.
+observation is scaled by construction (:mod:`service.core.formulation`), so no normalization layer exists
+to fold. Metadata (``metadata_props``): see :data:`service.solvers.onnx_policy.METADATA_KEYS`.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The numba-compiled ufuncs behind :mod:`service.libm` (imported on first use: numba takes ~0.8 s to import)."""
+"""The numba-compiled ufuncs behind :mod:`service.core.libm` (imported on first use: numba takes ~0.8 s to import)."""
 
 from __future__ import annotations
 

@@ -28,7 +28,6 @@ from service.core.kinematics import Array
 
 Goal = Literal["pose", "position", "position_priority"]
 GOALS: tuple[Goal, ...] = ("pose", "position", "position_priority")
-LIMITED_BY = ("position", "orientation")
 
 
 def orientation_parts_deg(tip2base: Array, target2base: Array) -> tuple[float, float]:

@@ -1,6 +1,6 @@
 """Forward kinematics, geometric Jacobian, pose error and joint limits of the instrument.
 
-Pure numpy, no I/O (the description is read by :mod:`service.description`). Units: mm and rad.
+Pure numpy, no I/O (the description is read by :mod:`service.core.description`). Units: mm and rad.
 Frames: a transform ``A2B`` maps coordinates in frame A into frame B (pytransform3d's convention), so
 ``tip2base`` is the 4×4 homogeneous pose of the tool tip in the instrument's base frame and ``target2base``
 a requested pose; the model and its reference data are stated in ``docs/kinematics.md``.

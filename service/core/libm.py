@@ -1,11 +1,11 @@
 """The C library's transcendental functions as numpy ufuncs, for bitwise agreement with the kernels.
 
-The compiled kernels (:mod:`service.fused`) call ``atan2``, ``log10``, ``hypot`` and ``pow`` of the C
+The compiled kernels (:mod:`service.solvers.fused`) call ``atan2``, ``log10``, ``hypot`` and ``pow`` of the C
 library, as numba lowers ``math``. numpy's own float64 versions of these four are vectorized
 differently (on this project's AVX-512 machines they differ from the C library's in the last bit for
 1–20 % of inputs), which is enough to make the numpy reference loop and the fused loop part ways on a
-long best-effort path. The numpy definitions (:mod:`service.kinematics`, :mod:`service.formulation`,
-:mod:`service.rotations`) therefore use these ufuncs, compiled by numba from the same ``math`` calls:
+long best-effort path. The numpy definitions (:mod:`service.core.kinematics`, :mod:`service.core.formulation`,
+:mod:`service.core.rotations`) therefore use these ufuncs, compiled by numba from the same ``math`` calls:
 one implementation of each function on both paths. ``sin``, ``cos`` and ``sqrt`` need nothing: numpy's
 agree with the C library's bit for bit (``tests/test_policy_solver.py`` checks all of it).
 

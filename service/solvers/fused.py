@@ -3,7 +3,7 @@
 The plain loop (:meth:`service.solvers.policy.PolicySolver.solve_reference`) spends most of its time in
 numpy's per-call overhead on 4×4 matrices: a forward kinematics, a pose error, an observation and a step
 are some sixty small numpy calls per policy step. Here the same arithmetic, in the same order, runs in
-:func:`service.core.kernels.advance` (step → clamp → measure → reach check → best-effort bookkeeping →
+:func:`service.core.loop_kernels.advance` (step → clamp → measure → reach check → best-effort bookkeeping →
 next observation, written straight into the buffer onnxruntime reads). The actor runs through
 onnxruntime's C API from the same kernel (:mod:`service.solvers.ort_native`: :func:`_drive` takes every step
 without returning to Python); where the installed onnxruntime has no C library, through the Python binding's

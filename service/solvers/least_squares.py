@@ -16,7 +16,7 @@ class LeastSquaresSolver:
     """``scipy.optimize.least_squares`` (trf) with the joint limits as bounds and DLS's residual.
 
     The residual is the 6-vector pose error, the rotation part weighted by ``orientation_weight``
-    (mm per rad, as :class:`service.solver.DLSConfig`); the analytic Jacobian is not passed, scipy
+    (mm per rad, as :class:`service.solvers.dls.DLSConfig`); the analytic Jacobian is not passed, scipy
     differentiates numerically (the generic use). It solves the goals below a pose too (:meth:`solve`).
     """
 

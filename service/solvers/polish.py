@@ -1,4 +1,4 @@
-"""The polish: bounded damped Gauss-Newton from the policy's answer (:func:`service.core.kernels.polish`); of
+"""The polish: bounded damped Gauss-Newton from the policy's answer (:func:`service.core.polish_kernel.polish`); of
 best efforts by default (:data:`BEST_EFFORTS`), of reached answers too when asked (``--polish``).
 
 After a reach it takes the answer to ~1e-9 mm; of a best effort, to the bounded optimum of the policy's

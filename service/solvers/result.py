@@ -38,9 +38,6 @@ class Tolerance:
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"Tolerance.{name}: expected a positive finite number, got {value!r}")
 
-    def holds(self, position_error_mm: float, orientation_error_deg: float) -> bool:
-        return position_error_mm <= self.position_mm and orientation_error_deg <= self.orientation_deg
-
 
 @dataclass(frozen=True)
 class SolveResult:

@@ -1,4 +1,4 @@
-"""The paper's evaluation protocol (section III.B, Fig. 3), for any solver of :class:`service.solver.Solver`.
+"""The paper's evaluation protocol (section III.B, Fig. 3), for any solver of :class:`service.solvers.result.Solver`.
 
 Targets: ``n`` random joint vectors inside the limits, drawn from ``seed``; the first half is used as
 drawn (every target reachable), the second half is scaled up by 20 % before the forward kinematics
