@@ -318,6 +318,8 @@ def _cmd_router(args: argparse.Namespace) -> int:
 def _cmd_warm_up(args: argparse.Namespace) -> int:
     import time
 
+    from service.edge.handler import RequestHandler
+    from service.edge.wire import Workspace
     from service.solvers.policy import PolicySolver
     from service.solvers.polish import PolishConfig
 
@@ -327,9 +329,16 @@ def _cmd_warm_up(args: argparse.Namespace) -> int:
         solver = PolicySolver.load(args.model, instrument=instrument, polish=PolishConfig())
     except (ValueError, OSError) as err:
         raise CommandError(str(err)) from None
-    results = solver.warm_up()  # every goal's kernels, reached and best effort
-    solved = ", ".join(f"{goal} {near.status} and {far.status}"
-                       for goal, near, far in zip(solver.goals, results[::2], results[1::2], strict=True))
+    # what serve does before it says ready: one request of every kind, through the request handler
+    outcomes = RequestHandler(solver, InstrumentSettings(name=DEFAULT_INSTRUMENT), Workspace.of(instrument)).warm_up()
+    statuses: dict[str, list[str]] = {}
+    for outcome in outcomes:
+        assert outcome.result is not None
+        body = outcome.result.body
+        seen = statuses.setdefault(str(body["goal"]), [])
+        if body["status"] not in seen:
+            seen.append(str(body["status"]))
+    solved = ", ".join(f"{goal} {' and '.join(seen)}" for goal, seen in statuses.items())
     actor = "C API" if solver.fused is not None and solver.fused.native is not None else "Python binding"
     print(f"warm-up: {solver.model_id} on {instrument.description.name}: {solved}; kernels compiled or loaded from "
           f"their cache in {time.perf_counter() - began:.1f} s; the actor through onnxruntime's {actor}")

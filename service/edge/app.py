@@ -18,7 +18,6 @@ import time
 from dataclasses import replace
 from importlib.metadata import PackageNotFoundError, version
 
-import numpy as np
 import zenoh
 
 from service.core.description import resolve_description
@@ -144,8 +143,7 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
     solvers = {name: load_solver(settings, instrument) for name, (instrument, settings) in loaded.items()}
     warm_s = time.perf_counter()
     for name, solver in solvers.items():  # compile (or load the compiled) kernels before anyone waits on them:
-        solver.warm_up(np.array(loaded[name][1].home_q))  # every goal's, reached and best effort, before ready
-        instrument, settings = loaded[name]  # then one request of each kind through the handler, as served
+        instrument, settings = loaded[name]  # one request of each kind, every goal, through the handler as served
         RequestHandler(solver, settings, Workspace.of(instrument)).warm_up()
     warm_s = time.perf_counter() - warm_s
     try:  # before the recorder: a start that fails here (a port in use) leaves no file behind

@@ -64,9 +64,14 @@ class _Pending:
 
     def reply_of(self, body: dict[str, Any], data: bytes | None = None) -> tuple[bytes, str]:
         """A reply's bytes and Zenoh encoding in the request's format (``data``: ``body`` packed already)."""
-        if self.encoding == JSON:
-            return json_bytes(body), ENCODINGS[JSON]
-        return (data if data is not None else pack(body)), ENCODING
+        return _reply_in(self.encoding, body, data)
+
+
+def _reply_in(fmt: str, body: dict[str, Any], data: bytes | None = None) -> tuple[bytes, str]:
+    """A reply's bytes and Zenoh encoding in format ``fmt`` (JSON or msgpack; ``data``: ``body`` packed already)."""
+    if fmt == JSON:
+        return json_bytes(body), ENCODINGS[JSON]
+    return (data if data is not None else pack(body)), ENCODING
 
 
 def _format_of(payload: bytes, encoding: Any) -> str:
@@ -207,8 +212,7 @@ class InstrumentNode:
         cached = self._status_cache
         if cached is not None and cached[0] == key:
             return cached[1]
-        body = status_body(self.name, self.solver.model_id, self._tally.as_dict(), recording.as_dict())
-        reply = (json_bytes(body), ENCODINGS[JSON]) if fmt == JSON else (pack(body), ENCODING)
+        reply = _reply_in(fmt, status_body(self.name, self.solver.model_id, self._tally.as_dict(), recording.as_dict()))
         self._status_cache = (key, reply)
         return reply
 
@@ -222,9 +226,8 @@ class InstrumentNode:
                 data, encoding = item.reply_of(outcome.result.body, outcome.result.data)
                 item.query.reply_err(data, encoding=encoding)
                 item.query.drop()
-                if item.source == "solve":  # a refused status query is answered, not counted or recorded
-                    self._count(outcome.count)
-                    self._record(item, outcome)
+                self._count(outcome.count)
+                self._record(item, outcome)
                 return
             self._queries.append(item)
             self._cv.notify()

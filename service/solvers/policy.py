@@ -154,23 +154,6 @@ class PolicySolver:
             return result
         return self._polished(result, target2base, tolerance, cap)
 
-    def warm_up(self, home_q: Array | None = None) -> list[SolveResult]:
-        """Compile (or load from their cache) the kernels of every path a request can take, so that the first
-        request after start is as fast as the next: for each goal it solves, a reachable target a little away from
-        ``home_q`` (the loop, the near and commanded path, a reached finish or polish) and one beyond the
-        instrument's reach (the best effort: its restarts, the stall stop, the best-effort polish or finish).
-
-        :param home_q: ``(J,)`` where the service starts (default all zeros, clamped to the limits).
-        :returns: the solves, goal by goal (reachable, then beyond reach).
-        """
-        inst = self.instrument
-        home = inst.clamp(np.zeros(inst.dof) if home_q is None else np.asarray(home_q, dtype=np.float64))
-        near = inst.fk(inst.clamp(home + 0.1 * (inst.upper - inst.lower)))
-        far = inst.fk(home).copy()
-        reach_mm = float(np.linalg.norm(far[:3, 3])) + float(np.sum(np.abs(inst.upper - inst.lower)))
-        far[:3, 3] += np.array([2.0 * reach_mm + 20.0, 0.0, 0.0])  # farther than any chain of these joints reaches
-        return [self.solve(target, home, goal=goal) for goal in self.goals for target in (near, far)]
-
     def _loop(self, target2base: Array, q_start: Array, tolerance: Tolerance, goal: Goal) -> SolveResult:
         """One run of the loop from ``q_start``: the fused one, or the plain one without it."""
         if self.fused is None:
