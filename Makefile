@@ -31,7 +31,7 @@ test-slow: setup-test
 	$(BIN)/python -m pytest -m slow
 
 lint: setup-test
-	$(BIN)/ruff check service training tests scripts
+	$(BIN)/ruff check service training tests scripts experiments
 	$(BIN)/mypy
 
 bench: setup-test
@@ -41,7 +41,7 @@ train: setup-test
 	$(BIN)/endo-ik train --config shipped --out runs --export service/data/policy.onnx
 
 train-paper: setup-test
-	$(BIN)/endo-ik train --config paper --out runs --export runs/paper/policy.onnx
+	$(BIN)/endo-ik train --config experiments/configs/paper.json --out runs --export runs/paper/policy.onnx
 
 # Build the image with podman on an mmdebstrap base and check it from outside (root; apt-gets the tools if missing).
 image-check: setup-service

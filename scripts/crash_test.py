@@ -22,7 +22,7 @@ from pathlib import Path
 import zenoh
 
 from service.edge.config import DEFAULT_INSTRUMENT, DEFAULT_PREFIX
-from service.edge.recorder import is_finished, read_complete_records
+from service.edge.mcap_files import is_finished, read_complete_records
 from service.edge.wire import ENCODING, pack
 from service.tools import spawn as harness
 

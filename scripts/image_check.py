@@ -42,7 +42,7 @@ import zenoh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.edge.recorder import is_finished  # noqa: E402
+from service.edge.mcap_files import is_finished  # noqa: E402
 from service.edge.wire import ENCODING  # noqa: E402
 from service.edge.zenoh_config import client_config, zenoh_config  # noqa: E402
 from service.tools.spawn import free_port  # noqa: E402

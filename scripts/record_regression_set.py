@@ -5,7 +5,7 @@
 The session (fixed seed): reachable targets by put and by query, from the last command, a seed and a
 measured joint state; unreachable targets with and without allow_approximate; master poses off the
 instrument's set; a request of every goal kind (position, position priority, pose); every kind of bad input
-of service/edge/wire_examples.py; a teleoperation stream of 300 small moves put as fast as possible (the
+of tests/wire_examples.py; a teleoperation stream of 300 small moves put as fast as possible (the
 service conflates it: drops are recorded). When a model is retrained, run this again and read
 `endo-ik replay` of the old set against the new model: that diff is what a reviewer reads.
 """
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -26,8 +27,10 @@ from service.core.kinematics import Instrument
 from service.core.rotations import matrix_from_rotvec
 from service.edge.config import DEFAULT_INSTRUMENT, DEFAULT_PREFIX
 from service.edge.wire import ENCODING, pack, pose_fields
-from service.edge.wire_examples import BAD
 from service.tools import spawn as harness
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the bad inputs are the tests' catalogue
+from tests.wire_examples import BAD
 
 KEY = f"{DEFAULT_PREFIX}/{DEFAULT_INSTRUMENT}"  # the service's default instrument
 

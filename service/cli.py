@@ -477,6 +477,21 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 1 if report.regression else 0
 
 
+DESCRIPTION_HELP = "instrument description: a JSON file or a shipped one's name (default: Table I)"
+MODEL_HELP = "ONNX policy (default: the shipped model whose family covers the instrument)"
+
+
+def _one_instrument_options(p: argparse.ArgumentParser, model_help: str = MODEL_HELP) -> None:
+    """``--instrument DESCRIPTION`` and ``--model MODEL``: the options of a command that solves for one instrument in
+    this process (``warm-up``, ``bench``, ``eval``); ``serve`` and ``replay`` name an instrument by its id."""
+    p.add_argument("--instrument", default=None, metavar="DESCRIPTION", help=DESCRIPTION_HELP)
+    p.add_argument("--model", type=Path, default=None, help=model_help)
+
+
+def _log_level_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="endo-ik",
@@ -551,7 +566,7 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--viz", default=None, choices=VIZ_MODES,
                     help="Foxglove channels: the final configuration of each request, every path step, "
                          f"or none (default: {d.viz}; they cost solve time; see README)")
-    sv.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    _log_level_option(sv)
     sv.set_defaults(func=_cmd_serve)
 
     ro = sub.add_parser("router", help="a Zenoh router for a fleet (services and clients connect to it; no zenohd "
@@ -565,7 +580,7 @@ def build_parser() -> argparse.ArgumentParser:
     ro.add_argument("--scout", action="store_true", help="allow multicast scouting (default off)")
     ro.add_argument("--insecure", action="store_true",
                     help="route beyond this host without access control or encryption (a lab bench; said loudly)")
-    ro.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    _log_level_option(ro)
     ro.set_defaults(func=_cmd_router)
 
     si = sub.add_parser("site", help="the files a deployment needs to run with access control: a site with mutual "
@@ -628,9 +643,7 @@ def build_parser() -> argparse.ArgumentParser:
     he.set_defaults(func=_cmd_health)
 
     wu = sub.add_parser("warm-up", help="compile the solver's kernels into their cache (the image does at build)")
-    wu.add_argument("--model", type=Path, default=None, help="ONNX policy (default: shipped)")
-    wu.add_argument("--instrument", default=None, metavar="DESCRIPTION",
-                    help="instrument description: a JSON file or a shipped one's name (default: Table I)")
+    _one_instrument_options(wu)
     wu.set_defaults(func=_cmd_warm_up)
 
     mi = sub.add_parser("model-info", help="what a model serves: its instrument family (structure, every range)")
@@ -648,10 +661,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--seed", type=int, default=1)
     be.add_argument("--connect", action="append", metavar="ENDPOINT",
                     help="a running service (default: start one on a free loopback port)")
-    be.add_argument("--instrument", default=None, metavar="DESCRIPTION",
-                    help="instrument description: a JSON file or a shipped one's name (default: Table I)")
-    be.add_argument("--model", type=Path, default=None,
-                    help="ONNX policy (default: the shipped model whose family covers the instrument)")
+    _one_instrument_options(be)
     be.add_argument("--out", type=Path, default=None, help="folder for bench_service.md and .json")
     be.set_defaults(func=_cmd_bench)
 
@@ -683,11 +693,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--targets", type=int, default=10_000, help="number of targets, half reachable (default 10000)")
     ev.add_argument("--seed", type=int, default=1, help="seed of targets and start configurations (default 1)")
     ev.add_argument("--out", type=Path, default=None, help="folder for eval.md, eval.json, eval_boxplot.png")
-    ev.add_argument("--model", type=Path, default=None,
-                    help="ONNX policy for solver 'policy' (default: the shipped model whose family covers the "
-                         "instrument)")
-    ev.add_argument("--instrument", default=None, metavar="DESCRIPTION",
-                    help="instrument description: a JSON file or a shipped one's name (default: Table I)")
+    _one_instrument_options(ev, model_help=f"{MODEL_HELP}, for solver 'policy'")
     ev.add_argument("--goal", default="pose", choices=GOALS,
                     help="pose: the paper's protocol (default); position: random reachable positions, the joint "
                          "motion against the minimal-displacement optimum; position_priority: master poses 1-10° "

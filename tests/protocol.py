@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from service.core.formulation import ABSENT_MEANS, Formulation
 from service.core.kinematics import Instrument
 
 
@@ -14,3 +15,10 @@ def mixed_targets(instrument: Instrument, n: int, seed: int) -> tuple[np.ndarray
     q = instrument.random_q(rng, n)
     q[n // 2:] *= rng.uniform(1.0, 1.25, size=(n - n // 2, 1))
     return instrument.fk(q), instrument.random_q(rng, n)
+
+
+def earlier_formulation(**changes: object) -> Formulation:
+    """A formulation over the defaults it had before they became the shipped model's (``ABSENT_MEANS``: the
+    ``scaled`` observation, the paper's 0.05 rad step, no residual): the base these tests' variants are written
+    against, so that each names only the option it is about."""
+    return Formulation(**{**ABSENT_MEANS, **changes})  # type: ignore[arg-type]

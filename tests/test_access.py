@@ -35,6 +35,7 @@ from service.edge import zenoh_config
 from service.edge.config import DEFAULT_PREFIX
 from service.edge.wire import ENCODING, pack, pose_fields
 from service.tools.spawn import ServiceProcess, accepts, client_config, free_port
+from tests.pages import page_section
 from tests.zenoh_helpers import Listener, stop_service
 
 ROOT = Path(__file__).parents[1]
@@ -118,11 +119,13 @@ def test_a_role_or_a_key_the_node_does_not_declare_is_refused_by_the_generator(t
         MAKE.access_control(ACCESS, "usernames")
 
 
-def test_the_example_config_is_documented_in_the_readme():
-    readme = (ROOT / "README.md").read_text()
-    assert "config/zenoh-secure.json5" in readme and "config/zenoh-tls.json5" in readme
-    assert re.search(r"access\s+control", readme, flags=re.I)
-    section = readme.split("## Who may command", 1)[1].split("\n## ", 1)[0]
+def test_the_example_config_is_documented_in_the_guide():
+    security = ROOT / "docs" / "security.md"
+    text = security.read_text()
+    assert "config/zenoh-secure.json5" in text and "config/zenoh-tls.json5" in text
+    assert re.search(r"access\s+control", (ROOT / "README.md").read_text(), flags=re.I)
+    assert "(docs/security.md)" in (ROOT / "README.md").read_text()
+    section = page_section(security, "## Who may command")
     assert all(role in section for role in MAKE.ROLES) and "make_access_configs.py" in section
 
 

@@ -22,6 +22,7 @@ from service.edge.config import (
     ZenohSettings,
 )
 from service.tools.spawn import free_port
+from tests.pages import guide_text
 
 ROOT = Path(__file__).parents[1]
 
@@ -235,10 +236,10 @@ def test_the_service_serves_what_its_settings_file_says_and_records_it(tmp_path,
     assert served.recorder.folder == svc.recordings and served.zenoh.listen == (f"tcp/127.0.0.1:{svc.port}",)
 
 
-def test_the_readmes_settings_example_is_a_valid_settings_file(tmp_path):
-    text = (ROOT / "README.md").read_text()
+def test_the_guides_settings_example_is_a_valid_settings_file(tmp_path):
+    text = guide_text()
     block = re.search(r"`endo-ik serve --settings FILE\.json`.*?```json\n(.*?)```", text, flags=re.S)
-    assert block, "the README shows a settings file after `endo-ik serve --settings FILE.json`"
+    assert block, "the guide shows a settings file after `endo-ik serve --settings FILE.json`"
     config = ServiceConfig.from_file(_settings(tmp_path, json.loads(block.group(1))))
     assert [i.name for i in config.instruments] == ["left", "right", "snake"]
     assert config.instruments[0].polish and config.instruments[0].home_q == (10.0, 0.0, 0.0, 0.0, 0.0)

@@ -1,18 +1,23 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from service.core.formulation import Formulation, measure, relative_error, step_sizes
+from service.core.formulation import step_sizes
+from service.core.policy_step import measure, relative_error
+from tests.protocol import earlier_formulation
 from training.best_effort import best_effort_optimum
 from training.config import load_config
 from training.env import REWARD_TERMS, BatchedIKEnv, IKEnv
 
+ROOT = Path(__file__).resolve().parents[1]
 
-@pytest.fixture(params=["shipped", "paper"])
+
+@pytest.fixture(params=["shipped", str(ROOT / "experiments" / "configs" / "paper.json")], ids=["shipped", "paper"])
 def config(request):
     return load_config(request.param)
 
@@ -107,7 +112,7 @@ def test_best_effort_reference_is_the_lowest_relative_error_inside_the_limits(in
     """ρ* of a target past the limits: its configuration is inside the limits, its error is what
     relative_error says of it, and no configuration of a dense random sample, nor any small move
     from it, does better."""
-    form = Formulation(best_effort_norm=norm, best_effort_mm_per_deg=mm_per_deg)
+    form = earlier_formulation(best_effort_norm=norm, best_effort_mm_per_deg=mm_per_deg)
     samples = instrument.random_q(rng, 20_000)
     for _ in range(3):
         q_target = instrument.random_q(rng) * 1.2

@@ -5,31 +5,25 @@ large policy steps commanded as interpolated bounded moves, fewer steps than the
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from service.core.formulation import (
-    Formulation,
-    command_steps,
-    descent_features,
-    error_scales,
-    measure,
-    step_scale,
-    step_sizes,
-)
-from service.core.kernels import NEWTON_CLIP, NEWTON_DAMPING, NEWTON_MM_PER_RAD
+from service.core.formulation import command_steps, error_scales, step_sizes
+from service.core.kernels.layout import NEWTON_CLIP, NEWTON_DAMPING, NEWTON_MM_PER_RAD
+from service.core.kernels.loop import interpolate_path
 from service.core.kinematics import Instrument
-from service.core.loop_kernels import interpolate_path
+from service.core.policy_step import descent_features, measure, step_scale
 from service.solvers.fused import FusedLoop
 from service.solvers.onnx_policy import shipped_model_path
 from service.solvers.policy import PolicySolver
 from service.solvers.result import Tolerance
-from tests.protocol import mixed_targets
+from tests.protocol import earlier_formulation, mixed_targets
 
 INST = Instrument.default()
 FAST = shipped_model_path()  # the shipped pose model: the fast one
-DESCENT = shipped_model_path().parent / "policy_descent.onnx"  # the pose model shipped before it
+DESCENT = Path(__file__).resolve().parents[1] / "experiments" / "models" / "policy_descent.onnx"  # shipped before it
 
 
 @pytest.fixture(scope="module")
@@ -38,8 +32,8 @@ def fast() -> PolicySolver:
 
 
 def test_the_newton_features_are_the_damped_gauss_newton_step_as_an_action():
-    form = Formulation(observation="newton", step_size_rad=0.5, trans_step_size_mm=10.0, step_scale_position_mm=5.0,
-                       step_scale_orientation_deg=10.0)
+    form = earlier_formulation(observation="newton", step_size_rad=0.5, trans_step_size_mm=10.0,
+                               step_scale_position_mm=5.0, step_scale_orientation_deg=10.0)
     rng = np.random.default_rng(4)
     q, targets = INST.random_q(rng, 50), INST.fk(INST.random_q(rng, 50))
     m = measure(INST, q, targets)
@@ -126,7 +120,7 @@ def test_the_residual_loop_fused_is_the_plain_loop_bit_for_bit(fast):
 
 
 def test_a_non_finite_error_gives_no_newton_action_rather_than_a_failed_solve():
-    form = Formulation(observation="newton", step_size_rad=0.5, trans_step_size_mm=10.0)
+    form = earlier_formulation(observation="newton", step_size_rad=0.5, trans_step_size_mm=10.0)
     q = INST.random_q(np.random.default_rng(5), 3)
     error = np.full((3, 6), np.nan)
     got = descent_features(INST, form, q, error, np.full(3, 1.0), np.full(3, 1.0))[:, INST.dof + 2:]
@@ -136,7 +130,7 @@ def test_a_non_finite_error_gives_no_newton_action_rather_than_a_failed_solve():
 def test_a_stalled_best_effort_stops_stall_steps_after_its_best_and_keeps_it(fast):
     """``stall_steps``: the loop stops once its best is that many steps old; until then it is the loop without
     the stop, step for step, so what it answers is that loop's best so far; fused = plain with it too."""
-    from service.core.kernels import S_BEST_INDEX
+    from service.core.kernels.layout import S_BEST_INDEX
 
     k = 10
     model = fast.policy

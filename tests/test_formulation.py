@@ -1,27 +1,23 @@
 from __future__ import annotations
 
-from dataclasses import replace
+import json
+from dataclasses import fields, replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from service.core.formulation import (
-    FORMULATION_VERSION,
-    Formulation,
-    cancellation,
-    measure,
-    observe,
-    relative_error,
-    step,
-    step_scale,
-    step_sizes,
-    update_on_goal,
-)
+from service.core.formulation import ABSENT_MEANS, FORMULATION_VERSION, Formulation, step_sizes
 from service.core.kinematics import pose_error
+from service.core.policy_step import cancellation, measure, observe, relative_error, step, step_scale, update_on_goal
+from service.solvers.onnx_policy import model_info, shipped_model_path
+from tests.protocol import earlier_formulation
+
+EARLY_MODEL = Path(__file__).resolve().parent / "data" / "early_policy.onnx"
 
 
 def test_paper_observation_is_the_13_floats_of_section_2c6(instrument, rng):
-    form = Formulation(observation="paper", goal_size_mm=10.0, goal_rot_deg=10.0)
+    form = earlier_formulation(observation="paper", goal_size_mm=10.0, goal_rot_deg=10.0)
     q = instrument.random_q(rng, 3)
     targets = instrument.fk(instrument.random_q(rng, 3))
     obs = observe(form, instrument, q, measure(instrument, q, targets))
@@ -36,7 +32,7 @@ def test_paper_observation_is_the_13_floats_of_section_2c6(instrument, rng):
 
 
 def test_scaled_observation_by_hand(instrument):
-    form = Formulation(goal_size_mm=0.01, goal_rot_deg=0.1)
+    form = earlier_formulation(goal_size_mm=0.01, goal_rot_deg=0.1)
     q = np.array([[10.0, 0.0, 0.44, 0.0, 0.0]])
     target = instrument.fk(q[0]).copy()
     target[:3, 3] += [0.0, 3.0, 4.0]  # 5 mm away, same orientation... then turned 2° about base x
@@ -53,7 +49,7 @@ def test_scaled_observation_by_hand(instrument):
 
 
 def test_adaptive_step_shrinks_with_the_error_and_never_exceeds_the_step_size(instrument, rng):
-    form = Formulation(step_scale_position_mm=2.0, step_scale_orientation_deg=4.0)
+    form = earlier_formulation(step_scale_position_mm=2.0, step_scale_orientation_deg=4.0)
     q = instrument.random_q(rng, 200)
     targets = instrument.fk(instrument.random_q(rng, 200))
     m = measure(instrument, q, targets)
@@ -66,7 +62,7 @@ def test_adaptive_step_shrinks_with_the_error_and_never_exceeds_the_step_size(in
 
 
 def test_the_gain_action_scales_the_whole_step_between_gain_min_and_one(instrument):
-    form = Formulation(adaptive_step=False, gain_action=True, gain_min=0.01)
+    form = earlier_formulation(adaptive_step=False, gain_action=True, gain_min=0.01)
     assert form.action_size(instrument) == 6
     q = np.tile([[10.0, 0.0, 0.0, 0.0, 0.0]], (3, 1))
     m = measure(instrument, q, instrument.fk(np.zeros(5)))
@@ -77,7 +73,7 @@ def test_the_gain_action_scales_the_whole_step_between_gain_min_and_one(instrume
 
 
 def test_non_finite_actions_move_nothing(instrument):
-    form = Formulation(adaptive_step=False)
+    form = earlier_formulation(adaptive_step=False)
     q = np.array([[10.0, 0.1, 0.2, 0.3, 0.4]])
     m = measure(instrument, q, instrument.fk(np.zeros(5)))
     q_next = step(form, instrument, q, np.array([[np.nan, np.inf, -np.inf, 1.0, 0.0]]), m)
@@ -91,41 +87,60 @@ def test_on_goal_counter_and_relative_error(instrument):
     target = instrument.fk(q[0]).copy()
     target[0, 3] += 0.03
     m = measure(instrument, q, target)
-    assert relative_error(Formulation(), m, 0.01, 0.01)[0] == pytest.approx(3.0)
+    assert relative_error(earlier_formulation(), m, 0.01, 0.01)[0] == pytest.approx(3.0)
 
 
 def test_relative_error_with_the_best_effort_norm_and_weighting(instrument, rng):
     q = instrument.random_q(rng, 200)
     m = measure(instrument, q, instrument.fk(instrument.random_q(rng, 200)))
-    form = Formulation(best_effort_norm=1.5, best_effort_mm_per_deg=0.26)
+    form = earlier_formulation(best_effort_norm=1.5, best_effort_mm_per_deg=0.26)
     x, y = m.position_mm / (0.26 * 0.02), m.orientation_deg / 0.02
     # the tolerance's position size is ignored: the model's mm per degree decides the trade-off
     np.testing.assert_allclose(relative_error(form, m, 0.5, 0.02), (x**1.5 + y**1.5) ** (1 / 1.5), rtol=1e-12)
     # k = 2 without a weighting is the tolerance-relative hypot
-    np.testing.assert_array_equal(relative_error(Formulation(), m, 0.5, 0.02),
+    np.testing.assert_array_equal(relative_error(earlier_formulation(), m, 0.5, 0.02),
                                   np.hypot(m.position_mm / 0.5, m.orientation_deg / 0.02))
     with pytest.raises(ValueError, match="best_effort_norm"):
-        Formulation(best_effort_norm=0.5)
+        earlier_formulation(best_effort_norm=0.5)
     with pytest.raises(ValueError, match="best_effort_mm_per_deg"):
-        Formulation(best_effort_mm_per_deg=0.0)
+        earlier_formulation(best_effort_mm_per_deg=0.0)
 
 
 def test_formulation_round_trips_through_json_and_refuses_other_versions():
-    form = Formulation(step_size_rad=0.02, on_goal_num=7)
+    form = earlier_formulation(step_size_rad=0.02, on_goal_num=7)
     assert Formulation.from_json(form.to_json()) == form
     with pytest.raises(ValueError, match="version"):
         Formulation.from_json(form.to_json().replace(FORMULATION_VERSION, "endo-ik-formulation/0"))
     with pytest.raises(ValueError, match="step_size_rad"):
-        Formulation(step_size_rad=-1.0)
+        earlier_formulation(step_size_rad=-1.0)
     with pytest.raises(ValueError, match="observation"):
-        Formulation(observation="raw")  # type: ignore[arg-type]
+        earlier_formulation(observation="raw")  # type: ignore[arg-type]
+
+
+def test_the_default_formulation_is_the_shipped_pose_models_and_json_names_every_field():
+    shipped = model_info(shipped_model_path())
+    assert Formulation() == Formulation.from_json(shipped.metadata["endo_ik.formulation"])
+    written = json.loads(Formulation().to_json())
+    assert set(written) == {f.name for f in fields(Formulation)} | {"version"}  # no field left to the defaults
+
+
+def test_a_formulation_written_before_a_field_existed_reads_as_it_was_written():
+    """A model file (or recording) lacking a field was written when that field's default was another: the
+    early test model (the ``scaled`` observation, no residual, the hypot measure) reads as trained, not as
+    today's defaults would fill it."""
+    early = json.loads(model_info(EARLY_MODEL).metadata["endo_ik.formulation"])
+    assert "newton_residual" not in early and "best_effort_norm" not in early
+    form = Formulation.from_json(json.dumps(early))
+    assert (form.observation, form.newton_residual, form.best_effort_norm, form.stall_steps) == ("scaled", False,
+                                                                                                   2.0, 0)
+    assert form != Formulation() and set(ABSENT_MEANS) == {f.name for f in fields(Formulation)}
 
 
 @pytest.mark.parametrize("norm, mm_per_deg", [(2.0, None), (1.5, 0.26)])
 def test_descent_observation_points_where_the_relative_error_falls_fastest(instrument, rng, norm, mm_per_deg):
     """Against finite differences of relative_error (small errors, where the linearized rotation error
     holds): the direction matches the steepest descent in action space and the last float its rate."""
-    form = Formulation(observation="descent", best_effort_norm=norm, best_effort_mm_per_deg=mm_per_deg)
+    form = earlier_formulation(observation="descent", best_effort_norm=norm, best_effort_mm_per_deg=mm_per_deg)
     eps = step_sizes(form, instrument)
     q = instrument.random_q(rng, 40) * 0.9  # off the limits
     targets = instrument.fk_batch(q + rng.normal(scale=2e-3, size=q.shape))
@@ -147,7 +162,7 @@ def test_descent_observation_points_where_the_relative_error_falls_fastest(instr
 
 
 def test_descent_observation_holds_a_joint_that_would_leave_its_limit(instrument):
-    form = Formulation(observation="descent")
+    form = earlier_formulation(observation="descent")
     q = np.array([[10.0, 0.88, 0.0, 0.0, 0.0]])  # joint 2 at its upper limit
     target = instrument.fk(np.array([10.0, 0.95, 0.0, 0.0, 0.0]))  # past it
     obs = observe(form, instrument, q, measure(instrument, q, target))
@@ -159,7 +174,7 @@ def test_cancellation_is_one_where_the_errors_agree_and_zero_at_a_best_effort(in
     target past the limits (the two errors pull apart there), and the step shrinks by min(1, σ/σ₀)."""
     from training.best_effort import best_effort_optimum
 
-    form = Formulation(observation="descent", best_effort_norm=1.5, best_effort_mm_per_deg=0.2,
+    form = earlier_formulation(observation="descent", best_effort_norm=1.5, best_effort_mm_per_deg=0.2,
                        goal_size_mm=0.002, goal_rot_deg=0.01, cancellation_scale=0.6)
     q = instrument.random_q(rng, 5) * 0.9
     shifted = instrument.fk_batch(q)
@@ -186,4 +201,4 @@ def test_cancellation_is_one_where_the_errors_agree_and_zero_at_a_best_effort(in
         moved, unscaled = step(form, instrument, start, a, m) - start, step(plain, instrument, start, a, m) - start
         np.testing.assert_allclose(moved, unscaled * min(sigma / 0.6, 1.0), rtol=1e-9, atol=1e-15)
     with pytest.raises(ValueError, match="cancellation_scale"):
-        Formulation(cancellation_scale=0.6)  # needs the descent observation and a best-effort weighting
+        earlier_formulation(cancellation_scale=0.6)  # needs the descent observation and a best-effort weighting

@@ -17,7 +17,7 @@ from service.solvers.policy import PolicySolver
 from tests.protocol import mixed_targets
 
 INST = Instrument.default()
-TABLE_I_MODELS = [p for p in shipped_models() if p.stem in ("policy", "policy_descent", "policy_position")]
+TABLE_I_MODELS = [p for p in shipped_models() if p.stem in ("policy", "policy_position")]
 
 
 def test_the_installed_onnxruntime_ships_its_c_library_of_the_same_version():

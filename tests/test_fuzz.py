@@ -21,8 +21,8 @@ from service.core.kinematics import Instrument
 from service.edge.config import InstrumentSettings
 from service.edge.handler import InstrumentState, RequestHandler
 from service.edge.wire import TargetRequest, WireError, Workspace, decode_target, pack
-from service.edge.wire_examples import valid
 from service.solvers.policy import PolicySolver
+from tests.wire_examples import valid
 
 INST = Instrument.default()
 WORKSPACE = Workspace.of(INST)

@@ -15,12 +15,12 @@ from service.core.goals import goal_met, limited_by, orientation_parts_deg
 from service.core.kinematics import Instrument
 from service.core.rotations import matrix_from_rotvec
 from service.edge.wire import Workspace, decode_target, pack, pose_fields
-from service.edge.wire_examples import valid
 from service.solvers.gauss_newton import GaussNewtonSolver
 from service.solvers.onnx_policy import goal_models_for
 from service.solvers.policy import PolicySolver
 from service.solvers.result import Tolerance
 from service.tools.goals_eval import best_orientation_at_position, make_goal_targets, minimal_motion
+from tests.wire_examples import valid
 from tests.zenoh_helpers import client, query, start_service, stop_service
 
 ROOT = Path(__file__).parents[1]

@@ -36,9 +36,9 @@ from service.edge.wire import (
     pack,
     pose_fields,
 )
-from service.edge.wire_examples import BAD, valid
 from service.solvers.policy import PolicySolver
 from service.solvers.result import SolveResult, Tolerance, pose_errors
+from tests.wire_examples import BAD, valid
 
 INST = Instrument.default()
 SETTINGS = InstrumentSettings("left").resolved(INST)  # the handler's own: Table I's home and speed bounds

@@ -11,16 +11,10 @@ import numpy as np
 import pytest
 
 from service.core.description import parse_description
-from service.core.formulation import (
-    Formulation,
-    descent_features,
-    error_scales,
-    measure,
-    step_params,
-    step_sizes,
-    tolerance_array,
-)
-from service.core.kernels import (
+from service.core.formulation import error_scales, step_params, step_sizes, tolerance_array
+from service.core.kernels import kinematics as kernels
+from service.core.kernels.kinematics import jacobian, pose_errors_into
+from service.core.kernels.layout import (
     C_LOWER,
     C_PRISMATIC,
     C_ROWS,
@@ -34,15 +28,14 @@ from service.core.kernels import (
     T_SHOWN_MM,
     T_SIZE,
     chain_array,
-    errors_of,
-    jacobian,
-    measure_pose,
 )
 from service.core.kinematics import Instrument
+from service.core.policy_step import descent_features, measure
 from service.solvers.fused import FusedLoop
 from service.solvers.policy import PolicySolver
 from service.solvers.polish import PolishConfig, Polisher
 from service.solvers.result import Tolerance, pose_errors
+from tests.protocol import earlier_formulation
 
 
 def _shipped() -> dict[str, Any]:
@@ -90,16 +83,16 @@ def test_the_kernels_kinematics_are_the_numpy_ones_for_any_number_of_joints(chai
     m = measure(inst, q, targets)
     tip, frames, e = np.empty((4, 4)), np.empty((inst.dof, 4, 4)), np.empty(6)
     for i in range(len(q)):
-        pos, rot = measure_pose(q[i], targets[i], chain, e, tip, frames)
+        pos, rot = pose_errors_into(q[i], targets[i], chain, e, tip, frames)
         assert np.array_equal(tip, tips[i]) and np.array_equal(e, m.error[i])
-        assert errors_of(q[i], targets[i], chain) == (pos, rot) == pose_errors(inst, q[i], targets[i])
+        assert kernels.pose_errors(q[i], targets[i], chain) == (pos, rot) == pose_errors(inst, q[i], targets[i])
         np.testing.assert_allclose(jacobian(q[i], tip, frames, chain), jacobians[i], rtol=1e-12, atol=1e-12)
 
 
 def test_the_descent_features_follow_the_numpy_jacobian_for_any_number_of_joints(chain_instrument, rng):
     """``descent_features`` ``(N, J + 2)`` against the formula written out over ``Instrument.jacobian``."""
     inst = chain_instrument
-    form = Formulation(observation="descent", best_effort_norm=1.5, best_effort_mm_per_deg=0.5)
+    form = earlier_formulation(observation="descent", best_effort_norm=1.5, best_effort_mm_per_deg=0.5)
     q = inst.random_q(rng, 200)
     q[:20] = inst.lower  # joints held at a limit
     m = measure(inst, q, inst.fk_batch(inst.random_q(rng, 200) * 1.1))
@@ -138,7 +131,7 @@ def test_the_polish_reaches_reachable_targets_for_any_number_of_joints(chain_ins
 
 def test_the_step_and_tolerance_arrays_are_laid_out_by_their_indices(chain_instrument):
     inst = chain_instrument
-    form = Formulation(observation="descent", best_effort_mm_per_deg=0.5)
+    form = earlier_formulation(observation="descent", best_effort_mm_per_deg=0.5)
     params = step_params(form, inst)
     assert params.shape == (P_STEP + inst.dof,) and params[P_OBSERVATION] == OBS_DESCENT
     np.testing.assert_array_equal(params[P_STEP:], step_sizes(form, inst))
@@ -167,10 +160,11 @@ def _linear_policy_session(obs_width: int, weights: np.ndarray) -> Any:
 
 
 FORMULATIONS = {
-    "paper": Formulation(observation="paper", max_steps=60, goal_size_mm=0.5, goal_rot_deg=1.0),
-    "scaled_gain": Formulation(max_steps=60, gain_action=True, goal_size_mm=0.5, goal_rot_deg=1.0),
-    "descent_cancellation": Formulation(observation="descent", max_steps=150, goal_size_mm=0.5, goal_rot_deg=1.0,
-                                        best_effort_norm=1.5, best_effort_mm_per_deg=0.5, cancellation_scale=0.3),
+    "paper": earlier_formulation(observation="paper", max_steps=60, goal_size_mm=0.5, goal_rot_deg=1.0),
+    "scaled_gain": earlier_formulation(max_steps=60, gain_action=True, goal_size_mm=0.5, goal_rot_deg=1.0),
+    "descent_cancellation": earlier_formulation(observation="descent", max_steps=150, goal_size_mm=0.5,
+                                                goal_rot_deg=1.0, best_effort_norm=1.5, best_effort_mm_per_deg=0.5,
+                                                cancellation_scale=0.3),
 }
 
 
@@ -212,7 +206,7 @@ def test_the_fused_loop_equals_the_plain_loop_for_any_number_of_joints(chain_ins
 def test_the_observation_width_at_five_joints_is_the_papers_and_the_shipped_models():
     inst = Instrument.default()
     for kind, width in (("paper", 13), ("scaled", 16), ("descent", 22)):
-        form = Formulation(observation=kind)
+        form = earlier_formulation(observation=kind)
         assert form.observation_width(inst) == width
         assert step_params(form, inst)[P_OBSERVATION] == {"paper": 0, "scaled": 1, "descent": 2}[kind]
 

@@ -1,5 +1,6 @@
 """The house's rules, read from the code's own imports: layers import only downward, no import circle,
-and the product never imports the training package."""
+the product never imports the training package, and neither the product nor the training command imports the
+experiments (experiments/README.md) or reads a file of theirs."""
 
 from __future__ import annotations
 
@@ -55,6 +56,21 @@ def test_the_product_never_imports_the_training_package() -> None:
     offenders = {m: sorted(n for n in deps if n.split(".")[0] == "training")
                  for m, deps in _graph().items() if m.startswith("service")}
     assert {m: d for m, d in offenders.items() if d} == {}
+
+
+def _strings(path: Path) -> set[str]:
+    """The string constants of the code, docstrings left out (a docstring may cite a study)."""
+    tree = ast.parse(path.read_text())
+    docs = {id(n.value) for n in ast.walk(tree) if isinstance(n, ast.Expr) and isinstance(n.value, ast.Constant)}
+    return {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, str)
+            and id(n) not in docs}
+
+
+def test_neither_the_product_nor_training_imports_or_opens_the_experiments() -> None:
+    modules = {**_modules("service"), **_modules("training"), **_modules("schemas")}
+    importing = sorted(m for m, p in modules.items() if any(n.split(".")[0] == "experiments" for n in _imports(p, m)))
+    opening = sorted(m for m, p in modules.items() if any("experiments" in s for s in _strings(p)))
+    assert (importing, opening) == ([], [])
 
 
 def test_each_layer_imports_only_its_own_layer_and_those_below() -> None:

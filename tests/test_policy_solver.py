@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from service.core.formulation import step_sizes
-from service.core.kernels import P_OBSERVATION
+from service.core.kernels.layout import P_OBSERVATION
 from service.core.kinematics import orientation_error_deg, position_error_mm
 from service.solvers.policy import PolicySolver
 from service.solvers.result import Tolerance, pose_errors
@@ -45,10 +45,10 @@ def test_the_fused_loop_equals_the_plain_loop_on_1000_targets(instrument, fused,
 
 def test_the_kernels_measure_and_observe_as_the_numpy_definitions_do_bit_for_bit(instrument, fused, rng):
     """Stage by stage, on 5,000 random configurations and targets: tip pose, pose error, errors, observation."""
-    from service.core import kernels
-    from service.core.formulation import error_scales, measure, observe
-    from service.core.kernels import errors_of
-    from service.core.loop_kernels import _descent, _newton, _observe
+    from service.core.formulation import error_scales
+    from service.core.kernels import kinematics as kernels
+    from service.core.kernels.loop import _descent, _newton, _observe
+    from service.core.policy_step import measure, observe
     from service.solvers.result import pose_errors
 
     loop = fused.fused
@@ -63,11 +63,11 @@ def test_the_kernels_measure_and_observe_as_the_numpy_definitions_do_bit_for_bit
     kind = int(loop.params[P_OBSERVATION])
     for i in range(len(q)):
         target = np.ascontiguousarray(targets[i])
-        pos, rot = kernels.measure_pose(q[i], target, loop.chain, e, tip, frames)
+        pos, rot = kernels.pose_errors_into(q[i], target, loop.chain, e, tip, frames)
         assert np.array_equal(tip, tips[i])
         assert np.array_equal(e, m.error[i])
         assert (pos, rot) == (m.position_mm[i], m.orientation_deg[i])
-        assert errors_of(q[i], target, loop.chain) == (pos, rot) == pose_errors(instrument, q[i], target)
+        assert kernels.pose_errors(q[i], target, loop.chain) == (pos, rot) == pose_errors(instrument, q[i], target)
         on_goal = pos <= form.goal_size_mm and rot <= form.goal_rot_deg
         desc = np.zeros(2 * instrument.dof + 2)
         if form.observation in ("descent", "newton"):
@@ -130,7 +130,8 @@ def test_polish_takes_a_best_effort_to_the_bounded_optimum_within_the_step_size(
     """Targets past the limits: the polished best effort is never worse than the policy's in the policy's
     own measure (the one it ranks its path by and was trained on), as good as scipy's bounded least
     squares on that measure, and its path keeps the policy's step size."""
-    from service.core.formulation import measure, relative_error, step_sizes
+    from service.core.formulation import step_sizes
+    from service.core.policy_step import measure, relative_error
     from service.solvers.polish import PolishConfig
     from training.best_effort import best_effort_optimum
 

@@ -1,9 +1,10 @@
-"""The README's commands, run as printed against a service started as the README starts it.
+"""The README's commands, and those of the guide's pages in docs/, run as printed against a service started as the
+README starts it.
 
-Every command line of the README's ``sh`` code blocks is either run here, with the exit code and the output
-the README promises (:data:`EXPECTED`), or listed in :data:`SKIPPED` with why (Docker, training for minutes,
-a Zenoh router, the suite itself): an explicit list, reviewed with the README, and a command in neither makes
-the test fail. How they run:
+Every command line of the ``sh`` code blocks of the README and the guide (:data:`tests.pages.GUIDE`) is either
+run here, with the exit code and the output the page promises (:data:`EXPECTED`), or listed in :data:`SKIPPED`
+with why (Docker, training for minutes, a Zenoh router, the suite itself): an explicit list, reviewed with the
+pages, and a command in neither makes the test fail. How they run:
 
 - in a working folder of their own (``recordings/regression``, ``tests`` and the other folders the commands
   name are links to the repository's), with the venv's ``bin`` first on the PATH: what ``. .venv/bin/activate``
@@ -34,6 +35,7 @@ import zenoh
 
 from service.tools.spawn import accepts, client_config, free_port
 from tests import zenoh_examples
+from tests.pages import GUIDE, guide_text
 
 ROOT = Path(__file__).parents[1]
 README = ROOT / "README.md"
@@ -71,7 +73,7 @@ SKIPPED = {
         "training over many structures, about an hour (tests/test_shared.py trains a tiny run and exports it)",
     "endo-ik serve --instrument arm=tests/data/held_out_6.json":
         "a second service in the foreground (tests/test_shared.py serves that description over Zenoh)",
-    "endo-ik train --config paper --out runs": "training, minutes",
+    "endo-ik train --config experiments/configs/paper.json --out runs": "training, minutes",
     "endo-ik train --config shipped --resume": "training, minutes (and an interrupted run to resume)",
     "endo-ik export runs/shipped --out my_policy.onnx": "needs a training run (tests/test_training.py exports one)",
     "docker build -t endo-ik-service .": "Docker or podman: scripts/image_check.py runs the four (make image-check)",
@@ -115,13 +117,14 @@ LINKED = ("tests", "schemas", "scripts", "config", "docs", "service", "training"
 
 
 def readme_commands() -> list[tuple[str, str]]:
-    """``(block tag, command)`` of every line of the README's ``sh`` blocks, comments (``  # …``) cut, lines
-    continued with ``\\`` joined."""
-    out = []
-    for tag, body in re.findall(r"```sh( [\w-]+)?\n(.*?)```", README.read_text(), flags=re.S):
+    """``(block tag, command)`` of every line of the ``sh`` blocks of the README, then of the guide's pages, comments
+    (``  # …``) cut, lines continued with ``\\`` joined; a command a page repeats (the README's replay lines in
+    docs/recordings.md) once, where it first stands."""
+    out: list[tuple[str, str]] = []
+    for tag, body in re.findall(r"```sh( [\w-]+)?\n(.*?)```", guide_text(), flags=re.S):
         for line in body.replace("\\\n", " ").splitlines():
             command = re.split(r"\s{2,}#", line)[0].strip()
-            if command:
+            if command and command not in [c for _, c in out]:
                 out.append((tag.strip(), command))
     return out
 
@@ -314,16 +317,16 @@ def _check_example(command: str, lines: list[str]) -> None:
         assert body["status"] == "reached" and body["id"] == "z-get-1"
 
 
-def test_the_readmes_in_process_python_runs(tmp_path):
-    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+def test_the_guides_in_process_python_runs(tmp_path):
+    blocks = re.findall(r"```python\n(.*?)```", guide_text(), flags=re.S)
     block = next(b for b in blocks if "PolicySolver.load()" in b)
     out = subprocess.run([sys.executable, "-c", block], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("reached ")
 
 
-def test_the_readmes_recalibration_example_is_served_by_the_shipped_model(tmp_path):
-    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+def test_the_guides_recalibration_example_is_served_by_the_shipped_model(tmp_path):
+    blocks = re.findall(r"```python\n(.*?)```", guide_text(), flags=re.S)
     block = next(b for b in blocks if "Instrument.from_file" in b)
     out = subprocess.run([sys.executable, "-c", block], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
@@ -374,6 +377,10 @@ def test_nothing_points_outside_the_repository():
             if path.suffix in (".py", ".md", ".json", ".json5", ".txt", ".mjs", ".toml", ".cfg"):
                 if outside in path.read_text(errors="replace"):
                     found.append(str(path.relative_to(ROOT)))
+    for folder in ("experiments",):
+        for path in (ROOT / folder).rglob("*"):
+            if path.is_file() and path.suffix in (".py", ".md", ".json") and outside in path.read_text():
+                found.append(str(path.relative_to(ROOT)))
     for name in ("README.md", "Makefile", "Dockerfile", "pyproject.toml"):
         if outside in (ROOT / name).read_text():
             found.append(name)
@@ -389,8 +396,19 @@ def test_the_readme_speaks_to_users():
     headings = re.findall(r"^## (.+)$", text, flags=re.M)
     order = [next(i for i, h in enumerate(headings) if h.startswith(name)) for name in
              ("Setup", "The first solve", "Any Zenoh client", "The service", "Recordings", "When something fails",
-              "Deployment", "What the service guarantees")]
+              "Instruments", "Deployment", "What the service guarantees", "Where to read more")]
     assert order == sorted(order), headings
+
+
+def test_the_readme_fits_on_a_few_screens_and_links_every_page_of_the_guide():
+    """What a user needs first, about 2,500 words at most; the rest in docs/ by subject, each page linked, and one
+    "where things are" (docs/architecture.md), not two."""
+    text = README.read_text()
+    assert len(text.split()) <= 2600, len(text.split())
+    assert all(f"(docs/{page.name})" in text for page in GUIDE[1:]), [p.name for p in GUIDE[1:]
+                                                                       if f"(docs/{p.name})" not in text]
+    architecture = (ROOT / "docs" / "architecture.md").read_text()
+    assert "## Where things are" not in text and "## Where things are" in architecture
 
 
 def _table(path: Path) -> dict[str, dict[str, str]]:
@@ -404,10 +422,10 @@ def _table(path: Path) -> dict[str, dict[str, str]]:
     return rows
 
 
-def test_the_figures_the_readme_quotes_are_those_of_docs_results():
+def test_the_figures_the_guide_quotes_are_those_of_docs_results():
     """The prose's figures of the goals and teleoperation are read from the results they come from (they were
     copied by hand and went stale: "94 % … not commanded" where the results said 0.2 % commanded)."""
-    text = " ".join(README.read_text().split())
+    text = " ".join(guide_text().split())
     teleop = _table(ROOT / "docs" / "results" / "teleop" / "teleop.md")
     position = _table(ROOT / "docs" / "results" / "goals" / "eval_position.md")
     priority = _table(ROOT / "docs" / "results" / "goals" / "eval_position_priority.md")

@@ -6,15 +6,8 @@ import time
 
 from mcap.reader import make_reader
 
-from service.edge.recorder import (
-    Recorder,
-    RecorderConfig,
-    copy_records,
-    find_unfinished,
-    is_finished,
-    read_complete_records,
-    repair,
-)
+from service.edge.mcap_files import copy_records, find_unfinished, is_finished, read_complete_records, repair
+from service.edge.recorder import Recorder, RecorderConfig
 
 
 def _count(paths) -> int:

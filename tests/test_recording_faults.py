@@ -29,7 +29,8 @@ import zenoh
 from service.core.kinematics import Instrument
 from service.edge import retention
 from service.edge.config import RecorderConfig, SettingsError
-from service.edge.recorder import Recorder, is_finished, read_complete_records
+from service.edge.mcap_files import is_finished, read_complete_records
+from service.edge.recorder import Recorder
 from service.edge.wire import ENCODING, pack, pose_fields
 from service.tools.replay import ReplayTolerance, replay
 from tests.zenoh_helpers import client, query, start_service, stop_service

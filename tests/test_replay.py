@@ -9,7 +9,7 @@ import pytest
 from mcap.writer import Writer
 
 from service.cli import main
-from service.edge.recorder import read_complete_records
+from service.edge.mcap_files import read_complete_records
 
 ROOT = Path(__file__).parents[1]
 REGRESSION = ROOT / "recordings" / "regression" / "session.mcap"

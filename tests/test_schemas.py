@@ -22,6 +22,7 @@ from mcap.reader import make_reader
 
 from service.edge.foxglove import SCHEMAS as VIEWER_SCHEMAS
 from service.edge.wire import SCHEMA_NAMES
+from tests.pages import guide_text
 
 ROOT = Path(__file__).parents[1]
 AJV = ROOT / "scripts" / "ajv"
@@ -120,8 +121,8 @@ def test_every_recorded_message_and_every_readme_example_validates_in_strict_mod
                      "record_dropped", *VIEWER_SCHEMAS}, kinds
     # a refused joint state's record carries its bytes as hex: described, and valid
     assert any(name == "record_rejected" and body["payload"] for name, body in messages)
-    readme = (ROOT / "README.md").read_text()
-    messages += [(name, json.loads(block)) for name, block in re.findall(r"```json (\w+)\n(.*?)```", readme, re.S)]
+    messages += [(name, json.loads(block)) for name, block in re.findall(r"```json (\w+)\n(.*?)```", guide_text(),
+                                                                        re.S)]
     schemas = tmp_path / "schemas"
     shutil.copytree(ROOT / "schemas", schemas, ignore=shutil.ignore_patterns("__*"))
     for name, body in VIEWER_SCHEMAS.items():  # the viewer channels' schemas, as the recordings hold them

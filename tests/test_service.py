@@ -13,9 +13,9 @@ import zenoh
 from mcap.reader import make_reader
 
 from service.core.kinematics import Instrument, orientation_error_deg, position_error_mm
-from service.edge.recorder import is_finished, read_complete_records
+from service.edge.mcap_files import is_finished, read_complete_records
 from service.edge.wire import check_schema, pack, pose_fields
-from service.edge.wire_examples import BAD
+from tests.wire_examples import BAD
 from tests.zenoh_helpers import client, client_config, query, start_service, stop_service
 
 INST = Instrument.default()

@@ -13,13 +13,14 @@ import torch
 
 from service.core.description import load_description
 from service.core.family import FamilyError, InstrumentFamily, StructureFamily, family_from_json
-from service.core.formulation import measure, observe, restart_starts
-from service.core.kernels import JOINT_FEATURES, JOINT_GLOBALS, NEWTON_CLIP, NEWTON_MM_PER_RAD
+from service.core.kernels.layout import JOINT_FEATURES, JOINT_GLOBALS, NEWTON_CLIP, NEWTON_MM_PER_RAD
 from service.core.kinematics import Instrument
+from service.core.policy_step import measure, observe
 from service.edge.wire import pack, pose_fields
 from service.solvers.gauss_newton import GaussNewtonConfig, GaussNewtonSolver
 from service.solvers.onnx_policy import ModelMismatchError, OnnxPolicy, model_for, model_info, shipped_model_path
 from service.solvers.policy import PolicySolver
+from service.solvers.restarts import restart_starts
 from service.solvers.result import Tolerance
 from tests.zenoh_helpers import client, query, start_service, stop_service
 from training.config import load_config
@@ -201,7 +202,7 @@ def test_restarts_reach_what_one_start_misses_with_a_bounded_path_from_the_reque
 
 
 def test_held_out_chains_are_reached_zero_shot_inside_the_limits():
-    """A sample of the held-out evaluation (scripts/shared_eval.py has the full one): chains of 4, 5 and 6 joints
+    """A sample of the held-out evaluation (experiments/shared_eval.py has the full one): chains of 4, 5 and 6 joints
     drawn from a seed the training pool does not use, 100 targets each from random starts, as served."""
     rng = np.random.default_rng(1000)
     for n in (4, 5, 6):
@@ -285,8 +286,8 @@ def test_the_polish_ends_where_a_redundant_chains_normal_equations_are_singular(
     chains)."""
     from scipy.spatial.transform import Rotation
 
-    from service.core.kernels import chain_array
-    from service.core.polish_kernel import polish
+    from service.core.kernels.layout import chain_array
+    from service.core.kernels.polish import polish
 
     rng = np.random.default_rng(5)
     inst = Instrument(random_structure(rng, 7))

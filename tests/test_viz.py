@@ -113,7 +113,7 @@ def test_the_export_writes_each_schema_once_and_only_those_its_channels_use(tmp_
     # a recording with no result to draw: no viewer message, so no viewer schema
     from mcap.writer import Writer
 
-    from service.edge.recorder import copy_records, read_complete_records
+    from service.edge.mcap_files import copy_records, read_complete_records
 
     bare = tmp_path / "requests_only.mcap"
     with bare.open("wb") as f:

@@ -22,7 +22,8 @@ from service.edge.wire import (
     pack,
     schema,
 )
-from service.edge.wire_examples import BAD, valid
+from tests.pages import guide_text
+from tests.wire_examples import BAD, valid
 
 ROOT = Path(__file__).parents[1]
 
@@ -41,8 +42,8 @@ def test_every_schema_is_valid_and_its_examples_validate(name):
         check_schema(name, example)
 
 
-def test_the_readmes_example_messages_validate():
-    text = (ROOT / "README.md").read_text()
+def test_the_guides_example_messages_validate():
+    text = guide_text()
     # Fenced blocks tagged with their schema: ```json target_pose
     blocks = re.findall(r"```json (\w+)\n(.*?)```", text, flags=re.S)
     for name, block in blocks:

@@ -2,7 +2,7 @@
 
 For a target past the joint limits, the policy is rewarded for approaching the lowest
 tolerance-relative error ``ρ* = min_q relative_error(q)`` over q inside the limits
-(:func:`service.core.formulation.relative_error`, the measure the solver ranks its best effort by), found
+(:func:`service.core.policy_step.relative_error`, the measure the solver ranks its best effort by), found
 here by bounded nonlinear least squares. The policy never observes ``ρ*``: it only shapes the reward,
 so that a best effort close to the constrained optimum is worth as much as a reach (without it, the
 log-error reward gives almost nothing for the last 10 % of a best effort).
@@ -23,7 +23,7 @@ def best_effort_optimum(
     instrument: Instrument, target2base: Array, starts: Array, formulation: Formulation,
     goal_size_mm: float, goal_rot_deg: float,
 ) -> tuple[Array, float]:
-    """The configuration inside the limits with the lowest :func:`~service.core.formulation.relative_error`
+    """The configuration inside the limits with the lowest :func:`~service.core.policy_step.relative_error`
     (the best of the local optima reached from ``starts``) and that error.
 
     The residual is the scaled 6-vector error with each half multiplied by its norm to the power
@@ -58,6 +58,6 @@ def best_relative_error(
     instrument: Instrument, target2base: Array, starts: Array, formulation: Formulation,
     goal_size_mm: float, goal_rot_deg: float,
 ) -> float:
-    """Lowest :func:`~service.core.formulation.relative_error` over q inside the limits
+    """Lowest :func:`~service.core.policy_step.relative_error` over q inside the limits
     (see :func:`best_effort_optimum`)."""
     return best_effort_optimum(instrument, target2base, starts, formulation, goal_size_mm, goal_rot_deg)[1]

@@ -1,14 +1,15 @@
 """Training configuration: every parameter in one place, loaded from a JSON file.
 
-Seven presets ship in ``training/configs/``: ``paper.json`` (section II.C.8 taken literally),
-``shipped.json`` (the shipped pose model, ``policy.onnx``: the ``newton`` observation, the residual Newton step
-without the gain action, its correction paid for, policy steps of 0.5 rad / 10 mm commanded as bounded moves;
-5 steps median), ``descent.json`` (``policy_descent.onnx``, the pose model shipped before it, and ``snake6.onnx``:
-the ``descent`` observation, steps of 0.05 rad / 1 mm), ``position.json`` (the shipped position model:
-``descent`` with the position goal and the displacement cost), ``fast.json`` and ``fast_residual.json`` (the
-speed levers measured on the way to ``shipped``, no shipped model; docs/performance.md), ``shared.json`` (the model
-shared across joints, ``policy_shared.onnx``: the ``joints`` observation over random chains of 3–8 joints and
-Table I's family, the per-joint network, the Newton action's active set, restarts; ``training/shared.py``).
+Four presets ship in ``training/configs/``, one for each kind of shipped model: ``shipped.json`` (the shipped
+pose model, ``policy.onnx``: the ``newton`` observation, the residual Newton step without the gain action, its
+correction paid for, policy steps of 0.5 rad / 10 mm commanded as bounded moves; 5 steps median),
+``descent.json`` (``snake6.onnx``: the ``descent`` observation, steps of 0.05 rad / 1 mm), ``position.json``
+(the shipped position model: ``descent`` with the position goal and the displacement cost) and ``shared.json``
+(the model shared across joints, ``policy_shared.onnx``: the ``joints`` observation over random chains of 3–8
+joints and Table I's family, the per-joint network, the Newton action's active set, restarts;
+``training/shared.py``). The paper's formulation taken literally (section II.C.8) and the speed levers measured
+on the way to ``shipped`` are studies, not products: their presets are in ``experiments/configs/``
+(experiments/README.md), loaded by path like any file of the user's.
 A file names only what it changes from the defaults below; unknown keys are refused.
 """
 
@@ -21,7 +22,7 @@ from typing import Any
 
 from service.core.description import InstrumentDescription, load_description, parse_description
 from service.core.family import InstrumentFamily, Spread
-from service.core.formulation import Formulation
+from service.core.formulation import ABSENT_MEANS, Formulation
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 
@@ -222,6 +223,15 @@ def config_from_dict(raw: dict[str, Any]) -> TrainConfig:
     """A :class:`TrainConfig` from its JSON form (only what differs from the defaults need be given)."""
     cfg: TrainConfig = _build(TrainConfig, raw, "config")
     return cfg
+
+
+def written_config(raw: dict[str, Any]) -> TrainConfig:
+    """The :class:`TrainConfig` a model file records (``endo_ik.train_config``): written whole when it was made, so
+    a formulation field it lacks did not exist then and means what :data:`~service.core.formulation.ABSENT_MEANS`
+    says (a preset, by contrast, names what it changes from today's defaults: :func:`config_from_dict`)."""
+    raw = dict(raw)
+    raw["formulation"] = {**ABSENT_MEANS, **raw.get("formulation", {})}
+    return config_from_dict(raw)
 
 
 def with_overrides(config: TrainConfig, assignments: list[str]) -> TrainConfig:

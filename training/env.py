@@ -13,20 +13,20 @@ on :mod:`service.core.formulation` (the observation and step the service uses).
   ``targets.unreachable_fraction`` ``q_t`` is first scaled by a factor uniform in
   ``[1, targets.unreachable_scale_max]`` (mostly unreachable: the policy learns a best effort).
 - *Reset*: new target; q uniform inside the limits.
-- *Action*: ``a ∈ [-1, 1]⁵``; ``q ← clamp(q + a·ε·s)`` (:func:`service.core.formulation.step`).
-- *Observation*: :func:`service.core.formulation.observe` (13 floats ``paper``, 16 ``scaled``, 22 ``descent``).
+- *Action*: ``a ∈ [-1, 1]⁵``; ``q ← clamp(q + a·ε·s)`` (:func:`service.core.policy_step.step`).
+- *Observation*: :func:`service.core.policy_step.observe` (13 floats ``paper``, 16 ``scaled``, 22 ``descent``).
 - *Reward*: ``progress_weight·(log ρ_prev − log ρ) + reach_bonus·[reached] − (position_cost_weight·e_p
   + rot_cost_factor·e_r + time_cost + angle_cost·Σq_rot² + moving_cost_factor·‖Δq‖ + displacement_cost·Δd
   + correction_cost·mean(clip(a, -1, 1)²))`` (``d`` the range-scaled distance from the episode's start: over an
   episode the term sums to the final displacement, what a position goal keeps least; ``a`` the policy's own joint
   action, with ``newton_residual`` its correction to the Newton action: leaving that alone pays) with
   ``e_p`` in mm, ``e_r`` in degrees, ``ρ = max(relative_error − ρ*, progress_floor)`` (the tolerance-relative
-  error of :func:`service.core.formulation.relative_error`, ``hypot(e_p/goal_size, e_r/goal_rot)`` by default)
+  error of :func:`service.core.policy_step.relative_error`, ``hypot(e_p/goal_size, e_r/goal_rot)`` by default)
   where ``ρ*`` is 0, or with ``best_effort_reference`` and a target past the limits the lowest
   achievable value (:mod:`training.best_effort`; the policy does not observe it).
   Each term is in ``info["reward_terms"]``.
 - *Goal*: the formulation's (``pose``, or ``position``: the orientation error is not measured at all,
-  :func:`service.core.formulation.measure`; the target's orientation is then irrelevant).
+  :func:`service.core.policy_step.measure`; the target's orientation is then irrelevant).
 - *Episode end*: terminated when on goal (both errors within the current tolerance) for
   ``on_goal_num`` consecutive steps; truncated after ``max_steps`` steps.
 """
@@ -41,10 +41,10 @@ import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from service.core.family import InstrumentFamily
-from service.core.formulation import Measurement, measure, observe, relative_error, step, update_on_goal
 from service.core.goals import joint_motion
 from service.core.instrument_batch import InstrumentBatch
 from service.core.kinematics import Array, Instrument
+from service.core.policy_step import Measurement, measure, observe, relative_error, step, update_on_goal
 from training.best_effort import best_relative_error
 from training.config import TrainConfig
 

@@ -2,7 +2,7 @@
 
 The graph is ``obs (N, D) float32 -> action (N, 5) float32``: the policy network's mean action, the
 three layers alone. Every user of it clips it to [-1, 1], as stable-baselines3 clips it in ``predict``:
-the step (:func:`service.core.formulation.step`, the env's and the service's loop) clips every action and
+the step (:func:`service.core.policy_step.step`, the env's and the service's loop) clips every action and
 takes a non-finite one as 0, so the graph carries neither SB3's flatten of a flat observation nor a
 ``Clip`` (two of seven nodes: ~0.3–0.6 µs of a ~2.6 µs run of the actor, measured through the C API). The
 observation is scaled by construction (:mod:`service.core.formulation`), so no normalization layer exists
@@ -88,7 +88,7 @@ def joint_count_parity(actor: torch.nn.Module, onnx_bytes: bytes, config: TrainC
     n = max(1, total // len(config.structures.joint_counts))
     import onnxruntime as ort
 
-    from service.core.formulation import measure, observe
+    from service.core.policy_step import measure, observe
 
     session = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
     name = session.get_inputs()[0].name

@@ -5,11 +5,11 @@
 joint's block goes through the same layers (a per-joint MLP that also sees the shared floats); with ``pool`` (the
 ``joints`` network) the joints' codes are pooled (their mean over the joints present) and each joint's action is
 read from its own code and the pool, without it (``joints_local``, the shipped model's: the pool measured no
-better, docs/results/shared_model/designs.md) from its own code alone. Nothing in it depends on a joint's index or
-on the number of joints: the exported graph (:class:`ServingGraph`) takes ``(1, JOINT_GLOBALS + J·JOINT_FEATURES)``
-for any ``J`` (a dynamic axis) and returns ``(1, J)``. The action is a
+better, experiments/results/shared_model/designs.md) from its own code alone. Nothing in it depends on a joint's
+index or on the number of joints: the exported graph (:class:`ServingGraph`) takes
+``(1, JOINT_GLOBALS + J·JOINT_FEATURES)`` for any ``J`` (a dynamic axis) and returns ``(1, J)``. The action is a
 correction to each joint's Newton action (``newton_residual``), and the last layer starts at zero: before any
-training the model is the Newton loop (``scripts/structure_floor.py``'s floor).
+training the model is the Newton loop (``experiments/structure_floor.py``'s floor).
 
 **The environment** (:class:`StructureVecEnv`) holds ``groups`` groups of ``envs_per_group`` environments. A group
 holds one structure at a time (its rows the family around it, :class:`service.core.family.InstrumentFamily`), drawn
@@ -32,7 +32,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from service.core.description import InstrumentDescription
-from service.core.kernels import JOINT_FEATURES, JOINT_GLOBALS
+from service.core.kernels.layout import JOINT_FEATURES, JOINT_GLOBALS
 from service.core.kinematics import Instrument
 from training.config import TrainConfig
 from training.env import REWARD_TERMS, EnvBatch, info_of
@@ -52,7 +52,7 @@ class JointsNetwork(torch.nn.Module):
     ``h_j = tanh(W₂ tanh(W₁x_j + U₁g + b₁) + b₂)`` per joint (``x_j`` its block, ``g`` the shared floats),
     ``c = mean_j h_j`` over the joints present, ``a_j = w·tanh(W₃h_j + U₃c + b₃)``, 0 for an absent joint.
     ``pool=False``: no ``c`` (``a_j = w·tanh(W₃h_j + b₃)``), each joint's action from its own block and the shared
-    floats alone (the design measured against it, docs/results/shared_model).
+    floats alone (the design measured against it, experiments/results/shared_model).
     """
 
     def __init__(self, width: int = 64, pool: bool = True) -> None:
@@ -89,7 +89,7 @@ class ServingGraph(torch.nn.Module):
     whose joints are all present (the service's loop: a chain of ``J`` joints, nothing padded), written as matrix
     products over the joints, ``(J, F)``, so that onnxruntime fuses each layer with its bias and activation: 10
     nodes pooled and 8 without the pool, where the batched form takes 19 (each node of a graph this small costs about
-    as much as its arithmetic; docs/results/shared_model). :class:`service.solvers.onnx_policy.OnnxPolicy` runs a
+    as much as its arithmetic; experiments/results/shared_model). :class:`service.solvers.onnx_policy.OnnxPolicy` runs a
     batch through it row by row."""
 
     def __init__(self, network: JointsNetwork) -> None:

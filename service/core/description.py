@@ -14,9 +14,10 @@ import math
 from dataclasses import asdict, dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-JointType = Literal["prismatic", "revolute", "rolling"]
+from service.core.types import JointType
+
 JOINT_TYPES: tuple[str, ...] = ("prismatic", "revolute", "rolling")
 DEFAULT_DESCRIPTION = "instrument.json"
 MAX_JOINTS = 8  # the kernels take any count; the schema and the families are stated up to this

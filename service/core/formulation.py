@@ -1,8 +1,9 @@
-"""The observation and the action step: one definition, used by the training env and the service.
-
-Everything here is batched over a leading dimension ``N`` and pure numpy. A model file carries the
-:class:`Formulation` it was trained with (ONNX metadata), and the service rebuilds it from there,
-so a policy is always served with the observation and step it learned.
+"""The formulation: what the policy observes and how its action steps, as a configuration with its checks, and
+how the compiled kernels take it (:func:`step_params`, :func:`tolerance_array`, by the names of
+:mod:`service.core.kernels.layout`). The observation and the step themselves, in numpy, are
+:mod:`service.core.policy_step`; compiled, :mod:`service.core.kernels.loop`: one definition of each, the training
+env's and the service's. A model file carries the :class:`Formulation` it was trained with (ONNX metadata), and
+the service rebuilds it from there, so a policy is always served with the observation and step it learned.
 
 Four observation layouts exist, shown for the 5-joint instrument (with ``J`` joints, ``q`` takes ``J``
 entries and everything after it moves along; the descent direction takes ``J``: :meth:`Formulation.observation_width`):
@@ -38,7 +39,7 @@ entries and everything after it moves along; the descent direction takes ``J``: 
     ====== ================================================ =====================
     0-15   as ``scaled``
     16-20  unit direction, in action space, of steepest     [-1, 1]
-           descent of ``ρ`` (:func:`relative_error`, at the
+           descent of ``ρ`` (:func:`~service.core.policy_step.relative_error`, at the
            tolerance shown): ``-∇ρ`` through the Jacobian
            (linearized error), times the step sizes, a
            joint at a limit that it would push out held
@@ -47,8 +48,9 @@ entries and everything after it moves along; the descent direction takes ``J``: 
     ====== ================================================ =====================
 
     Both the service's compiled loop and the numpy path take these six from one kernel,
-    :func:`descent_features` (over :mod:`service.core.kernels`); a best effort is a stationary point of ``ρ``
-    inside the limits, and this is the observation that says how far from one the policy is.
+    :func:`~service.core.policy_step.descent_features` (over :mod:`service.core.kernels.loop`); a best effort is a
+    stationary point of ``ρ`` inside the limits, and this is the observation that says how far from one the
+    policy is.
 
 ``newton`` (27 floats: ``descent``, then the Newton action; the fast preset's)
     ====== ================================================ =====================
@@ -106,8 +108,8 @@ interpolated moves within them (:func:`command_steps`, the fast preset's 0.5 rad
 With ``gain_action`` the action has one more component ``a_g`` and ``g = gain_min^((1 − a_g)/2)`` (from
 ``gain_min`` at ``a_g = −1`` to 1 at ``a_g = 1``): the policy may slow down where the error cannot shrink
 (an unreachable target's best effort); otherwise ``g = 1``. With ``cancellation_scale`` ``σ₀``, ``s`` is
-also multiplied by ``min(1, σ / σ₀)``, ``σ`` the :func:`cancellation` of the descent: where the position
-and the orientation error ask for opposite moves (near a best effort's optimum) the step shrinks with
+also multiplied by ``min(1, σ / σ₀)``, ``σ`` the :func:`~service.core.policy_step.cancellation` of the descent:
+where the position and the orientation error ask for opposite moves (near a best effort's optimum) the step shrinks with
 what is left of their sum, so that the policy settles there instead of circling it.
 """
 
@@ -115,14 +117,13 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
-from service.core import libm
 from service.core.goals import Goal
-from service.core.instrument_batch import InstrumentBatch, kernel_chains
-from service.core.kernels import (
+from service.core.instrument_batch import InstrumentBatch
+from service.core.kernels.layout import (
     JOINT_FEATURES,
     JOINT_GLOBALS,
     NEWTON_DAMPING,
@@ -156,12 +157,10 @@ from service.core.kernels import (
     T_SHOWN_SCALE_MM,
     T_SIZE,
 )
-from service.core.kinematics import Array, Instrument, pose_error
-from service.core.loop_kernels import descent_batch, joints_observation_batch
+from service.core.kinematics import Instrument
+from service.core.types import Array, ObservationKind, PolicyGoal
 
 FORMULATION_VERSION = "endo-ik-formulation/1"
-ObservationKind = Literal["paper", "scaled", "descent", "newton", "joints"]
-PolicyGoal = Literal["pose", "position"]  # what a policy is trained to meet (Formulation.goal)
 POLICY_GOALS: tuple[PolicyGoal, ...] = ("pose", "position")
 # the request goals each serves: position priority is the position policy, then the orientation at that position
 SERVED_GOALS: dict[str, tuple[Goal, ...]] = {"pose": ("pose",), "position": ("position", "position_priority")}
@@ -180,14 +179,19 @@ def _observation_width(kind: str, dof: int) -> int:
 OBSERVATION_KINDS = ("paper", "scaled", "descent", "newton", "joints")
 OBSERVATION_CODE = {"paper": OBS_PAPER, "scaled": OBS_SCALED, "descent": OBS_DESCENT,
                     "newton": OBS_NEWTON, "joints": OBS_JOINTS}  # the kernels' kind
-_LOG_FLOOR = 1e-9  # below any error the float64 kinematics resolves, keeps log10 finite
 
 
 @dataclass(frozen=True)
 class Formulation:
     """How the policy sees the instrument and moves it. Lengths mm, angles as labelled.
 
-    :param observation: ``paper`` (13 raw floats), ``scaled`` (16) or ``descent`` (22), see the module docstring.
+    ``Formulation()`` is the shipped pose model's (``policy.onnx``, ``training/configs/shipped.json``): the ``newton``
+    observation, the residual Newton step, policy steps of 0.5 rad / 10 mm commanded as 0.05 rad / 1 mm moves, the
+    stall stop; a preset or a model file names every field it changes (a file written before a field existed:
+    :data:`ABSENT_MEANS`).
+
+    :param observation: ``paper`` (13 raw floats), ``scaled`` (16), ``descent`` (22), ``newton`` (27) or ``joints``
+        (``12 + 14·J``), widths at ``J = 5``; see the module docstring.
     :param step_size_rad: largest step of a rotational (rolling, revolute) joint per policy step, rad.
     :param trans_step_size_mm: largest step of the prismatic joint per policy step, mm.
     :param adaptive_step: scale the step down in proportion to the remaining error.
@@ -199,13 +203,15 @@ class Formulation:
     :param max_steps: step budget of one solve (Max_Steps_Agent).
     :param gain_action: one more action component scales the whole step down to ``gain_min``.
     :param gain_min: the smallest step multiplier the gain action can choose.
-    :param best_effort_norm: exponent ``k`` of the tolerance-relative error (:func:`relative_error`), the
+    :param best_effort_norm: exponent ``k`` of the tolerance-relative error
+        (:func:`~service.core.policy_step.relative_error`), the
         measure a best effort minimizes: 2 is the Euclidean combination of the two errors; below 2 the
         answer may trade more of one error for less of the other.
     :param best_effort_mm_per_deg: mm of position error that weigh as much as 1° of orientation error in
         that measure; ``None``: the tolerance's own ratio ``goal_size_mm / goal_rot_deg``.
     :param cancellation_scale: ``σ₀``: with it, the step is also scaled by ``min(1, σ / σ₀)``, ``σ`` the
-        descent's cancellation (:func:`cancellation`): 1 where moving lowers both errors together, 0 at
+        descent's cancellation (:func:`~service.core.policy_step.cancellation`): 1 where moving lowers both errors
+        together, 0 at
         a best effort's trade-off, where the position and the orientation error pull apart. Needs the
         ``descent`` observation and ``best_effort_mm_per_deg``.
     :param command_step_rad: the largest move of a rotational joint between two commanded path points, rad:
@@ -219,42 +225,44 @@ class Formulation:
         ``max_steps`` (what the policy learns is unchanged; the stop saves the steps of a best effort that
         would not have improved).
     :param restarts: a pose solve that ends as a best effort runs the loop again from up to this many other starts
-        (fixed for the instrument, :func:`restart_starts`), and answers with the first that reaches, or else the
+        (fixed for the instrument, :func:`~service.solvers.restarts.restart_starts`), and answers with the first that
+        reaches, or else the
         best of all, its path a bounded move from the request's start to that attempt's start, then the attempt
         (0: none). The solvers' loops only, like ``stall_steps``: a local solver's answer from a start in another
-        basin of a chain with many solutions (measured in docs/results/shared_model).
+        basin of a chain with many solutions (measured in experiments/results/shared_model).
     :param newton_active_set: the Newton action leaves out a joint at a limit that the error pushes outward (its
         action 0, the others solved without it): on chains whose joints often sit at a limit, the free joints
         then take a step that the clamp does not undo (the shared model's; measured in
-        docs/results/structures).
+        experiments/results/structures).
     :param newton_damping: the Newton action's damping ``λ`` (mm), ``None``: ``NEWTON_DAMPING`` (1e-3, the
         shipped pose model's).
     :param goal: what the policy is trained to meet: ``pose`` (position and orientation) or ``position``
         (the position alone: the orientation error is not measured, so neither the observation, the step
-        scale, the reach check nor the best-effort pick sees it; :func:`measure`). A ``position`` model
+        scale, the reach check nor the best-effort pick sees it; :func:`~service.core.policy_step.measure`). A
+        ``position`` model
         serves the position goal and, with the orientation finish, position priority (:data:`SERVED_GOALS`).
     """
 
-    observation: ObservationKind = "scaled"
-    step_size_rad: float = 0.05
-    trans_step_size_mm: float = 1.0
+    observation: ObservationKind = "newton"
+    step_size_rad: float = 0.5
+    trans_step_size_mm: float = 10.0
     adaptive_step: bool = True
-    step_scale_position_mm: float = 2.0
-    step_scale_orientation_deg: float = 4.0
-    goal_size_mm: float = 0.01
+    step_scale_position_mm: float = 5.0
+    step_scale_orientation_deg: float = 10.0
+    goal_size_mm: float = 0.002
     goal_rot_deg: float = 0.01
-    on_goal_num: int = 5
+    on_goal_num: int = 1
     max_steps: int = 300
     gain_action: bool = False
     gain_min: float = 0.01
-    best_effort_norm: float = 2.0
-    best_effort_mm_per_deg: float | None = None
+    best_effort_norm: float = 1.5
+    best_effort_mm_per_deg: float | None = 0.2
     cancellation_scale: float | None = None
     goal: PolicyGoal = "pose"
-    command_step_rad: float | None = None
-    command_trans_step_mm: float | None = None
-    newton_residual: bool = False
-    stall_steps: int = 0
+    command_step_rad: float | None = 0.05
+    command_trans_step_mm: float | None = 1.0
+    newton_residual: bool = True
+    stall_steps: int = 10
     newton_active_set: bool = False
     newton_damping: float | None = None
     restarts: int = 0
@@ -312,12 +320,9 @@ class Formulation:
         return replace(self, goal_size_mm=goal_size_mm, goal_rot_deg=goal_rot_deg)
 
     def to_json(self) -> str:
-        fields_ = asdict(self)
-        # at their defaults, left out: a model's formulation reads as it did before they existed
-        for name in ("goal", "newton_active_set", "newton_damping", "restarts"):
-            if fields_[name] == getattr(Formulation, name):
-                del fields_[name]
-        return json.dumps({"version": FORMULATION_VERSION, **fields_}, sort_keys=True)
+        """Every field, named: what a model file or a recording says of its formulation does not depend on
+        this module's defaults (:data:`ABSENT_MEANS` reads those written before)."""
+        return json.dumps({"version": FORMULATION_VERSION, **asdict(self)}, sort_keys=True)
 
     @property
     def goals(self) -> tuple[Goal, ...]:
@@ -334,7 +339,21 @@ class Formulation:
         unknown = set(raw) - known
         if unknown:
             raise ValueError(f"formulation: unknown fields {sorted(unknown)}")
-        return cls(**raw)
+        return cls(**{**ABSENT_MEANS, **raw})
+
+
+# What a field missing from a written formulation meant: a model file or recording written before the field
+# existed, or (``goal``, ``newton_active_set``, ``newton_damping``, ``restarts``) by a writer that left fields at
+# the then defaults out. The defaults of the dataclass are the shipped formulation (``policy.onnx``'s); these are
+# the values a file written under the earlier defaults (the paper's step, the ``scaled`` observation) relied on.
+ABSENT_MEANS: dict[str, Any] = {
+    "observation": "scaled", "step_size_rad": 0.05, "trans_step_size_mm": 1.0, "adaptive_step": True,
+    "step_scale_position_mm": 2.0, "step_scale_orientation_deg": 4.0, "goal_size_mm": 0.01, "goal_rot_deg": 0.01,
+    "on_goal_num": 5, "max_steps": 300, "gain_action": False, "gain_min": 0.01, "best_effort_norm": 2.0,
+    "best_effort_mm_per_deg": None, "cancellation_scale": None, "goal": "pose", "command_step_rad": None,
+    "command_trans_step_mm": None, "newton_residual": False, "stall_steps": 0, "newton_active_set": False,
+    "newton_damping": None, "restarts": 0,
+}
 
 
 def step_sizes(formulation: Formulation, instrument: Kinematics) -> Array:
@@ -343,16 +362,6 @@ def step_sizes(formulation: Formulation, instrument: Kinematics) -> Array:
         formulation.trans_step_size_mm if kind == "prismatic" else formulation.step_size_rad
         for kind in instrument.joint_types
     ])
-
-
-RESTART_SEED = 0  # the restarts' starts: the same for every request (a solve is a function of its request)
-
-
-def restart_starts(instrument: Instrument, count: int) -> Array:
-    """The starts a best effort's ``count`` restarts run from, ``(count, J)`` (``formulation.restarts``, or the
-    Gauss-Newton peer's ``pose_restarts``): uniform inside the limits, drawn from ``RESTART_SEED``, the same for
-    every request to the instrument."""
-    return instrument.random_q(np.random.default_rng(RESTART_SEED), count)
 
 
 def command_steps(formulation: Formulation, instrument: Kinematics) -> Array:
@@ -366,14 +375,14 @@ def command_steps(formulation: Formulation, instrument: Kinematics) -> Array:
 
 def path_bounds(formulation: Formulation, instrument: Kinematics) -> Array:
     """The command bounds (:func:`command_steps`) where a policy step may move a joint farther than them (its
-    path then needs the points between: :func:`service.core.loop_kernels.commanded`), else an empty array."""
+    path then needs the points between: :func:`service.core.kernels.loop.commanded`), else an empty array."""
     bounds = command_steps(formulation, instrument)
     return bounds if np.any(bounds < step_sizes(formulation, instrument)) else np.empty(0)
 
 
 def step_params(formulation: Formulation, instrument: Kinematics) -> Array:
     """The formulation's step and observation for the compiled kernels, ``(P_STEP + J,)`` float64, laid out
-    by :mod:`service.core.kernels`' ``P_*`` indices (the step sizes of :func:`step_sizes` last)."""
+    by :mod:`service.core.kernels.kinematics`' ``P_*`` indices (the step sizes of :func:`step_sizes` last)."""
     f = formulation
     params = np.empty(P_STEP + instrument.dof)
     params[P_SCALE_MM], params[P_SCALE_DEG] = f.step_scale_position_mm, f.step_scale_orientation_deg
@@ -392,7 +401,7 @@ def step_params(formulation: Formulation, instrument: Kinematics) -> Array:
 
 def tolerance_array(formulation: Formulation, position_mm: float, orientation_deg: float) -> Array:
     """One request's tolerances for the policy loops, ``(T_SIZE,)`` float64, laid out by
-    :mod:`service.core.kernels`' ``T_*`` indices: the reach tolerance (mm, deg) decides when the loop
+    :mod:`service.core.kernels.kinematics`' ``T_*`` indices: the reach tolerance (mm, deg) decides when the loop
     stops and whether it reached; the policy is always shown the formulation's own (it finished training
     there); each with the scales of :func:`error_scales` (the best effort is ranked at the first)."""
     s_p, s_r = error_scales(formulation, position_mm, orientation_deg)
@@ -405,150 +414,10 @@ def tolerance_array(formulation: Formulation, position_mm: float, orientation_de
     return tols
 
 
-def descent_features(instrument: Kinematics, formulation: Formulation, q: Array, error: Array, s_p: Array,
-                     s_r: Array) -> Array:
-    """The ``descent`` observation's last ``J + 1`` floats, then the cancellation σ, ``(N, J + 2)`` (then, for a
-    ``newton`` observation, its ``J`` Newton floats: ``(N, 2·J + 2)``), for ``q``
-    ``(N, J)`` and its pose error ``(N, 6)``, with the error scales ``s_p``, ``s_r`` ``(N,)`` (mm, deg;
-    :func:`error_scales`)."""
-    return descent_batch(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(error, dtype=np.float64),
-                         kernel_chains(instrument), step_params(formulation, instrument),
-                         np.ascontiguousarray(s_p, dtype=np.float64), np.ascontiguousarray(s_r, dtype=np.float64))
-
-
-@dataclass(frozen=True)
-class Measurement:
-    """The pose error of a batch of configurations, what both the observation and the step need.
-
-    :param error: ``(N, 6)``: position error mm (3), then rotation vector rad (3), base frame.
-    :param position_mm: ``(N,)`` position error norm, mm.
-    :param orientation_deg: ``(N,)`` orientation error angle, degrees.
-    """
-
-    error: Array
-    position_mm: Array
-    orientation_deg: Array
-
-    def on_goal(self, goal_size_mm: Array | float, goal_rot_deg: Array | float) -> np.ndarray:
-        """Within both tolerances now, ``(N,)`` bool."""
-        return (self.position_mm <= goal_size_mm) & (self.orientation_deg <= goal_rot_deg)
-
-
-def measure(instrument: Kinematics, q: Array, target2base: Array, goal: PolicyGoal = "pose") -> Measurement:
-    """Pose errors of ``q`` ``(N, J)`` against ``target2base`` ``(N, 4, 4)`` (or one ``(4, 4)`` for all), as
-    the policy of ``goal`` sees them: for ``position`` the orientation rows are 0 (not measured)."""
-    error = pose_error(instrument.fk_batch(q), target2base)
-    if goal == "position":
-        error[:, 3:] = 0.0
-    return Measurement(error, np.linalg.norm(error[:, :3], axis=1), np.degrees(np.linalg.norm(error[:, 3:], axis=1)))
-
-
-def observe(
-    formulation: Formulation, instrument: Kinematics, q: Array, m: Measurement,
-    goal_size_mm: Array | float | None = None, goal_rot_deg: Array | float | None = None,
-) -> Array:
-    """The policy's observation ``(N, observation_width)`` as float32 (see the module docstring).
-
-    ``goal_size_mm``/``goal_rot_deg`` override the formulation's tolerance (the curriculum's current
-    level during training, per environment); the service uses the formulation's own.
-    """
-    tol_p = np.broadcast_to(formulation.goal_size_mm if goal_size_mm is None else goal_size_mm, q.shape[:1])
-    tol_r = np.broadcast_to(formulation.goal_rot_deg if goal_rot_deg is None else goal_rot_deg, q.shape[:1])
-    on_goal = m.on_goal(tol_p, tol_r).astype(np.float64)
-    if formulation.observation == "paper":
-        obs = np.concatenate([q, m.error[:, :3], m.position_mm[:, None], m.error[:, 3:], on_goal[:, None]], axis=1)
-        return obs.astype(np.float32)
-    if formulation.observation == "joints":  # the loop's own kernel, row by row
-        s_p, s_r = error_scales(formulation, tol_p, tol_r)
-        n = q.shape[0]
-        return joints_observation_batch(
-            np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(m.error, dtype=np.float64),
-            np.ascontiguousarray(m.position_mm, dtype=np.float64),
-            np.ascontiguousarray(m.orientation_deg, dtype=np.float64), np.ascontiguousarray(on_goal > 0.5),
-            np.ascontiguousarray(tol_p, dtype=np.float64), np.ascontiguousarray(tol_r, dtype=np.float64),
-            kernel_chains(instrument), step_params(formulation, instrument),
-            np.ascontiguousarray(np.broadcast_to(s_p, (n,)), dtype=np.float64),
-            np.ascontiguousarray(np.broadcast_to(s_r, (n,)), dtype=np.float64))
-    parts = [_scaled_observation(instrument, q, m, on_goal, tol_p, tol_r)]
-    if formulation.observation in ("descent", "newton"):
-        s_p, s_r = error_scales(formulation, tol_p, tol_r)
-        features = descent_features(instrument, formulation, q, m.error, np.broadcast_to(s_p, tol_p.shape),
-                                    np.broadcast_to(s_r, tol_r.shape))
-        parts.append(features[:, : instrument.dof + 1])
-        if formulation.observation == "newton":
-            parts.append(features[:, instrument.dof + 2:])
-    return np.concatenate(parts, axis=1).astype(np.float32)
-
-
-def _scaled_observation(instrument: Kinematics, q: Array, m: Measurement, on_goal: Array, tol_p: Array,
-                        tol_r: Array) -> Array:
-    """The 16 floats of the ``scaled`` observation, float64."""
-    q_unit = 2.0 * (q - instrument.lower) / (instrument.upper - instrument.lower) - 1.0
-    pos_norm = np.maximum(m.position_mm, _LOG_FLOOR)
-    rot_norm_rad = np.maximum(np.linalg.norm(m.error[:, 3:], axis=1), _LOG_FLOOR)
-    obs = np.concatenate([
-        q_unit,
-        m.error[:, :3] / pos_norm[:, None],
-        (libm.log10(pos_norm) / 3.0)[:, None],
-        m.error[:, 3:] / rot_norm_rad[:, None],
-        (libm.log10(np.maximum(m.orientation_deg, _LOG_FLOOR)) / 3.0)[:, None],
-        on_goal[:, None],
-        (libm.log10(tol_p) / 3.0)[:, None],
-        (libm.log10(tol_r) / 3.0)[:, None],
-    ], axis=1)
-    return obs
-
-
-def step_scale(formulation: Formulation, m: Measurement) -> Array:
-    """Fraction ``s`` ``(N,)`` in ``[0, 1]`` of the full step taken at this error (1 without adaptive_step)."""
-    if not formulation.adaptive_step:
-        return np.ones_like(m.position_mm)
-    ratio = np.maximum(m.position_mm / formulation.step_scale_position_mm,
-                       m.orientation_deg / formulation.step_scale_orientation_deg)
-    return np.minimum(ratio, 1.0)
-
-
-def cancellation(formulation: Formulation, instrument: Kinematics, q: Array, m: Measurement) -> Array:
-    """``σ = ‖∇ρ‖ / (‖∇ρ_p‖ + ‖∇ρ_r‖)`` ``(N,)`` in [0, 1], in action space at the formulation's tolerance:
-    how much of what the position and the orientation error each ask for survives their sum (a joint at
-    a limit that the sum would push out held). 1 where both fall together; 0 at a trade-off optimum."""
-    s_p, s_r = error_scales(formulation, formulation.goal_size_mm, formulation.goal_rot_deg)
-    n = q.shape[0]
-    features = descent_features(instrument, formulation, q, m.error, np.full(n, float(s_p)), np.full(n, float(s_r)))
-    return features[:, instrument.dof + 1]
-
-
-def step(formulation: Formulation, instrument: Kinematics, q: Array, action: Array, m: Measurement) -> Array:
-    """The next configuration ``(N, J)``: ``clamp(q + clip(a, -1, 1)·ε·s)``; never outside the limits.
-
-    A non-finite action component moves nothing (it is treated as 0), so no command can become NaN.
-    """
-    a = np.clip(np.nan_to_num(np.asarray(action, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0), -1.0, 1.0)
-    scale = step_scale(formulation, m)
-    if formulation.cancellation_scale is not None:
-        scale = scale * np.minimum(cancellation(formulation, instrument, q, m) / formulation.cancellation_scale, 1.0)
-    if formulation.gain_action:
-        scale = scale * libm.power(formulation.gain_min, 0.5 * (1.0 - a[:, -1]))
-    if formulation.newton_residual:  # the policy's action corrects the Newton action (the kernel's, as observed)
-        s_p, s_r = error_scales(formulation, formulation.goal_size_mm, formulation.goal_rot_deg)
-        n = q.shape[0]
-        newton = descent_features(instrument, formulation, q, m.error, np.full(n, float(s_p)),
-                                  np.full(n, float(s_r)))[:, instrument.dof + 2:]
-        a = a.copy()
-        a[:, : instrument.dof] = np.clip(a[:, : instrument.dof] + newton, -1.0, 1.0)
-    delta = a[:, : instrument.dof] * step_sizes(formulation, instrument) * scale[:, None]
-    return instrument.clamp(q + delta)
-
-
-def update_on_goal(count: np.ndarray, on_goal: np.ndarray) -> np.ndarray:
-    """Consecutive steps on goal ``(N,)``: one more where on goal now, else back to 0 (the reach check)."""
-    return np.where(on_goal, count + 1, 0)
-
-
 def error_scales(
     formulation: Formulation, goal_size_mm: Array | float, goal_rot_deg: Array | float,
 ) -> tuple[Array | float, Array | float]:
-    """The position (mm) and orientation (°) errors that count as 1 in :func:`relative_error`.
+    """The position (mm) and orientation (°) errors that count as 1 in :func:`~service.core.policy_step.relative_error`.
 
     The orientation scale is the tolerance's; the position scale is the tolerance's too, or with
     ``best_effort_mm_per_deg`` that many mm per degree of the orientation scale (then how a best effort
@@ -556,22 +425,3 @@ def error_scales(
     """
     w = formulation.best_effort_mm_per_deg
     return (goal_size_mm if w is None else w * goal_rot_deg), goal_rot_deg
-
-
-def relative_error(
-    formulation: Formulation, m: Measurement, goal_size_mm: Array | float, goal_rot_deg: Array | float,
-) -> Array:
-    """``‖(e_p / s_p, e_r / s_r)‖_k`` ``(N,)`` with the scales of :func:`error_scales` and ``k`` the
-    formulation's ``best_effort_norm`` (``k = 2``: ``hypot``); about 1 on the edge of the tolerance.
-
-    The solver's best-effort pick and the training reward both rank configurations by it.
-    """
-    s_p, s_r = error_scales(formulation, goal_size_mm, goal_rot_deg)
-    return norm_k(m.position_mm / s_p, m.orientation_deg / s_r, formulation.best_effort_norm)
-
-
-def norm_k(x: Array, y: Array, k: float) -> Array:
-    """``(|x|^k + |y|^k)^(1/k)`` for ``x, y >= 0``; ``hypot`` at ``k = 2`` (the fused loop's own formula)."""
-    if k == 2.0:
-        return libm.hypot(x, y)
-    return libm.power(libm.power(x, k) + libm.power(y, k), 1.0 / k)

@@ -20,13 +20,10 @@ limited by one and not the other.
 
 from __future__ import annotations
 
-from typing import Literal
-
 import numpy as np
 
-from service.core.kinematics import Array
+from service.core.types import Array, Goal
 
-Goal = Literal["pose", "position", "position_priority"]
 GOALS: tuple[Goal, ...] = ("pose", "position", "position_priority")
 
 

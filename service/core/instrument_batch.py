@@ -1,9 +1,9 @@
 """Many instruments of one structure at once: the training environment's, one per environment.
 
 An :class:`InstrumentBatch` stands where the formulation takes an :class:`~service.core.kinematics.Instrument`
-(:func:`service.core.formulation.measure`, ``observe``, ``step``): the same attributes (``dof``,
+(:func:`service.core.policy_step.measure`, ``observe``, ``step``): the same attributes (``dof``,
 ``joint_types``, ``lower``, ``upper``, ``fk_batch``, ``clamp``), with one row per instrument. Its
-kinematics are the compiled kernels' (:func:`service.core.kernels.fk_rows`), the numbers the service's
+kinematics are the compiled kernels' (:func:`service.core.kernels.kinematics.fk_rows`), the numbers the service's
 fused loop computes with.
 """
 
@@ -13,7 +13,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from service.core.kernels import C_ROWS, chain_array, fk_rows
+from service.core.kernels.kinematics import fk_rows
+from service.core.kernels.layout import C_ROWS, chain_array
 from service.core.kinematics import Array, Instrument
 
 

@@ -29,8 +29,7 @@ from numpy.typing import NDArray
 
 from service.core.description import InstrumentDescription, load_description
 from service.core.rotations import rotvec_from_matrix
-
-Array = NDArray[np.float64]
+from service.core.types import Array
 
 
 class FieldError(ValueError):
@@ -123,7 +122,7 @@ class Instrument:
     @property
     def chain(self) -> _Chain:
         """The description as per-joint arrays ``(J,)`` (mm, rad), the numbers every kinematics here uses;
-        read, never written (:func:`service.core.kernels.chain_array` copies them for the compiled kernels)."""
+        read, never written (:func:`service.core.kernels.layout.chain_array` copies them for the compiled kernels)."""
         return self._chain
 
     # -- kinematics ---------------------------------------------------------------------------------

@@ -8,11 +8,9 @@ rotation matrices act on column vectors, ``R @ v``.
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
 
 from service.core import libm
-
-Array = NDArray[np.float64]
+from service.core.types import Array
 
 
 def quaternion_from_matrix(R: Array) -> Array:

@@ -17,7 +17,8 @@ from typing import Protocol
 import numpy as np
 
 from service.core.goals import Goal, limited_by, orientation_parts_deg
-from service.core.kernels import chain_array, tip_pose
+from service.core.kernels.kinematics import tip_pose
+from service.core.kernels.layout import chain_array
 from service.core.kinematics import Array, Instrument
 from service.core.rotations import quaternion_from_matrix
 from service.edge.config import InstrumentSettings
@@ -280,7 +281,7 @@ class RequestHandler:
 
     @cached_property
     def _chain(self) -> Array:
-        """The instrument for the compiled kinematics (:func:`~service.core.kernels.chain_array`)."""
+        """The instrument for the compiled kinematics (:func:`~service.core.kernels.layout.chain_array`)."""
         return chain_array(self.solver.instrument)
 
     @cached_property

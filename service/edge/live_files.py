@@ -3,7 +3,7 @@
 A writer holds an exclusive ``flock`` on its open file from before the file appears under its name until it closes
 it; the kernel releases it when the writer closes the file or dies in any way (``SIGKILL`` included), so a file
 whose lock can be taken has no writer left. Several services may share one recordings folder: each start repairs
-only the unfinished files whose writer is gone (:func:`service.edge.recorder.repair`), and retention never removes a
+only the unfinished files whose writer is gone (:func:`service.edge.mcap_files.repair`), and retention never removes a
 file another service is writing (:mod:`service.edge.retention`).
 """
 

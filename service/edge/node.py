@@ -6,7 +6,7 @@ then writes its records: what reaches the robot goes first, the recording after.
 
 Threads, per instrument: the **target worker** blocks in Zenoh's own FIFO channel of the target
 subscriber (no Python runs on Zenoh's threads for a target, and no hand-off in between: cheaper than
-a callback that wakes a worker, docs/results/design_measurements.md); when it wakes it takes every target
+a callback that wakes a worker, experiments/results/design_measurements.md); when it wakes it takes every target
 waiting and solves only the newest (conflation: each older one is recorded with its drop, once the
 newest is answered). The **query worker** answers ``solve`` queries from a bounded queue filled by their
 callback; ``status`` is answered in its callback from a reply cached until the counters change. A lock lets

@@ -23,7 +23,9 @@ description and hash, formulation, configuration (JSON strings).
 
 Files are ``endo-ik_<UTC start>_<n>.mcap`` and rotate past ``max_bytes`` or ``max_seconds``. Every
 ``flush_seconds`` the open chunk is closed and written, so a crash loses at most about that much;
-:func:`repair` rewrites such an unfinished file as a complete one on the next start.
+:func:`~service.edge.mcap_files.repair` rewrites such an unfinished file as a complete one on the next start
+(reading, copying and repairing MCAP files are :mod:`service.edge.mcap_files`', which replay and the Foxglove export
+read through without this writer).
 
 A recording that cannot be written is reported, held within a bound, and resumed in a new file (see
 :class:`Recorder`; its health is a :class:`~service.edge.recording_state.RecordingState`); the folder is
@@ -37,30 +39,25 @@ import json
 import logging
 import os
 import shutil
-import struct
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import BinaryIO
 
-import zstandard
-from mcap.exceptions import McapError
-from mcap.records import Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from service.edge import retention
 from service.edge.config import RecorderConfig, SettingsError
-from service.edge.live_files import LiveRecording, create_held, hold
+from service.edge.live_files import LiveRecording, create_held
+from service.edge.mcap_files import find_unfinished, repair
 from service.edge.private_files import create_private
 from service.edge.recording_state import RecordingState, cause_of
 from service.edge.wire import schema
 
 log = logging.getLogger("endo_ik.recorder")
-MAGIC = b"\x89MCAP0\r\n"
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
 TOPIC_SCHEMAS = {
@@ -462,106 +459,3 @@ class Recorder:
                 log.error("stopping while %s: the records held in memory are lost",
                           self._state.describe(time.time_ns()))
                 self._abandon()
-
-
-def is_finished(path: Path) -> bool:
-    """Whether ``path`` ends with the MCAP footer magic (a file its writer finished)."""
-    with path.open("rb") as f:
-        f.seek(0, os.SEEK_END)
-        if f.tell() < 2 * len(MAGIC):
-            return False
-        f.seek(-len(MAGIC), os.SEEK_END)
-        return f.read() == MAGIC
-
-
-def find_unfinished(folder: Path) -> list[Path]:
-    return [p for p in sorted(folder.glob("*.mcap")) if not is_finished(p)]
-
-
-_READ_ERRORS = (McapError, EOFError, ValueError, OSError, KeyError, AssertionError, struct.error, zstandard.ZstdError)
-
-
-def read_complete_records(path: Path) -> tuple[list[Schema], list[Channel], list[Message], list[Metadata], bool]:
-    """Every complete record of a possibly truncated file, in order; the flag says whether it was cut short."""
-    schemas, channels, messages, metas = [], [], [], []
-    truncated = False
-    with path.open("rb") as f:
-        try:
-            for record in StreamReader(f, skip_magic=False, emit_chunks=False, validate_crcs=True).records:
-                if isinstance(record, Schema):
-                    schemas.append(record)
-                elif isinstance(record, Channel):
-                    channels.append(record)
-                elif isinstance(record, Message):
-                    messages.append(record)
-                elif isinstance(record, Metadata):
-                    metas.append(record)
-        except _READ_ERRORS as exc:
-            # Whatever the cut broke (a length, a chunk, its compression), nothing after it is trustworthy.
-            truncated = True
-            log.debug("%s: stopped reading at %s", path, exc)
-    return schemas, channels, messages, metas, truncated
-
-
-def copy_records(writer: Writer, schemas: Iterable[Schema], channels: Iterable[Channel], messages: Iterable[Message],
-                 metas: Iterable[Metadata], keep: Callable[[Channel], bool] | None = None) -> int:
-    """Copy records (as :func:`read_complete_records` returns them) into a started ``writer``: the metadata,
-    then the channels that ``keep`` accepts (all by default) with their schemas, then those channels'
-    messages in order, each with its log and publish times and sequence. Returns the messages copied.
-
-    Ids are the writer's own; each schema and channel is written once, and a schema no kept channel
-    uses is left out.
-    """
-    for meta in metas:
-        writer.add_metadata(meta.name, meta.metadata)
-    by_id = {s.id: s for s in schemas}
-    schema_ids: dict[int, int] = {}
-    channel_ids: dict[int, int] = {}
-    for c in channels:
-        if c.id in channel_ids or (keep is not None and not keep(c)):
-            continue  # a finished file repeats its channels (and schemas) in its summary: each once
-        s = by_id.get(c.schema_id)  # None: schema id 0 (none), or one the cut lost
-        if s is not None and s.id not in schema_ids:
-            schema_ids[s.id] = writer.register_schema(s.name, s.encoding, s.data)
-        channel_ids[c.id] = writer.register_channel(c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0),
-                                                    c.metadata)
-    copied = 0
-    for m in messages:
-        if m.channel_id in channel_ids:
-            writer.add_message(channel_ids[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
-            copied += 1
-    return copied
-
-
-def repair(path: Path) -> Path:
-    """Rewrite an unfinished recording as a complete MCAP file with every record it holds.
-
-    The original bytes are kept beside it as ``<name>.unfinished`` until the rewrite is on disk. The file's writer
-    lock (:mod:`service.edge.live_files`) is held throughout.
-
-    :raises LiveRecording: when another process is writing it (it holds the lock): it is left as it is.
-    """
-    with path.open("rb") as held:
-        try:  # the writer's lock, held until the rewrite is in place: a second repairer skips it too
-            hold(held)
-        except BlockingIOError:
-            raise LiveRecording(path) from None
-        if is_finished(path):  # finished by its writer, or repaired by another process, since it was listed
-            return path
-        schemas, channels, messages, metas, _ = read_complete_records(path)
-        backup = path.with_name(path.name + ".unfinished")
-        os.replace(path, backup)
-        tmp = path.with_name(path.name + ".repairing")
-        tmp.unlink(missing_ok=True)  # a rewrite a crash cut short (or anything planted there) goes first
-        with create_private(tmp) as f:
-            writer = Writer(f, compression=CompressionType.ZSTD)
-            writer.start(profile="", library="endo-ik (repaired)")
-            kept = copy_records(writer, schemas, channels, messages, metas)
-            writer.add_metadata("endo_ik.repair", {"from": backup.name, "messages": str(kept)})
-            writer.finish()
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        backup.unlink()
-    log.warning("repaired unfinished recording %s: %d messages kept", path, kept)
-    return path

@@ -76,7 +76,7 @@ def validator(name: str) -> Draft202012Validator:
 @cache
 def fast_validator(name: str) -> Callable[[Any], Any]:
     """The schema compiled to Python by fastjsonschema: the hot path (several times faster than
-    jsonschema's validator: docs/results/design_measurements.md)."""
+    jsonschema's validator: experiments/results/design_measurements.md)."""
     compiled: Callable[[Any], Any] = fastjsonschema.compile(schema(name))
     return compiled
 

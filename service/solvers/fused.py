@@ -3,7 +3,7 @@
 The plain loop (:meth:`service.solvers.policy.PolicySolver.solve_reference`) spends most of its time in
 numpy's per-call overhead on 4×4 matrices: a forward kinematics, a pose error, an observation and a step
 are some sixty small numpy calls per policy step. Here the same arithmetic, in the same order, runs in
-:func:`service.core.loop_kernels.advance` (step → clamp → measure → reach check → best-effort bookkeeping →
+:func:`service.core.kernels.loop.advance` (step → clamp → measure → reach check → best-effort bookkeeping →
 next observation, written straight into the buffer onnxruntime reads). The actor runs through
 onnxruntime's C API from the same kernel (:mod:`service.solvers.ort_native`: :func:`_drive` takes every step
 without returning to Python); where the installed onnxruntime has no C library, through the Python binding's
@@ -17,7 +17,7 @@ import numpy as np
 from numba import njit
 
 from service.core.formulation import Formulation, path_bounds, step_params
-from service.core.kernels import (
+from service.core.kernels.layout import (
     C_LOWER,
     C_UPPER,
     S_BEST_INDEX,
@@ -28,11 +28,10 @@ from service.core.kernels import (
     S_START_ROT,
     chain_array,
 )
-from service.core.kinematics import Array, Instrument
-from service.core.loop_kernels import advance, commanded, start
+from service.core.kernels.loop import advance, commanded, start
+from service.core.kinematics import Instrument
+from service.core.types import Array, Errors
 from service.solvers.ort_native import NativeSession, native_library, ort_run
-
-Errors = tuple[float, float]  # position error mm, orientation error deg
 
 
 class FusedLoop:
@@ -42,7 +41,7 @@ class FusedLoop:
 
     :param model: the model's bytes, for the C API's session (``None``, or ``native=False``: the binding's).
     :ivar native: the C API's session the loop drives, or ``None`` (the binding's ``IOBinding``, step by step).
-    :ivar chain: the instrument for the kernels (:func:`service.core.kernels.chain_array`).
+    :ivar chain: the instrument for the kernels (:func:`service.core.kernels.layout.chain_array`).
     :ivar params: the formulation's step and observation (:func:`service.core.formulation.step_params`).
     """
 
@@ -116,9 +115,9 @@ def _drive(handles: np.ndarray, max_steps: int, q: Array, action: np.ndarray, ta
            params: Array, tols: Array, e: Array, obs: np.ndarray, path: Array, state: Array,
            bounds: Array) -> tuple[Array, int, int]:
     """The whole solve: the start clamped (:func:`clamp_start`) and measured
-    (:func:`~service.core.loop_kernels.start`), then the actor (:func:`ort_run`, ``obs`` → ``action``) and
-    :func:`~service.core.loop_kernels.advance` until it stops or ``max_steps``, then the path as commanded
-    (:func:`~service.core.loop_kernels.commanded`); that path, the steps taken and onnxruntime's status (0, or
+    (:func:`~service.core.kernels.loop.start`), then the actor (:func:`ort_run`, ``obs`` → ``action``) and
+    :func:`~service.core.kernels.loop.advance` until it stops or ``max_steps``, then the path as commanded
+    (:func:`~service.core.kernels.loop.commanded`); that path, the steps taken and onnxruntime's status (0, or
     the failed run's ``OrtStatus*``, which ends the loop: the path is then the start alone)."""
     clamp_start(q, chain, path)
     start(q, target, chain, params, tols, e, obs, state)

@@ -4,7 +4,7 @@ What an IK engineer would pick against a learned solver: the analytic Jacobian, 
 ``Δq = (JᵀWJ + λ²I)⁻¹JᵀWe`` with DLS's weighting (``weight_mm_per_rad`` on the rotation rows), a joint at
 an active limit held, each step clamped to the limits and halved until the weighted error falls; stop
 once both errors are within the request's tolerance, or when no step lowers the error (a best effort,
-the bounded optimum of DLS's measure). It is the polish's kernel (:mod:`service.core.polish_kernel`) run
+the bounded optimum of DLS's measure). It is the polish's kernel (:mod:`service.core.kernels.polish`) run
 from the start instead of from the policy's answer.
 
 Its path is the start and the answer only: a Gauss-Newton step can be long, and the service commands a
@@ -19,12 +19,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.core.formulation import restart_starts
-from service.core.goal_kernels import LEAST_MOTION_ITERATIONS, least_motion, position_goal, position_priority
 from service.core.goals import GOALS, Goal
-from service.core.kernels import chain_array, errors_of
+from service.core.kernels.goals import LEAST_MOTION_ITERATIONS, least_motion, position_goal, position_priority
+from service.core.kernels.kinematics import pose_errors
+from service.core.kernels.layout import chain_array
+from service.core.kernels.polish import polish
 from service.core.kinematics import Array, Instrument
-from service.core.polish_kernel import polish
+from service.solvers.restarts import restart_starts
 from service.solvers.result import SolveResult, Tolerance, finish
 
 
@@ -34,7 +35,7 @@ class GaussNewtonConfig:
     :param damping: λ of the damped step (mm). :param max_iterations: iteration cap.
     :param tolerance: the default reach tolerance (a request's own replaces it).
     :param pose_restarts: a pose it does not reach from the request's start is tried again from this many other
-        starts (:func:`~service.core.formulation.restart_starts`, as the policy's restarts; 0: single start,
+        starts (:func:`~service.solvers.restarts.restart_starts`, as the policy's restarts; 0: single start,
         the default peer)."""
 
     weight_mm_per_rad: float = 10.0
@@ -94,7 +95,7 @@ class GaussNewtonSolver:
         c, tol = self.config, tolerance or self.config.tolerance
         target = np.ascontiguousarray(target2base, dtype=np.float64)
         start = self.instrument.clamp(np.asarray(q_start, dtype=np.float64))
-        start_errors = errors_of(start, target, self.chain)
+        start_errors = pose_errors(start, target, self.chain)
         stop_rad = math.radians(tol.orientation_deg)
         iterations = 0
         best_q, best_errors = start, start_errors
@@ -112,7 +113,7 @@ class GaussNewtonSolver:
             else:
                 iterations += polish(q, target, self.chain, c.weight_mm_per_rad, 2.0, c.damping, c.max_iterations,
                                      tol.position_mm, stop_rad)
-            errors = errors_of(q, target, self.chain)
+            errors = pose_errors(q, target, self.chain)
             if goal == "pose":  # reached, else the lowest of DLS's measure
                 if attempt == 0 or _pose_cost(errors, c.weight_mm_per_rad) < _pose_cost(best_errors,
                                                                                        c.weight_mm_per_rad):

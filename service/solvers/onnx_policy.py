@@ -165,7 +165,7 @@ class OnnxPolicy:
         :raises FileNotFoundError: when the file does not exist.
 
         ``check_family=False`` serves an instrument outside the model's family (its structure must still fit):
-        for studies of how far a model carries (``scripts/family_sweep.py``), never for the service.
+        for studies of how far a model carries (``experiments/family_sweep.py``), never for the service.
         """
         p = Path(path) if path is not None else model_for(instrument)
         if not p.is_file():

@@ -9,27 +9,17 @@ from pathlib import Path
 
 import numpy as np
 
-from service.core.formulation import (
-    Formulation,
-    command_steps,
-    error_scales,
-    measure,
-    norm_k,
-    observe,
-    path_bounds,
-    relative_error,
-    restart_starts,
-    step,
-    tolerance_array,
-    update_on_goal,
-)
-from service.core.goal_kernels import LEAST_MOTION_ITERATIONS, least_motion, position_priority
+from service.core.formulation import Formulation, command_steps, error_scales, path_bounds, tolerance_array
 from service.core.goals import Goal, joint_motion
-from service.core.kernels import T_REACH_DEG, T_REACH_MM, T_SHOWN_DEG, T_SHOWN_MM, chain_array, errors_of
+from service.core.kernels.goals import LEAST_MOTION_ITERATIONS, least_motion, position_priority
+from service.core.kernels.kinematics import pose_errors
+from service.core.kernels.layout import T_REACH_DEG, T_REACH_MM, T_SHOWN_DEG, T_SHOWN_MM, chain_array
+from service.core.kernels.loop import commanded, interpolate_path
 from service.core.kinematics import Array, Instrument
-from service.core.loop_kernels import commanded, interpolate_path
+from service.core.policy_step import measure, norm_k, observe, relative_error, step, update_on_goal
 from service.solvers.fused import FusedLoop
 from service.solvers.polish import BEST_EFFORTS, PolishConfig, Polisher
+from service.solvers.restarts import restart_starts
 from service.solvers.result import SolveResult, Tolerance, error_norms, finish
 
 
@@ -164,7 +154,8 @@ class PolicySolver:
         return finish(self.instrument, "policy", path, target2base, tolerance, steps, start_errors, errors, goal)
 
     def _restarted(self, first: SolveResult, target2base: Array, tolerance: Tolerance) -> SolveResult:
-        """A best effort's restarts (``formulation.restarts``, :func:`restart_starts`): the first attempt that
+        """A best effort's restarts (``formulation.restarts``, :func:`~service.solvers.restarts.restart_starts`): the
+        first attempt that
         reaches, else the best of all by the measure best efforts are ranked by; its path the bounded move from the
         request's start to that attempt's start, then the attempt's; ``steps`` all the attempts' together."""
         f = self.formulation
@@ -290,12 +281,13 @@ class PolicySolver:
         return tols
 
     def _errors(self, q: Array, target2base: Array) -> tuple[float, float]:
-        """Position (mm) and orientation (deg) error of ``q``, compiled (:func:`~service.core.kernels.errors_of`)."""
-        return errors_of(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(target2base,
+        """Position (mm) and orientation (deg) error of ``q``, compiled
+        (:func:`~service.core.kernels.kinematics.pose_errors`)."""
+        return pose_errors(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(target2base,
                                                                                           dtype=np.float64), self.chain)
 
     def _commanded(self, path: Array) -> Array:
         """The plain loop's path as commanded, as the fused loop's kernel makes it
-        (:func:`~service.core.loop_kernels.commanded`: with the points between where a policy step may move a joint
+        (:func:`~service.core.kernels.loop.commanded`: with the points between where a policy step may move a joint
         farther than the command bound)."""
         return commanded(np.ascontiguousarray(path, dtype=np.float64), len(path) - 1, self._bounds)

@@ -1,4 +1,4 @@
-"""The polish: bounded damped Gauss-Newton from the policy's answer (:func:`service.core.polish_kernel.polish`); of
+"""The polish: bounded damped Gauss-Newton from the policy's answer (:func:`service.core.kernels.polish.polish`); of
 best efforts by default (:data:`BEST_EFFORTS`), of reached answers too when asked (``--polish``).
 
 After a reach it takes the answer to ~1e-9 mm; of a best effort, to the bounded optimum of the policy's
@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.core.kernels import chain_array
+from service.core.kernels.layout import chain_array
+from service.core.kernels.polish import polish
 from service.core.kinematics import Array, Instrument
-from service.core.polish_kernel import polish
 
 
 @dataclass(frozen=True)
@@ -23,7 +23,7 @@ class PolishConfig:
 
     :param weight_mm_per_rad: mm of position error that weigh as much as 1 rad of orientation error
         in the polish after a reach (DLS's weighting). A best effort is polished in the policy's own
-        measure instead (:func:`service.core.formulation.relative_error`), the one it was trained on.
+        measure instead (:func:`service.core.policy_step.relative_error`), the one it was trained on.
     :param damping: λ of the damped Gauss-Newton step (mm).
     :param max_iterations: cap after a reach (bounds the added time).
     :param best_effort_iterations: cap for the best effort of a target the policy did not reach, toward

@@ -11,14 +11,13 @@ it visits inside the joint limits. Status values:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Protocol
+from typing import Protocol
 
 import numpy as np
 
 from service.core.goals import Goal, goal_met
-from service.core.kinematics import Array, Instrument, pose_error
-
-Status = Literal["reached", "unreachable", "failed"]
+from service.core.kinematics import Instrument, pose_error
+from service.core.types import Array, Status
 
 
 @dataclass(frozen=True)
@@ -113,7 +112,7 @@ def finish(
 
 def pose_errors(instrument: Instrument, q: Array, target2base: Array) -> tuple[float, float]:
     """Position error (mm) and orientation error (deg) of ``q`` ``(J,)`` against ``target2base`` ``(4, 4)``,
-    one forward kinematics: the numpy definition (the compiled one, :func:`service.core.kernels.errors_of`,
+    one forward kinematics: the numpy definition (the compiled one, :func:`service.core.kernels.kinematics.pose_errors`,
     gives the same numbers)."""
     return error_norms(pose_error(instrument.fk_batch(q[None])[0], target2base))
 

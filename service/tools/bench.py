@@ -196,7 +196,7 @@ def step_cost(solver: Any, target2base: np.ndarray, q_start: np.ndarray, n: int 
     (the C API from a kernel, or the binding's pre-bound ``IOBinding``: ``onnxruntime_path``), the compiled step
     kernel (``advance``, called from Python: its dispatch included), and a whole solve's time per step."""
     from service.core.formulation import tolerance_array
-    from service.core.loop_kernels import advance, start
+    from service.core.kernels.loop import advance, start
 
     loop = solver.fused
     tols = tolerance_array(solver.formulation, 0.01, 0.01)

@@ -10,7 +10,7 @@ from mcap.writer import CompressionType, Writer
 
 from service.core.kinematics import Instrument
 from service.edge.foxglove import SCHEMAS, TOPICS, derive
-from service.edge.recorder import copy_records, read_complete_records
+from service.edge.mcap_files import copy_records, read_complete_records
 from service.edge.wire import WireError, Workspace, decode_target
 from service.tools.replay import read_recording, recorded_description
 

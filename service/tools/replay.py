@@ -32,7 +32,7 @@ from service.core.description import InstrumentDescription, parse_description
 from service.core.formulation import Formulation, step_sizes
 from service.core.goals import goal_met, orientation_parts_deg
 from service.core.kinematics import Instrument, orientation_error_deg, position_error_mm
-from service.edge.recorder import read_complete_records
+from service.edge.mcap_files import read_complete_records
 from service.edge.wire import JSON, MSGPACK, WireError, Workspace, decode_target
 from service.solvers.policy import PolicySolver
 from service.solvers.result import Tolerance
@@ -134,8 +134,9 @@ class ReplayTolerance:
 
 
 @dataclass
-class Outcome:
-    """One request's verdict: ``identical``, ``within``, ``changed``, ``dropped``, ``incomplete``."""
+class Replayed:
+    """One replayed request and its verdict: ``identical``, ``within``, ``changed``, ``dropped``, ``incomplete`` (or,
+    with ``--check``, ``checked``)."""
 
     file: str
     sequence: int
@@ -152,9 +153,9 @@ def _num(x: Any) -> float:
     return float("nan") if x is None else float(x)
 
 
-def replay_request(req: Request, solver: PolicySolver, workspace: Workspace, tol: ReplayTolerance) -> Outcome:
+def replay_request(req: Request, solver: PolicySolver, workspace: Workspace, tol: ReplayTolerance) -> Replayed:
     rid = req.result.get("id") if req.result else None
-    base = Outcome(req.file, req.sequence, req.instrument, rid, "")
+    base = Replayed(req.file, req.sequence, req.instrument, rid, "")
     if req.dropped is not None and req.result is None:
         base.verdict, base.detail = "dropped", "dropped by conflation when recorded"
         return base
@@ -272,7 +273,7 @@ class Report:
     :param outcomes: one per request (refused joint states are no request: counted in ``files``, not here)."""
 
     files: list[dict[str, Any]]
-    outcomes: list[Outcome]
+    outcomes: list[Replayed]
     check_problems: list[dict[str, Any]]
     mode: str
     instruments: list[str] = field(default_factory=list)  # which description replayed each instrument
@@ -401,7 +402,7 @@ def replay(paths: Iterable[Path], solver: PolicySolver | ReplaySolvers | None, t
     recordings = [read_recording(Path(p)) for p in paths]
     chooser = solver if isinstance(solver, ReplaySolvers) else ReplaySolvers(
         solver.instrument if solver is not None else None)
-    outcomes: list[Outcome] = []
+    outcomes: list[Replayed] = []
     problems: list[dict[str, Any]] = []
     files = []
     workspaces: dict[str, Workspace] = {}
@@ -436,7 +437,7 @@ def replay(paths: Iterable[Path], solver: PolicySolver | ReplaySolvers | None, t
                     rid = req.result.get("id") if req.result else None
                     for p in check_request(req, instrument, workspace, formulation):
                         problems.append({"file": req.file, "sequence": req.sequence, "id": rid, "problem": p})
-                    outcomes.append(Outcome(req.file, req.sequence, req.instrument, rid, "checked"))
+                    outcomes.append(Replayed(req.file, req.sequence, req.instrument, rid, "checked"))
                 else:
                     assert active is not None
                     outcomes.append(replay_request(req, active, workspace, tolerance))

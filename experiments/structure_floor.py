@@ -1,7 +1,7 @@
 """What a structure asks of an IK solver: random chains of 3–8 joints (``training/structures.py``), each solved
 from random starts by the numerical loops a policy shared across joints would stand on.
 
-    python scripts/structure_floor.py [--structures 4] [--targets 200] [--seed 0] [--out docs/results/structures]
+    python experiments/structure_floor.py [--structures 4] [--targets 200] [--seed 0] [--out docs/results/structures]
 
 For each joint count, ``--structures`` random chains, straight at rest; for each, ``--targets`` reachable targets
 (tip poses of random joint vectors inside the limits) from random starts inside the limits, counted within
@@ -40,7 +40,7 @@ def main() -> None:
     parser.add_argument("--structures", type=int, default=4, help="random chains per joint count")
     parser.add_argument("--targets", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("docs/results/structures"))
+    parser.add_argument("--out", type=Path, default=Path("experiments/results/structures"))
     args = parser.parse_args()
     form = OnnxPolicy.load(None, Instrument.default()).formulation
     shared = replace(load_config("shared").formulation.with_tolerance(form.goal_size_mm, form.goal_rot_deg),

@@ -7,12 +7,8 @@ import math
 import numpy as np
 from numba import njit
 
-from service.core.kernels import (
-    C_LOWER,
-    C_UPPER,
-    jacobian,
-    measure_pose,
-)
+from service.core.kernels.kinematics import jacobian, pose_errors_into
+from service.core.kernels.layout import C_LOWER, C_UPPER
 from service.core.kinematics import Array
 
 
@@ -37,7 +33,7 @@ def polish(q: Array, target: Array, chain: Array, weight: float, norm: float, da
     tip = np.empty((4, 4))
     frames = np.empty((dof, 4, 4))
     trial = q.copy()
-    measure_pose(q, target, chain, e, tip, frames)
+    pose_errors_into(q, target, chain, e, tip, frames)
     cost = _k_cost(e, weight, norm)
     done = 0
     for _ in range(max_iterations):
@@ -77,7 +73,7 @@ def polish(q: Array, target: Array, chain: Array, weight: float, norm: float, da
         for _try in range(12):
             for j in range(dof):
                 trial[j] = min(max(q[j] + scale * dq[j], chain[C_LOWER, j]), chain[C_UPPER, j])
-            measure_pose(trial, target, chain, e, tip, frames)
+            pose_errors_into(trial, target, chain, e, tip, frames)
             new_cost = _k_cost(e, weight, norm)
             if new_cost < cost:
                 improved = True

@@ -1,7 +1,7 @@
 """What the unreachable half's best effort can be: the policy and DLS beside exact constrained optima.
 
-    python scripts/best_effort_frontier.py [--targets 600] [--weights 0.3,0.2,0.1745,0.15] \
-        [--out docs/results/best_effort_frontier.md]
+    python experiments/best_effort_frontier.py [--targets 600] [--weights 0.3,0.2,0.1745,0.15] \
+        [--out experiments/results/best_effort_frontier.md]
 
 On the scaled half of the paper's protocol (seed 1, the first ``--targets`` of them), each target is
 solved by the shipped policy, the policy with its opt-in polish and DLS from the protocol's start;

@@ -1,8 +1,8 @@
 """How far a model carries: zero-shot precision as each parameter of its instrument is scaled, inside and past
 the model's family (the model card's sweep).
 
-    python scripts/family_sweep.py                          # the shipped model, Table I
-    python scripts/family_sweep.py --instrument snake-6dof --out docs/results/family_sweep_snake6
+    python experiments/family_sweep.py                          # the shipped model, Table I
+    python experiments/family_sweep.py --instrument snake-6dof --out experiments/results/family_sweep_snake6
 
 For every parameter (each nonzero length, the rolling radii together, every limit together, every length
 together) and each scale, and for a θ assembly offset added to every joint: ``--targets`` random reachable
@@ -93,7 +93,7 @@ def main() -> None:
     parser.add_argument("--targets", type=int, default=300)
     parser.add_argument("--seed", type=int, default=5)
     parser.add_argument("--members", type=int, default=50, help="random members of the family to solve as well")
-    parser.add_argument("--out", type=Path, default=Path("docs/results/family_sweep"))
+    parser.add_argument("--out", type=Path, default=Path("experiments/results/family_sweep"))
     args = parser.parse_args()
     nominal = load_description(args.instrument)
     path = args.model or model_for(Instrument(nominal))

@@ -3,7 +3,7 @@
 ``start`` measures the start and writes the first observation; ``advance`` takes one policy step from
 the action (step → clamp → measure → reach check → best-effort bookkeeping → next observation, written
 straight into the buffer onnxruntime reads). Layouts (``chain``, ``params``, ``tols``, ``state``) are
-:mod:`service.core.kernels`'.
+:mod:`service.core.kernels.kinematics`'.
 """
 
 from __future__ import annotations
@@ -13,12 +13,12 @@ import math
 import numpy as np
 from numba import njit
 
-from service.core.kernels import (
+from service.core.kernels.kinematics import fk_frames, jacobian, pose_errors_into
+from service.core.kernels.layout import (
     C_LOWER,
     C_PRISMATIC,
     C_TWO_R,
     C_UPPER,
-    F32,
     JOINT_FEATURES,
     JOINT_GLOBALS,
     JOINT_LEVER_MM,
@@ -63,11 +63,8 @@ from service.core.kernels import (
     T_SHOWN_MM,
     T_SHOWN_SCALE_DEG,
     T_SHOWN_SCALE_MM,
-    fk_frames,
-    jacobian,
-    measure_pose,
 )
-from service.core.kinematics import Array
+from service.core.types import F32, Array
 
 
 @njit(cache=True, fastmath=False)
@@ -359,9 +356,10 @@ def _descent_of(q: Array, e: Array, tip: Array, frames: Array, chain: Array, par
 @njit(cache=True, fastmath=False)
 def _measure(q: Array, target: Array, chain: Array, params: Array, e: Array, tip: Array,
              frames: Array) -> tuple[float, float]:
-    """:func:`measure_pose` as the policy of the formulation's goal sees it (``formulation.measure``): for a
+    """:func:`pose_errors_into` as the policy of the formulation's goal sees it
+    (:func:`service.core.policy_step.measure`): for a
     position policy the orientation rows of ``e`` are 0 and its norm 0."""
-    pos, rot = measure_pose(q, target, chain, e, tip, frames)
+    pos, rot = pose_errors_into(q, target, chain, e, tip, frames)
     if params[P_GOAL] == 1.0:
         e[3] = e[4] = e[5] = 0.0
         rot = 0.0
@@ -370,7 +368,7 @@ def _measure(q: Array, target: Array, chain: Array, params: Array, e: Array, tip
 
 @njit(cache=True, fastmath=False)
 def _relative(pos: float, rot: float, tols: Array, norm: float) -> float:
-    """:func:`service.core.formulation.relative_error` of one configuration, the same operations."""
+    """:func:`service.core.policy_step.relative_error` of one configuration, the same operations."""
     x, y = pos / tols[T_SCALE_MM], rot / tols[T_SCALE_DEG]
     if norm == 2.0:
         return math.hypot(x, y)

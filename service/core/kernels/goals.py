@@ -5,7 +5,7 @@ the instrument allows there.
 Both work in joints scaled by their range (``scale`` = upper − lower), so that "least motion" weighs a
 millimetre of insertion against a radian of bend as the joint ranges do. Each iteration is damped,
 bounded (a joint at a limit that the step would push further out is held) and line-searched (the step
-clamped to the limits and halved until it improves), as :func:`service.core.polish_kernel.polish`.
+clamped to the limits and halved until it improves), as :func:`service.core.kernels.polish.polish`.
 """
 
 from __future__ import annotations
@@ -15,7 +15,8 @@ import math
 import numpy as np
 from numba import njit
 
-from service.core.kernels import C_LOWER, C_UPPER, jacobian, measure_pose
+from service.core.kernels.kinematics import jacobian, pose_errors_into
+from service.core.kernels.layout import C_LOWER, C_UPPER
 from service.core.kinematics import Array
 
 
@@ -54,7 +55,7 @@ def _measure_trial(q: Array, dq: Array, step: float, scale: Array, trial: Array,
     """``trial = clamp(q + step·dq·scale)`` (``dq`` in range-scaled joints), then its pose error into ``e``."""
     for j in range(q.shape[0]):
         trial[j] = min(max(q[j] + step * dq[j] * scale[j], chain[C_LOWER, j]), chain[C_UPPER, j])
-    measure_pose(trial, target, chain, e, tip, frames)
+    pose_errors_into(trial, target, chain, e, tip, frames)
 
 
 @njit(cache=True, fastmath=False)
@@ -64,7 +65,7 @@ def position_goal(q: Array, target: Array, chain: Array, damping: float, max_ite
     the least scaled joint motion that the linearized position error asks for; returns the iterations."""
     dof = q.shape[0]
     e, tip, frames, trial, scale = _work(q, chain)
-    measure_pose(q, target, chain, e, tip, frames)
+    pose_errors_into(q, target, chain, e, tip, frames)
     pos = math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2)
     done = 0
     for _ in range(max_iterations):
@@ -90,7 +91,7 @@ def position_goal(q: Array, target: Array, chain: Array, damping: float, max_ite
                 break
             step *= 0.5
         if not improved:
-            measure_pose(q, target, chain, e, tip, frames)
+            pose_errors_into(q, target, chain, e, tip, frames)
             break
         done += 1
         q[:] = trial
@@ -141,7 +142,7 @@ def _prioritized(q: Array, target: Array, chain: Array, damping: float, max_iter
     dof = q.shape[0]
     e, tip, frames, trial, scale = _work(q, chain)
     hold = 0.5 * stop_mm
-    measure_pose(q, target, chain, e, tip, frames)
+    pose_errors_into(q, target, chain, e, tip, frames)
     excess = max(math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2) - hold, 0.0)
     cost = _secondary(q, e, q_ref, scale, motion)
     done = 0
@@ -183,7 +184,7 @@ def _prioritized(q: Array, target: Array, chain: Array, damping: float, max_iter
                 break
             step *= 0.5
         if not improved:
-            measure_pose(q, target, chain, e, tip, frames)
+            pose_errors_into(q, target, chain, e, tip, frames)
             break
         done += 1
         q[:] = trial

@@ -1,7 +1,7 @@
 """The shared model against the issue's bar: held-out structures zero-shot, and Table I's family beside the
 structure-specific model, every solver in one process.
 
-    python scripts/shared_eval.py [--model service/data/policy_shared.onnx] [--structures 6] [--targets 500]
+    python experiments/shared_eval.py [--model service/data/policy_shared.onnx] [--structures 6] [--targets 500]
                                   [--seed 1000] [--out docs/results/shared_model]
 
 - **Held-out structures**: ``--structures`` random chains per joint count (3–8; the bar is on 4, 5 and 6), drawn
@@ -12,7 +12,7 @@ structure-specific model, every solver in one process.
   correction: what the model is before training), and the compiled Gauss-Newton from the same start. Every
   commanded point checked inside the limits and finite.
 - **Table I's family**: 50 members drawn from the structure-specific model's family, 300 targets each (as
-  ``scripts/family_sweep.py``), the shared model and ``service/data/policy.onnx``.
+  ``experiments/family_sweep.py``), the shared model and ``service/data/policy.onnx``.
 - **Solve time** on Table I: 1,000 reachable targets from random starts, p50 / p99 of the shared model, the
   structure-specific model and Gauss-Newton, in turn over the same targets, five passes: the pass of median ratio
   reported, with each pass's ratio (``--time-also`` times more models beside them; ``--timing-only`` skips the rest).
@@ -38,7 +38,7 @@ from service.solvers.gauss_newton import GaussNewtonConfig, GaussNewtonSolver
 from service.solvers.onnx_policy import OnnxPolicy, model_info, shipped_model_path
 from service.solvers.policy import PolicySolver
 from service.solvers.result import SolveResult, Tolerance
-from training.config import config_from_dict
+from training.config import written_config
 from training.shared import structure_pool
 from training.structures import JOINT_COUNTS, random_structure
 
@@ -47,7 +47,7 @@ SHARED = shipped_model_path().parent / "policy_shared.onnx"
 
 
 def chain_code(inst: Instrument) -> str:
-    """``I Rb Vb Vr``: each joint's type and what it does at rest (see docs/results/structures)."""
+    """``I Rb Vb Vr``: each joint's type and what it does at rest (see experiments/results/structures)."""
     code = {"insertion": "I", "bend": "b", "roll": "r"}
     return " ".join(("R" if kind == "rolling" else "" if kind == "prismatic" else "V") + code[axis]
                     for kind, axis in zip(inst.joint_types, rest_axes(inst) or [], strict=True))
@@ -172,9 +172,9 @@ def main() -> None:
     parser.add_argument("--restarts", type=int, default=None, help="a best effort's restarts (default: the model's)")
     parser.add_argument("--time-also", type=Path, nargs="*", default=[], help="more models timed beside it on Table I")
     parser.add_argument("--timing-only", action="store_true", help="the solve times alone")
-    parser.add_argument("--out", type=Path, default=Path("docs/results/shared_model"))
+    parser.add_argument("--out", type=Path, default=Path("experiments/results/shared_model"))
     args = parser.parse_args()
-    config = config_from_dict(json.loads(model_info(args.model).metadata["endo_ik.train_config"]))
+    config = written_config(json.loads(model_info(args.model).metadata["endo_ik.train_config"]))
     if args.timing_only:
         print(json.dumps(timing(args.model, 1000, args.seed + 2, others=tuple(args.time_also)), indent=1))
         return
@@ -197,7 +197,8 @@ def model_formulation(path: Path) -> Formulation:
 
 def report(r: dict) -> str:
     n = r["targets"]
-    lines = [f"`python scripts/shared_eval.py` (model {r['model']}, seed {r['seed']}): held-out random chains (never "
+    lines = [f"`python experiments/shared_eval.py` (model {r['model']}, seed {r['seed']}): held-out random chains "
+             f"(never "
              f"trained on), {n} reachable targets each from random starts, within 0.01 mm and 0.01°.", "",
              "Joints at rest: `I` insertion, `Rb` a rolling joint (a bend), `Vb` a revolute bend, `Vr` a revolute "
              "roll. *one start*: the loop from the request's start alone; *restarts*: a best effort tried again "

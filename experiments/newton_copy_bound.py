@@ -1,6 +1,6 @@
 """How few steps a policy of the fast preset could take: the loop driven by the Newton action it observes.
 
-    python scripts/newton_copy_bound.py [--targets 500] [--seed 5]
+    python experiments/newton_copy_bound.py [--targets 500] [--seed 5]
 
 The shipped model (``service/data/policy.onnx``) observes the damped Gauss-Newton step as the action that
 would take it (the ``newton`` observation). Here the same loop, step and reach check run with that action

@@ -1,6 +1,6 @@
 """What onnxruntime's session options change in the policy's per-call cost (one step's actor call).
 
-    python scripts/ort_options.py [--model service/data/policy.onnx]
+    python experiments/ort_options.py [--model service/data/policy.onnx]
 
 The actor is called once per policy step through a pre-bound ``IOBinding`` (``service/solvers/fused.py``);
 at ~4 µs a call it is half of a step. Each option below is tried on its own over the service's options (one

@@ -1,6 +1,6 @@
 """Measure what step size the shipped configuration needs: train it at several, evaluate each the same way.
 
-    python scripts/step_size_sweep.py [--sizes 0.01,0.02,0.05,0.1] [--timesteps 3000000] [--out runs/sweep]
+    python experiments/step_size_sweep.py [--sizes 0.01,0.02,0.05,0.1] [--timesteps 3000000] [--out runs/sweep]
 
 Each run is the shipped preset with only ``formulation.step_size_rad`` changed (and the budget), then
 ``endo-ik eval --solvers policy --targets 2000 --seed 1``. Prints and writes a markdown table.
