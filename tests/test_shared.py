@@ -104,10 +104,9 @@ def test_the_newton_action_leaves_out_a_joint_that_a_limit_holds():
         assert (newton[1] == 0.0) == held
 
 
-@pytest.mark.parametrize("pool", [True, False], ids=["pooled", "local"])
-def test_the_network_reads_any_number_of_joints_and_padding_changes_nothing(pool):
+def test_the_network_reads_any_number_of_joints_and_padding_changes_nothing():
     torch.manual_seed(0)
-    net = JointsNetwork(32, pool)
+    net = JointsNetwork(32)
     torch.nn.init.normal_(net.out.weight)  # not the zero start: an output to compare
     graph = ServingGraph(net)
     rng = np.random.default_rng(1)

@@ -25,6 +25,7 @@ from service.core.family import InstrumentFamily, Spread
 from service.core.formulation import ABSENT_MEANS, Formulation
 
 CONFIG_DIR = Path(__file__).parent / "configs"
+NETWORKS = ("mlp", "joints_local")  # SB3's MLP, or the network shared across joints (training.shared)
 
 
 @dataclass(frozen=True)
@@ -90,8 +91,8 @@ class CurriculumConfig:
 @dataclass(frozen=True)
 class PPOConfig:
     """stable-baselines3 PPO hyperparameters (names as in ``sb3.PPO``); ``network``: ``mlp`` (SB3's, one input per
-    index) ``joints`` (the network shared across joints, :mod:`training.shared`: ``net_arch[0]`` its width) or
-    ``joints_local`` (the same without the pool over the joints)."""
+    index) or ``joints_local`` (the network shared across joints, :mod:`training.shared`: ``net_arch[0]`` its
+    width)."""
 
     learning_rate: float = 3e-4
     n_steps: int = 128
@@ -107,6 +108,10 @@ class PPOConfig:
     net_arch: tuple[int, ...] = (64, 64)
     activation: str = "tanh"
     network: str = "mlp"
+
+    def __post_init__(self) -> None:
+        if self.network not in NETWORKS:
+            raise ValueError(f"ppo.network: expected one of {NETWORKS}, got {self.network!r}")
 
 
 @dataclass(frozen=True)

@@ -2,10 +2,9 @@
 
 **The network** (:class:`JointsNetwork`) reads the ``joints`` observation (:mod:`service.core.formulation`):
 ``JOINT_GLOBALS`` floats of the error that every joint shares, then ``JOINT_FEATURES`` floats per joint. Each
-joint's block goes through the same layers (a per-joint MLP that also sees the shared floats); with ``pool`` (the
-``joints`` network) the joints' codes are pooled (their mean over the joints present) and each joint's action is
-read from its own code and the pool, without it (``joints_local``, the shipped model's: the pool measured no
-better, experiments/results/shared_model/designs.md) from its own code alone. Nothing in it depends on a joint's
+joint's block goes through the same layers (a per-joint MLP that also sees the shared floats), and each joint's
+action is read from its own code alone (the ``joints_local`` network; a pool over the joints' codes measured no
+better, experiments/results/shared_model/designs.md). Nothing in it depends on a joint's
 index or on the number of joints: the exported graph (:class:`ServingGraph`) takes
 ``(1, JOINT_GLOBALS + J·JOINT_FEATURES)`` for any ``J`` (a dynamic axis) and returns ``(1, J)``. The action is a
 correction to each joint's Newton action (``newton_residual``), and the last layer starts at zero: before any
@@ -50,18 +49,17 @@ class JointsNetwork(torch.nn.Module):
     """The actor shared across joints: ``obs (N, G + J·F) -> action (N, J)``, ``J`` any (see the module docstring).
 
     ``h_j = tanh(W₂ tanh(W₁x_j + U₁g + b₁) + b₂)`` per joint (``x_j`` its block, ``g`` the shared floats),
-    ``c = mean_j h_j`` over the joints present, ``a_j = w·tanh(W₃h_j + U₃c + b₃)``, 0 for an absent joint.
-    ``pool=False``: no ``c`` (``a_j = w·tanh(W₃h_j + b₃)``), each joint's action from its own block and the shared
-    floats alone (the design measured against it, experiments/results/shared_model).
+    ``a_j = w·tanh(W₃h_j + b₃)``, 0 for an absent joint: each joint's action from its own block and the shared
+    floats alone. (A pooled head, ``+ U₃·mean_j h_j``, measured no better: experiments/results/shared_model; the
+    critic pools, :class:`_Value`.)
     """
 
-    def __init__(self, width: int = 64, pool: bool = True) -> None:
+    def __init__(self, width: int = 64) -> None:
         super().__init__()
         self.joint_in = torch.nn.Linear(JOINT_FEATURES, width)
         self.shared_in = torch.nn.Linear(JOINT_GLOBALS, width, bias=False)
         self.joint_hidden = torch.nn.Linear(width, width)
         self.head_joint = torch.nn.Linear(width, width)
-        self.head_pool = torch.nn.Linear(width, width, bias=False) if pool else None
         self.out = torch.nn.Linear(width, 1, bias=False)
         torch.nn.init.zeros_(self.out.weight)  # the Newton loop before any training
 
@@ -76,19 +74,16 @@ class JointsNetwork(torch.nn.Module):
         return h, pool, present
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        h, pool, present = self.codes(obs)
-        z = self.head_joint(h)
-        if self.head_pool is not None:
-            z = z + self.head_pool(pool).unsqueeze(1)
-        a = self.out(torch.tanh(z)).squeeze(2)
+        h, _, present = self.codes(obs)
+        a = self.out(torch.tanh(self.head_joint(h))).squeeze(2)
         return a * present
 
 
 class ServingGraph(torch.nn.Module):
     """The exported graph of a :class:`JointsNetwork`: the same function for one observation ``(1, G + J·F)``
     whose joints are all present (the service's loop: a chain of ``J`` joints, nothing padded), written as matrix
-    products over the joints, ``(J, F)``, so that onnxruntime fuses each layer with its bias and activation: 10
-    nodes pooled and 8 without the pool, where the batched form takes 19 (each node of a graph this small costs about
+    products over the joints, ``(J, F)``, so that onnxruntime fuses each layer with its bias and activation: 8
+    nodes, where the batched form takes 19 (each node of a graph this small costs about
     as much as its arithmetic; experiments/results/shared_model). :class:`service.solvers.onnx_policy.OnnxPolicy` runs a
     batch through it row by row."""
 
@@ -102,11 +97,7 @@ class ServingGraph(torch.nn.Module):
         shared = F.linear(obs[:, :JOINT_GLOBALS], n.shared_in.weight, n.joint_in.bias)  # (1, width)
         h = torch.tanh(torch.addmm(shared, joints, n.joint_in.weight.t()))
         h = torch.tanh(F.linear(h, n.joint_hidden.weight, n.joint_hidden.bias))
-        if n.head_pool is None:
-            h = torch.tanh(F.linear(h, n.head_joint.weight, n.head_joint.bias))
-        else:
-            pool = F.linear(h.mean(dim=0, keepdim=True), n.head_pool.weight, n.head_joint.bias)
-            h = torch.tanh(torch.addmm(pool, h, n.head_joint.weight.t()))
+        h = torch.tanh(F.linear(h, n.head_joint.weight, n.head_joint.bias))
         return F.linear(n.out.weight, h)  # (1, J): the joints as the columns of one product
 
 
@@ -126,9 +117,9 @@ class _Critic(torch.nn.Module):
 class _Extractor(torch.nn.Module):
     """SB3's ``mlp_extractor``: the actor's latent is the action mean itself (``action_net`` the identity)."""
 
-    def __init__(self, width: int, max_joints: int, pool: bool) -> None:
+    def __init__(self, width: int, max_joints: int) -> None:
         super().__init__()
-        self.actor = JointsNetwork(width, pool)
+        self.actor = JointsNetwork(width)
         self.critic = _Critic(width)
         self.latent_dim_pi, self.latent_dim_vf = max_joints, width
 
@@ -146,14 +137,14 @@ class JointsPolicy(ActorCriticPolicy):
     """SB3's actor-critic with :class:`JointsNetwork` as the actor: the mean action is the network's output (the
     Gaussian's ``log_std`` one per action index, for exploration only; the exported graph is the mean)."""
 
-    def __init__(self, *args: Any, width: int = 64, pool: bool = True, **kwargs: Any) -> None:
-        self._width, self._pool = width, pool
+    def __init__(self, *args: Any, width: int = 64, **kwargs: Any) -> None:
+        self._width = width
         kwargs["ortho_init"] = False  # the network initialises itself (its last layer at zero)
         super().__init__(*args, **kwargs)
 
     def _build_mlp_extractor(self) -> None:
         assert self.action_space.shape is not None
-        self.mlp_extractor = _Extractor(self._width, int(self.action_space.shape[0]), self._pool)  # type: ignore[assignment]
+        self.mlp_extractor = _Extractor(self._width, int(self.action_space.shape[0]))  # type: ignore[assignment]
 
     def _build(self, lr_schedule: Any) -> None:
         super()._build(lr_schedule)

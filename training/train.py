@@ -164,13 +164,12 @@ def latest_checkpoint(folder: Path) -> Path | None:
 def make_model(config: TrainConfig, env: BatchedIKEnv | StructureVecEnv, run_dir: Path) -> PPO:
     p = config.ppo
     activation = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[p.activation]
-    if p.network in ("joints", "joints_local"):
+    if p.network == "joints_local":
         return PPO(
             JointsPolicy, env, learning_rate=p.learning_rate, n_steps=p.n_steps, batch_size=p.batch_size,
             n_epochs=p.n_epochs, gamma=p.gamma, gae_lambda=p.gae_lambda, clip_range=p.clip_range,
             ent_coef=p.ent_coef, vf_coef=p.vf_coef, max_grad_norm=p.max_grad_norm, seed=config.seed, device="cpu",
-            verbose=0, policy_kwargs={"width": p.net_arch[0], "pool": p.network == "joints",
-                                                 "log_std_init": p.log_std_init},
+            verbose=0, policy_kwargs={"width": p.net_arch[0], "log_std_init": p.log_std_init},
         )
     return PPO(
         "MlpPolicy", env, learning_rate=p.learning_rate, n_steps=p.n_steps, batch_size=p.batch_size,

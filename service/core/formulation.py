@@ -123,40 +123,7 @@ import numpy as np
 
 from service.core.goals import Goal
 from service.core.instrument_batch import InstrumentBatch
-from service.core.kernels.layout import (
-    JOINT_FEATURES,
-    JOINT_GLOBALS,
-    NEWTON_DAMPING,
-    OBS_DESCENT,
-    OBS_JOINTS,
-    OBS_NEWTON,
-    OBS_PAPER,
-    OBS_SCALED,
-    P_ACTIVE,
-    P_ADAPTIVE,
-    P_CANCELLATION,
-    P_DAMPING,
-    P_GAIN,
-    P_GAIN_MIN,
-    P_GOAL,
-    P_NORM,
-    P_OBSERVATION,
-    P_ON_GOAL_NUM,
-    P_RESIDUAL,
-    P_SCALE_DEG,
-    P_SCALE_MM,
-    P_STALL,
-    P_STEP,
-    T_REACH_DEG,
-    T_REACH_MM,
-    T_SCALE_DEG,
-    T_SCALE_MM,
-    T_SHOWN_DEG,
-    T_SHOWN_MM,
-    T_SHOWN_SCALE_DEG,
-    T_SHOWN_SCALE_MM,
-    T_SIZE,
-)
+from service.core.kernels import layout
 from service.core.kinematics import Instrument
 from service.core.types import Array, ObservationKind, PolicyGoal
 
@@ -173,12 +140,12 @@ def _observation_width(kind: str, dof: int) -> int:
     ``3·J + 12`` (newton: ``descent``, then the ``J`` floats of the Newton action), ``JOINT_GLOBALS + J·JOINT_FEATURES``
     (joints: what every joint shares, then each joint's own)."""
     return {"paper": dof + 8, "scaled": dof + 11, "descent": 2 * dof + 12, "newton": 3 * dof + 12,
-            "joints": JOINT_GLOBALS + dof * JOINT_FEATURES}[kind]
+            "joints": layout.JOINT_GLOBALS + dof * layout.JOINT_FEATURES}[kind]
 
 
 OBSERVATION_KINDS = ("paper", "scaled", "descent", "newton", "joints")
-OBSERVATION_CODE = {"paper": OBS_PAPER, "scaled": OBS_SCALED, "descent": OBS_DESCENT,
-                    "newton": OBS_NEWTON, "joints": OBS_JOINTS}  # the kernels' kind
+OBSERVATION_CODE = {"paper": layout.OBS_PAPER, "scaled": layout.OBS_SCALED, "descent": layout.OBS_DESCENT,
+                    "newton": layout.OBS_NEWTON, "joints": layout.OBS_JOINTS}  # the kernels' kind
 
 
 @dataclass(frozen=True)
@@ -382,35 +349,36 @@ def path_bounds(formulation: Formulation, instrument: Kinematics) -> Array:
 
 def step_params(formulation: Formulation, instrument: Kinematics) -> Array:
     """The formulation's step and observation for the compiled kernels, ``(P_STEP + J,)`` float64, laid out
-    by :mod:`service.core.kernels.kinematics`' ``P_*`` indices (the step sizes of :func:`step_sizes` last)."""
+    by :mod:`service.core.kernels.layout`' ``P_*`` indices (the step sizes of :func:`step_sizes` last)."""
     f = formulation
-    params = np.empty(P_STEP + instrument.dof)
-    params[P_SCALE_MM], params[P_SCALE_DEG] = f.step_scale_position_mm, f.step_scale_orientation_deg
-    params[P_ADAPTIVE], params[P_GAIN], params[P_GAIN_MIN] = float(f.adaptive_step), float(f.gain_action), f.gain_min
-    params[P_ON_GOAL_NUM], params[P_NORM] = float(f.on_goal_num), f.best_effort_norm
-    params[P_CANCELLATION] = f.cancellation_scale or 0.0
-    params[P_OBSERVATION] = OBSERVATION_CODE[f.observation]
-    params[P_GOAL] = GOAL_CODE[f.goal]
-    params[P_RESIDUAL] = float(f.newton_residual)
-    params[P_STALL] = float(f.stall_steps)
-    params[P_ACTIVE] = float(f.newton_active_set)
-    params[P_DAMPING] = NEWTON_DAMPING if f.newton_damping is None else f.newton_damping
-    params[P_STEP:] = step_sizes(f, instrument)
+    params = np.empty(layout.P_STEP + instrument.dof)
+    params[layout.P_SCALE_MM], params[layout.P_SCALE_DEG] = f.step_scale_position_mm, f.step_scale_orientation_deg
+    params[layout.P_ADAPTIVE], params[layout.P_GAIN] = float(f.adaptive_step), float(f.gain_action)
+    params[layout.P_GAIN_MIN] = f.gain_min
+    params[layout.P_ON_GOAL_NUM], params[layout.P_NORM] = float(f.on_goal_num), f.best_effort_norm
+    params[layout.P_CANCELLATION] = f.cancellation_scale or 0.0
+    params[layout.P_OBSERVATION] = OBSERVATION_CODE[f.observation]
+    params[layout.P_GOAL] = GOAL_CODE[f.goal]
+    params[layout.P_RESIDUAL] = float(f.newton_residual)
+    params[layout.P_STALL] = float(f.stall_steps)
+    params[layout.P_ACTIVE] = float(f.newton_active_set)
+    params[layout.P_DAMPING] = layout.NEWTON_DAMPING if f.newton_damping is None else f.newton_damping
+    params[layout.P_STEP:] = step_sizes(f, instrument)
     return params
 
 
 def tolerance_array(formulation: Formulation, position_mm: float, orientation_deg: float) -> Array:
     """One request's tolerances for the policy loops, ``(T_SIZE,)`` float64, laid out by
-    :mod:`service.core.kernels.kinematics`' ``T_*`` indices: the reach tolerance (mm, deg) decides when the loop
+    :mod:`service.core.kernels.layout`' ``T_*`` indices: the reach tolerance (mm, deg) decides when the loop
     stops and whether it reached; the policy is always shown the formulation's own (it finished training
     there); each with the scales of :func:`error_scales` (the best effort is ranked at the first)."""
     s_p, s_r = error_scales(formulation, position_mm, orientation_deg)
     o_p, o_r = error_scales(formulation, formulation.goal_size_mm, formulation.goal_rot_deg)
-    tols = np.empty(T_SIZE)
-    tols[T_REACH_MM], tols[T_REACH_DEG] = position_mm, orientation_deg
-    tols[T_SHOWN_MM], tols[T_SHOWN_DEG] = formulation.goal_size_mm, formulation.goal_rot_deg
-    tols[T_SCALE_MM], tols[T_SCALE_DEG] = s_p, s_r
-    tols[T_SHOWN_SCALE_MM], tols[T_SHOWN_SCALE_DEG] = o_p, o_r
+    tols = np.empty(layout.T_SIZE)
+    tols[layout.T_REACH_MM], tols[layout.T_REACH_DEG] = position_mm, orientation_deg
+    tols[layout.T_SHOWN_MM], tols[layout.T_SHOWN_DEG] = formulation.goal_size_mm, formulation.goal_rot_deg
+    tols[layout.T_SCALE_MM], tols[layout.T_SCALE_DEG] = s_p, s_r
+    tols[layout.T_SHOWN_SCALE_MM], tols[layout.T_SHOWN_SCALE_DEG] = o_p, o_r
     return tols
 
 

@@ -143,6 +143,28 @@ class ModelInfo:
         return InstrumentFamily.exact(parse_description(json.loads(self.metadata["endo_ik.instrument"])))
 
 
+def _check_serves(info: ModelInfo, instrument: Instrument, where: str) -> None:
+    """Refuse ``instrument`` unless the model's family (or, for an older model, its one description) holds it.
+
+    :raises ModelMismatchError: naming the parameter outside the family and the model's range for it.
+    """
+    metadata = info.metadata
+    if "endo_ik.family" in metadata or "endo_ik.instrument" in metadata:
+        family = info.family
+        try:
+            family.check(instrument.description)
+        except FamilyError as err:
+            raise ModelMismatchError(
+                f"{where}: cannot serve {instrument.description.name!r}: {err}; the model serves the family "
+                f"around {family.nominal.name!r} (`endo-ik model-info {where}` lists it); for another "
+                "instrument, train a model: endo-ik train --instrument FILE", err.parameter) from None
+    elif metadata["endo_ik.instrument_sha256"] != instrument.description.sha256:
+        raise ModelMismatchError(
+            f"{where}: trained for instrument {metadata['endo_ik.instrument_sha256'][:12]}…, asked to serve "
+            f"{instrument.description.name!r} ({instrument.description.sha256[:12]}…); retrain or pass its "
+            "description", "sha256")
+
+
 class OnnxPolicy:
     """``policy(obs (N, D) float32) -> actions (N, J or J + 1) float64`` on one CPU thread.
 
@@ -181,22 +203,8 @@ class OnnxPolicy:
         if missing:
             raise ModelMismatchError(f"{where}: not an endo-ik policy, metadata lacks {missing}")
         info = ModelInfo(hashlib.sha256(data).hexdigest(), metadata)
-        if not check_family:
-            pass
-        elif "endo_ik.family" in metadata or "endo_ik.instrument" in metadata:
-            family = info.family
-            try:
-                family.check(instrument.description)
-            except FamilyError as err:
-                raise ModelMismatchError(
-                    f"{where}: cannot serve {instrument.description.name!r}: {err}; the model serves the family "
-                    f"around {family.nominal.name!r} (`endo-ik model-info {where}` lists it); for another "
-                    "instrument, train a model: endo-ik train --instrument FILE", err.parameter) from None
-        elif metadata["endo_ik.instrument_sha256"] != instrument.description.sha256:
-            raise ModelMismatchError(
-                f"{where}: trained for instrument {metadata['endo_ik.instrument_sha256'][:12]}…, asked to serve "
-                f"{instrument.description.name!r} ({instrument.description.sha256[:12]}…); retrain or pass its "
-                "description", "sha256")
+        if check_family:
+            _check_serves(info, instrument, where)
         if metadata["endo_ik.formulation_version"] != FORMULATION_VERSION:
             raise ModelMismatchError(
                 f"{where}: observation/step version {metadata['endo_ik.formulation_version']!r}, "

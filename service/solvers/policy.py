@@ -1,4 +1,5 @@
-"""The learned policy, iterated: the solver the service runs (fused) and its plain reference loop."""
+"""The learned policy, iterated: the solver the service runs (the compiled loop, :mod:`service.solvers.fused`), its
+plain reference (:mod:`service.solvers.plain_loop`), restarts and the goals' finishes."""
 
 from __future__ import annotations
 
@@ -13,14 +14,15 @@ from service.core.formulation import Formulation, command_steps, error_scales, p
 from service.core.goals import Goal, joint_motion
 from service.core.kernels.goals import LEAST_MOTION_ITERATIONS, least_motion, position_priority
 from service.core.kernels.kinematics import pose_errors
-from service.core.kernels.layout import T_REACH_DEG, T_REACH_MM, T_SHOWN_DEG, T_SHOWN_MM, chain_array
+from service.core.kernels.layout import chain_array
 from service.core.kernels.loop import commanded, interpolate_path
 from service.core.kinematics import Array, Instrument
-from service.core.policy_step import measure, norm_k, observe, relative_error, step, update_on_goal
+from service.core.policy_step import norm_k
 from service.solvers.fused import FusedLoop
+from service.solvers.plain_loop import run_plain
 from service.solvers.polish import BEST_EFFORTS, PolishConfig, Polisher
 from service.solvers.restarts import restart_starts
-from service.solvers.result import SolveResult, Tolerance, error_norms, finish
+from service.solvers.result import SolveResult, Tolerance, finish
 
 
 class PolicySolver:
@@ -225,45 +227,15 @@ class PolicySolver:
     def solve_batch(
         self, targets2base: Array, q_starts: Array, tolerance: Tolerance | None = None, goal: Goal = "pose"
     ) -> list[SolveResult]:
-        """Solve ``N`` targets ``(N, 4, 4)`` from ``q_starts`` ``(N, J)`` in lockstep: one policy call per step.
-
-        Each row follows the single loop exactly; a row that has reached stops moving and is not counted on.
-        """
-        form, inst = self.formulation, self.instrument
-        tolerance = tolerance or self.tolerance
+        """Solve ``N`` targets ``(N, 4, 4)`` from ``q_starts`` ``(N, J)`` in lockstep: the plain loop
+        (:func:`~service.solvers.plain_loop.run_plain`), one policy call per step, each row as the single loop."""
+        inst, tolerance = self.instrument, tolerance or self.tolerance
         tols = tolerance_array(self.formulation, tolerance.position_mm, tolerance.orientation_deg)
-        tol_p, tol_r = float(tols[T_REACH_MM]), float(tols[T_REACH_DEG])
-        seen_p, seen_r = float(tols[T_SHOWN_MM]), float(tols[T_SHOWN_DEG])
+        run = run_plain(self.policy, self.formulation, inst, targets2base, q_starts, tols)
+        paths, steps, best_index, start_errors = run.paths, run.steps, run.best_index, run.start_errors
         n = len(targets2base)
-        q = inst.clamp(np.asarray(q_starts, dtype=np.float64))
-        m = measure(inst, q, targets2base, form.goal)
-        start_errors = [error_norms(m.error[i]) for i in range(n)]
-        paths = np.empty((form.max_steps + 1, n, inst.dof))
-        paths[0] = q
-        count = np.zeros(n, dtype=np.int64)
-        best_rho = relative_error(form, m, tol_p, tol_r)
-        best_index = np.zeros(n, dtype=np.int64)
-        steps = np.zeros(n, dtype=np.int64)
-        active = np.ones(n, dtype=bool)
-        for k in range(1, form.max_steps + 1):
-            action = self.policy(observe(form, inst, q, m, seen_p, seen_r))
-            q = np.where(active[:, None], step(form, inst, q, action, m), q)
-            m = measure(inst, q, targets2base, form.goal)
-            paths[k] = q
-            count = np.where(active, update_on_goal(count, m.on_goal(tol_p, tol_r)), count)
-            rho = relative_error(form, m, tol_p, tol_r)
-            better = active & (rho < best_rho)
-            best_rho, best_index = np.where(better, rho, best_rho), np.where(better, k, best_index)
-            reached = active & (count >= form.on_goal_num)
-            best_index = np.where(reached, k, best_index)
-            steps = np.where(active, k, steps)
-            active &= ~reached
-            if form.stall_steps:  # a best effort that has not improved for stall_steps steps stands
-                active &= k - best_index < form.stall_steps
-            if not active.any():
-                break
         ends: list[tuple[float, float] | None] = [None] * n
-        if form.goal != "pose":  # the loop's errors lack the orientation it does not measure
+        if self.formulation.goal != "pose":  # the loop's errors lack the orientation it does not measure
             start_errors = [self._errors(paths[0, i], targets2base[i]) for i in range(n)]
             ends = [self._errors(paths[best_index[i], i], targets2base[i]) for i in range(n)]
         return [finish(inst, "policy", self._commanded(paths[: best_index[i] + 1, i]), targets2base[i], tolerance,

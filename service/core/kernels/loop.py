@@ -13,57 +13,8 @@ import math
 import numpy as np
 from numba import njit
 
+from service.core.kernels import layout
 from service.core.kernels.kinematics import fk_frames, jacobian, pose_errors_into
-from service.core.kernels.layout import (
-    C_LOWER,
-    C_PRISMATIC,
-    C_TWO_R,
-    C_UPPER,
-    JOINT_FEATURES,
-    JOINT_GLOBALS,
-    JOINT_LEVER_MM,
-    NEWTON_CLIP,
-    NEWTON_MM_PER_RAD,
-    OBS_DESCENT,
-    OBS_JOINTS,
-    OBS_NEWTON,
-    OBS_PAPER,
-    P_ACTIVE,
-    P_ADAPTIVE,
-    P_CANCELLATION,
-    P_DAMPING,
-    P_GAIN,
-    P_GAIN_MIN,
-    P_GOAL,
-    P_NORM,
-    P_OBSERVATION,
-    P_ON_GOAL_NUM,
-    P_RESIDUAL,
-    P_SCALE_DEG,
-    P_SCALE_MM,
-    P_STALL,
-    P_STEP,
-    S_BEST_INDEX,
-    S_BEST_POS,
-    S_BEST_RHO,
-    S_BEST_ROT,
-    S_COUNT,
-    S_NEWTON,
-    S_POS,
-    S_REACHED,
-    S_ROT,
-    S_SIGMA,
-    S_START_POS,
-    S_START_ROT,
-    T_REACH_DEG,
-    T_REACH_MM,
-    T_SCALE_DEG,
-    T_SCALE_MM,
-    T_SHOWN_DEG,
-    T_SHOWN_MM,
-    T_SHOWN_SCALE_DEG,
-    T_SHOWN_SCALE_MM,
-)
 from service.core.types import F32, Array
 
 
@@ -75,10 +26,10 @@ def _observe(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: bool, t
     ``OBS_JOINTS``), σ, the Newton action (``OBS_NEWTON``, ``OBS_JOINTS``), then the Jacobian's columns
     (``OBS_JOINTS``, :func:`_columns`)."""
     dof = q.shape[0]
-    if kind == OBS_JOINTS:
+    if kind == layout.OBS_JOINTS:
         _observe_joints(q, e, pos_mm, rot_deg, on_goal, tol_p, tol_r, chain, desc, obs)
         return
-    if kind == OBS_PAPER:  # q, position error, its norm, rotation vector, on goal
+    if kind == layout.OBS_PAPER:  # q, position error, its norm, rotation vector, on goal
         for j in range(dof):
             obs[0, j] = q[j]
         for i in range(3):
@@ -89,8 +40,8 @@ def _observe(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: bool, t
         return
     floor = 1e-9
     for j in range(dof):
-        lower = chain[C_LOWER, j]
-        obs[0, j] = 2.0 * (q[j] - lower) / (chain[C_UPPER, j] - lower) - 1.0
+        lower = chain[layout.C_LOWER, j]
+        obs[0, j] = 2.0 * (q[j] - lower) / (chain[layout.C_UPPER, j] - lower) - 1.0
     pn = max(pos_mm, floor)
     rn = max(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]), floor)
     for i in range(3):
@@ -101,10 +52,10 @@ def _observe(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: bool, t
     obs[0, dof + 8] = 1.0 if on_goal else 0.0
     obs[0, dof + 9] = math.log10(tol_p) / 3.0
     obs[0, dof + 10] = math.log10(tol_r) / 3.0
-    if kind == OBS_DESCENT or kind == OBS_NEWTON:
+    if kind == layout.OBS_DESCENT or kind == layout.OBS_NEWTON:
         for i in range(dof + 1):
             obs[0, dof + 11 + i] = desc[i]
-    if kind == OBS_NEWTON:
+    if kind == layout.OBS_NEWTON:
         for j in range(dof):
             obs[0, 2 * dof + 12 + j] = desc[dof + 2 + j]
 
@@ -129,14 +80,14 @@ def _observe_joints(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: 
     obs[0, 10] = math.log10(tol_r) / 3.0
     obs[0, 11] = desc[dof]
     for j in range(dof):
-        base = JOINT_GLOBALS + j * JOINT_FEATURES
-        lower = chain[C_LOWER, j]
+        base = layout.JOINT_GLOBALS + j * layout.JOINT_FEATURES
+        lower = chain[layout.C_LOWER, j]
         obs[0, base] = 1.0  # present (a padded joint in a training batch is all zeros)
-        obs[0, base + 1] = 2.0 * (q[j] - lower) / (chain[C_UPPER, j] - lower) - 1.0
+        obs[0, base + 1] = 2.0 * (q[j] - lower) / (chain[layout.C_UPPER, j] - lower) - 1.0
         obs[0, base + 2] = desc[j]
-        obs[0, base + 3] = desc[dof + 2 + j] / NEWTON_CLIP
-        prismatic = chain[C_PRISMATIC, j] > 0.5
-        rolling = chain[C_TWO_R, j] > 0.0
+        obs[0, base + 3] = desc[dof + 2 + j] / layout.NEWTON_CLIP
+        prismatic = chain[layout.C_PRISMATIC, j] > 0.5
+        rolling = chain[layout.C_TWO_R, j] > 0.0
         obs[0, base + 4] = 1.0 if prismatic else 0.0
         obs[0, base + 5] = 1.0 if rolling else 0.0
         obs[0, base + 6] = 0.0 if prismatic or rolling else 1.0
@@ -151,9 +102,9 @@ def _columns(J: Array, params: Array, out: Array) -> None:
     motion per full action ``J[:, j]·ε_j``, the linear part in ``JOINT_LEVER_MM`` (mm), the angular in rad."""
     dof = J.shape[1]
     for j in range(dof):
-        eps = params[P_STEP + j]
+        eps = params[layout.P_STEP + j]
         for i in range(3):
-            out[6 * j + i] = J[i, j] * eps / JOINT_LEVER_MM
+            out[6 * j + i] = J[i, j] * eps / layout.JOINT_LEVER_MM
             out[6 * j + 3 + i] = J[3 + i, j] * eps
 
 
@@ -169,7 +120,7 @@ def _descent(q: Array, e: Array, J: Array, chain: Array, params: Array, s_p: flo
     of the position and orientation parts before the sum (and before the limits hold a joint).
     """
     floor = 1e-9
-    norm = params[P_NORM]
+    norm = params[layout.P_NORM]
     pn = max(math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]), floor)
     rn = max(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]), floor)
     x = pn / s_p
@@ -181,13 +132,13 @@ def _descent(q: Array, e: Array, J: Array, chain: Array, params: Array, s_p: flo
     part_r = 0.0
     dof = q.shape[0]
     for j in range(dof):
-        eps = params[P_STEP + j]
+        eps = params[layout.P_STEP + j]
         gp = J[0, j] * e[0] + J[1, j] * e[1] + J[2, j] * e[2]
         gr = J[3, j] * e[3] + J[4, j] * e[4] + J[5, j] * e[5]
         part_p += (cx * gp * eps) * (cx * gp * eps)
         part_r += (cy * gr * eps) * (cy * gr * eps)
         g = (cx * gp + cy * gr) * eps
-        if (q[j] <= chain[C_LOWER, j] and g < 0.0) or (q[j] >= chain[C_UPPER, j] and g > 0.0):
+        if (q[j] <= chain[layout.C_LOWER, j] and g < 0.0) or (q[j] >= chain[layout.C_UPPER, j] and g > 0.0):
             g = 0.0
         out[j] = g
         total += g * g
@@ -203,8 +154,8 @@ def _descent(q: Array, e: Array, J: Array, chain: Array, params: Array, s_p: flo
 @njit(cache=True, fastmath=False)
 def step_scale_at(pos: float, rot: float, params: Array) -> float:
     """The adaptive step's fraction ``s`` at errors ``pos`` (mm), ``rot`` (deg) (1 without ``adaptive_step``)."""
-    if params[P_ADAPTIVE] > 0.5:
-        return min(max(pos / params[P_SCALE_MM], rot / params[P_SCALE_DEG]), 1.0)
+    if params[layout.P_ADAPTIVE] > 0.5:
+        return min(max(pos / params[layout.P_SCALE_MM], rot / params[layout.P_SCALE_DEG]), 1.0)
     return 1.0
 
 
@@ -217,16 +168,16 @@ def _newton(q: Array, e: Array, J: Array, chain: Array, params: Array, out: Arra
     that ``JᵀWe`` pushes outward is left out of the solve (its column 0, its action 0): the free joints take the
     step alone instead of planning on a motion the clamp will refuse."""
     dof = J.shape[1]
-    w = 0.0 if params[P_GOAL] == 1.0 else NEWTON_MM_PER_RAD * NEWTON_MM_PER_RAD
-    damping = params[P_DAMPING]
+    w = 0.0 if params[layout.P_GOAL] == 1.0 else layout.NEWTON_MM_PER_RAD * layout.NEWTON_MM_PER_RAD
+    damping = params[layout.P_DAMPING]
     A = np.empty((dof, dof))
     b = np.empty(dof)
     free = np.ones(dof)
     for i in range(dof):
         b[i] = J[0, i] * e[0] + J[1, i] * e[1] + J[2, i] * e[2] + w * (J[3, i] * e[3] + J[4, i] * e[4]
                                                                     + J[5, i] * e[5])
-        if params[P_ACTIVE] > 0.5 and ((q[i] <= chain[C_LOWER, i] and b[i] < 0.0)
-                                       or (q[i] >= chain[C_UPPER, i] and b[i] > 0.0)):
+        if params[layout.P_ACTIVE] > 0.5 and ((q[i] <= chain[layout.C_LOWER, i] and b[i] < 0.0)
+                                       or (q[i] >= chain[layout.C_UPPER, i] and b[i] > 0.0)):
             free[i] = 0.0
     for i in range(dof):
         b[i] = b[i] * free[i]
@@ -242,7 +193,7 @@ def _newton(q: Array, e: Array, J: Array, chain: Array, params: Array, out: Arra
     rot = math.degrees(math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5]))
     s = max(step_scale_at(pos, rot, params), 1e-12)
     for j in range(dof):
-        out[j] = min(max(b[j] / (params[P_STEP + j] * s), -NEWTON_CLIP), NEWTON_CLIP)
+        out[j] = min(max(b[j] / (params[layout.P_STEP + j] * s), -layout.NEWTON_CLIP), layout.NEWTON_CLIP)
 
 
 @njit(cache=True, fastmath=False)
@@ -287,8 +238,8 @@ def descent_batch(Q: Array, E: Array, chains: Array, params: Array, s_p: Array, 
     (``chains`` ``(N, C_ROWS, J)``, or ``(1, C_ROWS, J)`` for all rows); with a ``newton`` or ``joints``
     observation ``(N, 2·J + 2)``, the Newton action (:func:`_newton`) last."""
     n, dof = Q.shape
-    kind = params[P_OBSERVATION]
-    newton = kind == OBS_NEWTON or kind == OBS_JOINTS
+    kind = params[layout.P_OBSERVATION]
+    newton = kind == layout.OBS_NEWTON or kind == layout.OBS_JOINTS
     out = np.empty((n, 2 * dof + 2 if newton else dof + 2))
     tip = np.empty((4, 4))
     frames = np.empty((dof, 4, 4))
@@ -311,7 +262,7 @@ def joints_observation_batch(Q: Array, E: Array, pos: Array, rot: Array, on_goal
     ``s_p``, ``s_r``), ``(N, JOINT_GLOBALS + J·JOINT_FEATURES)`` float32: the loop's own :func:`_observe_joints`
     on the features :func:`_descent_of` computes, so training and the service see the same numbers."""
     n, dof = Q.shape
-    out = np.empty((n, JOINT_GLOBALS + dof * JOINT_FEATURES), dtype=np.float32)
+    out = np.empty((n, layout.JOINT_GLOBALS + dof * layout.JOINT_FEATURES), dtype=np.float32)
     tip = np.empty((4, 4))
     frames = np.empty((dof, 4, 4))
     desc = np.zeros(8 * dof + 2)
@@ -339,17 +290,17 @@ def _descent_of(q: Array, e: Array, tip: Array, frames: Array, chain: Array, par
     dof = q.shape[0]
     desc = np.zeros(8 * dof + 2)
     desc[dof + 1] = 1.0
-    kind = params[P_OBSERVATION]
-    if kind == OBS_DESCENT or kind == OBS_NEWTON or kind == OBS_JOINTS:
+    kind = params[layout.P_OBSERVATION]
+    if kind == layout.OBS_DESCENT or kind == layout.OBS_NEWTON or kind == layout.OBS_JOINTS:
         J = jacobian(q, tip, frames, chain)
-        _descent(q, e, J, chain, params, tols[T_SHOWN_SCALE_MM], tols[T_SHOWN_SCALE_DEG], desc)
-        if kind == OBS_NEWTON or kind == OBS_JOINTS:
+        _descent(q, e, J, chain, params, tols[layout.T_SHOWN_SCALE_MM], tols[layout.T_SHOWN_SCALE_DEG], desc)
+        if kind == layout.OBS_NEWTON or kind == layout.OBS_JOINTS:
             _newton(q, e, J, chain, params, desc[dof + 2:])
             for j in range(dof):  # kept for the step: a residual step adds it to the policy's action
-                state[S_NEWTON + j] = desc[dof + 2 + j]
-        if kind == OBS_JOINTS:
+                state[layout.S_NEWTON + j] = desc[dof + 2 + j]
+        if kind == layout.OBS_JOINTS:
             _columns(J, params, desc[2 * dof + 2:])
-    state[S_SIGMA] = desc[dof + 1]
+    state[layout.S_SIGMA] = desc[dof + 1]
     return desc
 
 
@@ -360,7 +311,7 @@ def _measure(q: Array, target: Array, chain: Array, params: Array, e: Array, tip
     (:func:`service.core.policy_step.measure`): for a
     position policy the orientation rows of ``e`` are 0 and its norm 0."""
     pos, rot = pose_errors_into(q, target, chain, e, tip, frames)
-    if params[P_GOAL] == 1.0:
+    if params[layout.P_GOAL] == 1.0:
         e[3] = e[4] = e[5] = 0.0
         rot = 0.0
     return pos, rot
@@ -369,7 +320,7 @@ def _measure(q: Array, target: Array, chain: Array, params: Array, e: Array, tip
 @njit(cache=True, fastmath=False)
 def _relative(pos: float, rot: float, tols: Array, norm: float) -> float:
     """:func:`service.core.policy_step.relative_error` of one configuration, the same operations."""
-    x, y = pos / tols[T_SCALE_MM], rot / tols[T_SCALE_DEG]
+    x, y = pos / tols[layout.T_SCALE_MM], rot / tols[layout.T_SCALE_DEG]
     if norm == 2.0:
         return math.hypot(x, y)
     return math.pow(math.pow(x, norm) + math.pow(y, norm), 1.0 / norm)
@@ -381,9 +332,9 @@ def _next_observation(q: Array, e: Array, pos: float, rot: float, tip: Array, fr
     """The observation at ``q`` (just measured) into ``obs``, σ into the state."""
     desc = _descent_of(q, e, tip, frames, chain, params, tols, state)
     # the on-goal flag is against the tolerance the policy is shown (service.solvers.policy)
-    shown_p, shown_r = tols[T_SHOWN_MM], tols[T_SHOWN_DEG]
+    shown_p, shown_r = tols[layout.T_SHOWN_MM], tols[layout.T_SHOWN_DEG]
     _observe(q, e, pos, rot, pos <= shown_p and rot <= shown_r, shown_p, shown_r, chain,
-             int(params[P_OBSERVATION]), desc, obs)
+             int(params[layout.P_OBSERVATION]), desc, obs)
 
 
 @njit(cache=True, fastmath=False)
@@ -395,13 +346,13 @@ def start(q: Array, target: Array, chain: Array, params: Array, tols: Array, e: 
     frames = np.empty((q.shape[0], 4, 4))
     pos, rot = _measure(q, target, chain, params, e, tip, frames)
     _next_observation(q, e, pos, rot, tip, frames, chain, params, tols, obs, state)
-    state[S_COUNT] = 0.0
-    state[S_BEST_RHO] = _relative(pos, rot, tols, params[P_NORM])
-    state[S_BEST_INDEX] = 0.0
-    state[S_POS], state[S_ROT] = pos, rot
-    state[S_REACHED] = 0.0
-    state[S_BEST_POS], state[S_BEST_ROT] = pos, rot
-    state[S_START_POS], state[S_START_ROT] = pos, rot
+    state[layout.S_COUNT] = 0.0
+    state[layout.S_BEST_RHO] = _relative(pos, rot, tols, params[layout.P_NORM])
+    state[layout.S_BEST_INDEX] = 0.0
+    state[layout.S_POS], state[layout.S_ROT] = pos, rot
+    state[layout.S_REACHED] = 0.0
+    state[layout.S_BEST_POS], state[layout.S_BEST_ROT] = pos, rot
+    state[layout.S_START_POS], state[layout.S_START_ROT] = pos, rot
 
 
 @njit(cache=True, fastmath=False)
@@ -412,41 +363,42 @@ def advance(k: int, q: Array, action: F32, target: Array, chain: Array, params: 
     written; returns True when it stops: reached (on goal ``on_goal_num`` times in a row, ``S_REACHED``), or
     stalled (its best ``stall_steps`` steps old, ``P_STALL``)."""
     dof = q.shape[0]
-    scale = step_scale_at(state[S_POS], state[S_ROT], params)
-    if params[P_CANCELLATION] > 0.0:  # the step shrinks where the two errors pull apart
-        scale = scale * min(state[S_SIGMA] / params[P_CANCELLATION], 1.0)
+    scale = step_scale_at(state[layout.S_POS], state[layout.S_ROT], params)
+    if params[layout.P_CANCELLATION] > 0.0:  # the step shrinks where the two errors pull apart
+        scale = scale * min(state[layout.S_SIGMA] / params[layout.P_CANCELLATION], 1.0)
     a = np.empty(action.shape[1])
     for i in range(action.shape[1]):
         v = float(action[0, i])
         if not math.isfinite(v):
             v = 0.0
         a[i] = min(max(v, -1.0), 1.0)
-    if params[P_GAIN] > 0.5:
-        scale = scale * params[P_GAIN_MIN] ** (0.5 * (1.0 - a[dof]))
-    if params[P_RESIDUAL] > 0.5:  # the policy's action is a correction to the Newton action
+    if params[layout.P_GAIN] > 0.5:
+        scale = scale * params[layout.P_GAIN_MIN] ** (0.5 * (1.0 - a[dof]))
+    if params[layout.P_RESIDUAL] > 0.5:  # the policy's action is a correction to the Newton action
         for j in range(dof):
-            a[j] = min(max(a[j] + state[S_NEWTON + j], -1.0), 1.0)
+            a[j] = min(max(a[j] + state[layout.S_NEWTON + j], -1.0), 1.0)
     for j in range(dof):
-        qj = q[j] + a[j] * params[P_STEP + j] * scale
-        q[j] = min(max(qj, chain[C_LOWER, j]), chain[C_UPPER, j])
+        qj = q[j] + a[j] * params[layout.P_STEP + j] * scale
+        q[j] = min(max(qj, chain[layout.C_LOWER, j]), chain[layout.C_UPPER, j])
     tip = np.empty((4, 4))
     frames = np.empty((dof, 4, 4))
     pos, rot = _measure(q, target, chain, params, e, tip, frames)
-    state[S_POS], state[S_ROT] = pos, rot
+    state[layout.S_POS], state[layout.S_ROT] = pos, rot
     for j in range(dof):
         path[k, j] = q[j]
-    on_goal = pos <= tols[T_REACH_MM] and rot <= tols[T_REACH_DEG]
-    state[S_COUNT] = state[S_COUNT] + 1.0 if on_goal else 0.0
-    rho = _relative(pos, rot, tols, params[P_NORM])
-    reached = state[S_COUNT] >= params[P_ON_GOAL_NUM]
-    if rho < state[S_BEST_RHO] or reached:
-        state[S_BEST_RHO] = rho
-        state[S_BEST_INDEX] = k
-        state[S_BEST_POS], state[S_BEST_ROT] = pos, rot
+    on_goal = pos <= tols[layout.T_REACH_MM] and rot <= tols[layout.T_REACH_DEG]
+    state[layout.S_COUNT] = state[layout.S_COUNT] + 1.0 if on_goal else 0.0
+    rho = _relative(pos, rot, tols, params[layout.P_NORM])
+    reached = state[layout.S_COUNT] >= params[layout.P_ON_GOAL_NUM]
+    if rho < state[layout.S_BEST_RHO] or reached:
+        state[layout.S_BEST_RHO] = rho
+        state[layout.S_BEST_INDEX] = k
+        state[layout.S_BEST_POS], state[layout.S_BEST_ROT] = pos, rot
     if reached:
-        state[S_REACHED] = 1.0
+        state[layout.S_REACHED] = 1.0
         return True
-    if params[P_STALL] > 0.0 and k - state[S_BEST_INDEX] >= params[P_STALL]:  # stalled: the best effort stands
+    stall = params[layout.P_STALL]
+    if stall > 0.0 and k - state[layout.S_BEST_INDEX] >= stall:  # stalled: the best effort stands
         return True
     _next_observation(q, e, pos, rot, tip, frames, chain, params, tols, obs, state)
     return False
