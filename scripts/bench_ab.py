@@ -3,9 +3,13 @@ this one (B), alternating in one run, so that both sides see the same machine; p
 
     git worktree add --detach /tmp/before <commit>
     python scripts/bench_ab.py --before /tmp/before --rounds 2 --out results/ab
+    python scripts/bench_ab.py --before /tmp/before --what solvers --rounds 6 --out results/ab -- --targets 600
 
 A side's code is chosen by ``PYTHONPATH`` (its folder first), the interpreter is this one; each round
-runs A then B. A figure's value per side is the median over its rounds; B / A below 1 is faster.
+runs A then B. A figure's value per side is the median over its rounds; B / A below 1 is faster. On a machine whose
+speed drifts over minutes, many short rounds of one bench (``--what solvers``, fewer ``--targets``) keep A and B
+closer in time than two rounds of ``all``; the DLS row (numpy, the same code on both sides when it did not change) shows
+what the drift alone does.
 """
 
 from __future__ import annotations
@@ -46,9 +50,13 @@ def _get(data: dict[str, Any], path: tuple[str, ...]) -> float:
 
 
 def figures(folder: Path) -> dict[str, float]:
-    solvers = json.loads((folder / "bench_solvers.json").read_text())
-    service = json.loads((folder / "bench_service.json").read_text())
-    out = {label: _get(solvers, s) if s else _get(service, z) for label, s, z in FIGURES}
+    found = {name: folder / f"bench_{name}.json" for name in ("solvers", "service")}
+    data = {name: json.loads(path.read_text()) for name, path in found.items() if path.exists()}
+    out = {label: _get(data["solvers"], s) if s else _get(data["service"], z) for label, s, z in FIGURES
+           if ("solvers" if s else "service") in data}
+    if "service" not in data:
+        return out
+    service = data["service"]
     for case in ("teleoperation", "random"):  # what the service adds to the solve, in bare round trips
         rt = _get(service, ("zenoh_round_trip_us", "p50"))
         over = _get(service, (f"{case}_target_to_result_us", "p50")) - _get(service, (f"{case}_solve_us", "p50"))
@@ -73,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--out", type=Path, required=True, help="folder: each run's bench output, ab.md")
     parser.add_argument("--reuse", action="store_true", help="only tabulate the runs already in --out")
+    parser.add_argument("--what", default="all", choices=("solvers", "service", "all"), help="the bench to run")
+    parser.add_argument("bench_args", nargs="*", help="after --: options for `endo-ik bench` (--targets 600)")
     args = parser.parse_args(argv)
     sides = {"A": str(args.before.resolve()), "B": str(ROOT)}
     args.out.mkdir(parents=True, exist_ok=True)
@@ -82,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
                 out = args.out / f"{side}-{k}"
                 env = {**os.environ, "PYTHONPATH": path}
                 began = time.monotonic()
-                subprocess.run([sys.executable, "-m", "service.cli", "bench", "all", "--out", str(out.resolve())],
+                subprocess.run([sys.executable, "-m", "service.cli", "bench", args.what, "--out", str(out.resolve()),
+                                *args.bench_args],
                                env=env, check=True, cwd=args.out, stdout=subprocess.DEVNULL)
                 print(f"round {k} {side}: {time.monotonic() - began:.0f} s", flush=True)
     runs = {side: [figures(p) for p in sorted(args.out.glob(f"{side}-*"))] for side in sides}

@@ -18,7 +18,7 @@ def mixed_targets(instrument: Instrument, n: int, seed: int) -> tuple[np.ndarray
 
 
 def earlier_formulation(**changes: object) -> Formulation:
-    """A formulation over the defaults it had before they became the shipped model's (``ABSENT_MEANS``: the
-    ``scaled`` observation, the paper's 0.05 rad step, no residual): the base these tests' variants are written
-    against, so that each names only the option it is about."""
-    return Formulation(**{**ABSENT_MEANS, **changes})  # type: ignore[arg-type]
+    """A formulation over the defaults it had before they became the shipped model's (``ABSENT_MEANS``: the paper's
+    0.05 rad step, no residual, the hypot measure), with the ``descent`` observation: the base these tests' variants
+    are written against, so that each names only the option it is about."""
+    return Formulation(**{**ABSENT_MEANS, "observation": "descent", **changes})  # type: ignore[arg-type]

@@ -38,7 +38,7 @@ def test_the_newton_features_are_the_damped_gauss_newton_step_as_an_action():
     q, targets = INST.random_q(rng, 50), INST.fk(INST.random_q(rng, 50))
     m = measure(INST, q, targets)
     s_p, s_r = error_scales(form, form.goal_size_mm, form.goal_rot_deg)
-    got = descent_features(INST, form, q, m.error, np.full(50, float(s_p)), np.full(50, float(s_r)))[:, INST.dof + 2:]
+    got = descent_features(INST, form, q, m.error, np.full(50, float(s_p)), np.full(50, float(s_r)))[:, INST.dof + 1:]
     _, jacs = INST.fk_and_jacobian(q)
     w = np.array([1.0, 1.0, 1.0] + [NEWTON_MM_PER_RAD ** 2] * 3)
     scale = step_scale(form, m)
@@ -123,7 +123,7 @@ def test_a_non_finite_error_gives_no_newton_action_rather_than_a_failed_solve():
     form = earlier_formulation(observation="newton", step_size_rad=0.5, trans_step_size_mm=10.0)
     q = INST.random_q(np.random.default_rng(5), 3)
     error = np.full((3, 6), np.nan)
-    got = descent_features(INST, form, q, error, np.full(3, 1.0), np.full(3, 1.0))[:, INST.dof + 2:]
+    got = descent_features(INST, form, q, error, np.full(3, 1.0), np.full(3, 1.0))[:, INST.dof + 1:]
     assert np.all(got == 0.0)
 
 

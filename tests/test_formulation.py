@@ -1,7 +1,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import fields, replace
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -9,11 +9,11 @@ import pytest
 
 from service.core.formulation import ABSENT_MEANS, FORMULATION_VERSION, Formulation, step_sizes
 from service.core.kinematics import pose_error
-from service.core.policy_step import cancellation, measure, observe, relative_error, step, step_scale, update_on_goal
-from service.solvers.onnx_policy import model_info, shipped_model_path
+from service.core.policy_step import measure, observe, relative_error, step, step_scale, update_on_goal
+from service.solvers.onnx_policy import model_info, shipped_model_path, shipped_models
 from tests.protocol import earlier_formulation
 
-EARLY_MODEL = Path(__file__).resolve().parent / "data" / "early_policy.onnx"
+EARLY_MODEL = Path(__file__).resolve().parents[1] / "experiments" / "models" / "policy_descent.onnx"
 
 
 def test_paper_observation_is_the_13_floats_of_section_2c6(instrument, rng):
@@ -31,7 +31,7 @@ def test_paper_observation_is_the_13_floats_of_section_2c6(instrument, rng):
     np.testing.assert_array_equal(obs[:, 12], on_goal)
 
 
-def test_scaled_observation_by_hand(instrument):
+def test_the_descent_observations_error_floats_by_hand(instrument):
     form = earlier_formulation(goal_size_mm=0.01, goal_rot_deg=0.1)
     q = np.array([[10.0, 0.0, 0.44, 0.0, 0.0]])
     target = instrument.fk(q[0]).copy()
@@ -125,15 +125,29 @@ def test_the_default_formulation_is_the_shipped_pose_models_and_json_names_every
 
 
 def test_a_formulation_written_before_a_field_existed_reads_as_it_was_written():
-    """A model file (or recording) lacking a field was written when that field's default was another: the
-    early test model (the ``scaled`` observation, no residual, the hypot measure) reads as trained, not as
-    today's defaults would fill it."""
+    """A model file (or recording) lacking a field was written when that field's default was another: the pose
+    model shipped before ``policy.onnx`` (written before the residual step, the stall stop and the command bounds
+    existed) reads as trained, not as today's defaults would fill it."""
     early = json.loads(model_info(EARLY_MODEL).metadata["endo_ik.formulation"])
-    assert "newton_residual" not in early and "best_effort_norm" not in early
+    assert not {"newton_residual", "stall_steps", "command_step_rad"} & set(early)
     form = Formulation.from_json(json.dumps(early))
-    assert (form.observation, form.newton_residual, form.best_effort_norm, form.stall_steps) == ("scaled", False,
-                                                                                                   2.0, 0)
-    assert form != Formulation() and set(ABSENT_MEANS) == {f.name for f in fields(Formulation)}
+    assert (form.observation, form.newton_residual, form.stall_steps, form.command_step_rad) == ("descent", False,
+                                                                                                   0, None)
+    assert form != Formulation() and set(ABSENT_MEANS) == {f.name for f in fields(Formulation)} - {"observation"}
+    with pytest.raises(ValueError, match="no observation"):
+        Formulation.from_json(json.dumps({k: v for k, v in early.items() if k != "observation"}))
+
+
+def test_a_retired_field_reads_at_its_off_value_and_is_refused_at_any_other():
+    """Every shipped model's formulation names ``cancellation_scale: null`` (an option since retired): it loads;
+    a file that used it cannot be served by this version, and says so."""
+    for path in shipped_models():
+        assert json.loads(model_info(path).metadata["endo_ik.formulation"])["cancellation_scale"] is None
+    written = json.loads(Formulation().to_json())
+    assert "cancellation_scale" not in written
+    assert Formulation.from_json(json.dumps({**written, "cancellation_scale": None})) == Formulation()
+    with pytest.raises(ValueError, match="cancellation_scale is retired"):
+        Formulation.from_json(json.dumps({**written, "cancellation_scale": 0.6}))
 
 
 @pytest.mark.parametrize("norm, mm_per_deg", [(2.0, None), (1.5, 0.26)])
@@ -167,38 +181,3 @@ def test_descent_observation_holds_a_joint_that_would_leave_its_limit(instrument
     target = instrument.fk(np.array([10.0, 0.95, 0.0, 0.0, 0.0]))  # past it
     obs = observe(form, instrument, q, measure(instrument, q, target))
     assert obs[0, 17] == 0.0 and np.linalg.norm(obs[0, 16:21]) == pytest.approx(1.0, rel=1e-6)
-
-
-def test_cancellation_is_one_where_the_errors_agree_and_zero_at_a_best_effort(instrument, rng):
-    """σ: 1 for a pure position error (nothing to trade), near 0 at the bounded optimum of ρ for a
-    target past the limits (the two errors pull apart there), and the step shrinks by min(1, σ/σ₀)."""
-    from training.best_effort import best_effort_optimum
-
-    form = earlier_formulation(observation="descent", best_effort_norm=1.5, best_effort_mm_per_deg=0.2,
-                       goal_size_mm=0.002, goal_rot_deg=0.01, cancellation_scale=0.6)
-    q = instrument.random_q(rng, 5) * 0.9
-    shifted = instrument.fk_batch(q)
-    shifted[:, :3, 3] += rng.normal(size=(5, 3))  # same orientation, 1-2 mm away
-    np.testing.assert_allclose(cancellation(form, instrument, q, measure(instrument, q, shifted)), 1.0, atol=1e-12)
-    checked = 0
-    while checked < 3:
-        q_target = instrument.random_q(rng) * 1.25
-        T = instrument.fk(q_target)
-        q_opt, rho = best_effort_optimum(instrument, T, instrument.clamp(q_target)[None], form, 0.002, 0.01)
-        if rho < 1.0:  # reachable after all: nothing to trade
-            continue
-        checked += 1
-        # scipy stops a hair inside a bound; a solve's path is clamped onto it
-        q_opt = np.where(np.isclose(q_opt, instrument.lower, atol=1e-6), instrument.lower, q_opt)
-        q_opt = np.where(np.isclose(q_opt, instrument.upper, atol=1e-6), instrument.upper, q_opt)
-        start = instrument.random_q(rng)[None] * 0.5 + 0.25 * (instrument.lower + instrument.upper)
-        assert cancellation(form, instrument, q_opt[None], measure(instrument, q_opt[None], T))[0] < 0.05
-        m = measure(instrument, start, T)
-        sigma = cancellation(form, instrument, start, m)[0]
-        assert 0.0 <= sigma <= 1.0
-        plain = replace(form, cancellation_scale=None)
-        a = np.concatenate([rng.uniform(-0.2, 0.2, size=(1, 5)), [[1.0]]], axis=1)  # small, full gain: no clamp
-        moved, unscaled = step(form, instrument, start, a, m) - start, step(plain, instrument, start, a, m) - start
-        np.testing.assert_allclose(moved, unscaled * min(sigma / 0.6, 1.0), rtol=1e-9, atol=1e-15)
-    with pytest.raises(ValueError, match="cancellation_scale"):
-        earlier_formulation(cancellation_scale=0.6)  # needs the descent observation and a best-effort weighting

@@ -90,7 +90,7 @@ def test_the_kernels_kinematics_are_the_numpy_ones_for_any_number_of_joints(chai
 
 
 def test_the_descent_features_follow_the_numpy_jacobian_for_any_number_of_joints(chain_instrument, rng):
-    """``descent_features`` ``(N, J + 2)`` against the formula written out over ``Instrument.jacobian``."""
+    """``descent_features`` ``(N, J + 1)`` against the formula written out over ``Instrument.jacobian``."""
     inst = chain_instrument
     form = earlier_formulation(observation="descent", best_effort_norm=1.5, best_effort_mm_per_deg=0.5)
     q = inst.random_q(rng, 200)
@@ -98,7 +98,7 @@ def test_the_descent_features_follow_the_numpy_jacobian_for_any_number_of_joints
     m = measure(inst, q, inst.fk_batch(inst.random_q(rng, 200) * 1.1))
     s_p, s_r = error_scales(form, 0.05, 0.1)
     got = descent_features(inst, form, q, m.error, np.full(200, s_p), np.full(200, s_r))
-    assert got.shape == (200, inst.dof + 2)
+    assert got.shape == (200, inst.dof + 1)
     k, eps, jac = form.best_effort_norm, step_sizes(form, inst), inst.jacobian(q)
     pn, rn = np.linalg.norm(m.error[:, :3], axis=1), np.linalg.norm(m.error[:, 3:], axis=1)
     x, y = pn / s_p, np.degrees(rn) / s_r
@@ -110,8 +110,6 @@ def test_the_descent_features_follow_the_numpy_jacobian_for_any_number_of_joints
     size = np.linalg.norm(g, axis=1)
     np.testing.assert_allclose(got[:, : inst.dof], g / size[:, None], rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(got[:, inst.dof], np.log10(size / (k * (x**k + y**k))) / 3.0, rtol=1e-9)
-    sigma = np.minimum(size / (np.linalg.norm(gp, axis=1) + np.linalg.norm(gr, axis=1)), 1.0)
-    np.testing.assert_allclose(got[:, inst.dof + 1], sigma, rtol=1e-9)
 
 
 def test_the_polish_reaches_reachable_targets_for_any_number_of_joints(chain_instrument, rng):
@@ -161,10 +159,9 @@ def _linear_policy_session(obs_width: int, weights: np.ndarray) -> Any:
 
 FORMULATIONS = {
     "paper": earlier_formulation(observation="paper", max_steps=60, goal_size_mm=0.5, goal_rot_deg=1.0),
-    "scaled_gain": earlier_formulation(max_steps=60, gain_action=True, goal_size_mm=0.5, goal_rot_deg=1.0),
-    "descent_cancellation": earlier_formulation(observation="descent", max_steps=150, goal_size_mm=0.5,
-                                                goal_rot_deg=1.0, best_effort_norm=1.5, best_effort_mm_per_deg=0.5,
-                                                cancellation_scale=0.3),
+    "descent_gain": earlier_formulation(max_steps=60, gain_action=True, goal_size_mm=0.5, goal_rot_deg=1.0),
+    "descent": earlier_formulation(max_steps=150, goal_size_mm=0.5, goal_rot_deg=1.0, best_effort_norm=1.5,
+                                   best_effort_mm_per_deg=0.5),
 }
 
 
@@ -199,16 +196,16 @@ def test_the_fused_loop_equals_the_plain_loop_for_any_number_of_joints(chain_ins
         loose = solver.solve(T, q0, Tolerance(2.0, 4.0))
         assert loose.steps <= a.steps  # the same path until a reach: the looser one reaches no later
         statuses.append(a.status)
-    if descent:
+    if descent and not form.gain_action:  # a random gain component may slow it to a crawl
         assert "reached" in statuses
 
 
 def test_the_observation_width_at_five_joints_is_the_papers_and_the_shipped_models():
     inst = Instrument.default()
-    for kind, width in (("paper", 13), ("scaled", 16), ("descent", 22)):
-        form = earlier_formulation(observation=kind)
+    for kind, width in (("paper", 13), ("descent", 22), ("newton", 27)):
+        form = earlier_formulation(observation=kind, newton_residual=kind == "newton")
         assert form.observation_width(inst) == width
-        assert step_params(form, inst)[P_OBSERVATION] == {"paper": 0, "scaled": 1, "descent": 2}[kind]
+        assert step_params(form, inst)[P_OBSERVATION] == {"paper": 0, "descent": 1, "newton": 2}[kind]
 
 
 def test_every_solver_reports_the_errors_of_the_clamped_start_it_began_from(instrument, rng):

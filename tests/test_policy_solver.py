@@ -69,13 +69,13 @@ def test_the_kernels_measure_and_observe_as_the_numpy_definitions_do_bit_for_bit
         assert (pos, rot) == (m.position_mm[i], m.orientation_deg[i])
         assert kernels.pose_errors(q[i], target, loop.chain) == (pos, rot) == pose_errors(instrument, q[i], target)
         on_goal = pos <= form.goal_size_mm and rot <= form.goal_rot_deg
-        desc = np.zeros(2 * instrument.dof + 2)
+        desc = np.zeros(2 * instrument.dof + 1)
         if form.observation in ("descent", "newton"):
             s_p, s_r = error_scales(form, form.goal_size_mm, form.goal_rot_deg)
             jac = kernels.jacobian(q[i], tip, frames, loop.chain)
             _descent(q[i], e, jac, loop.chain, loop.params, s_p, s_r, desc)
-            if form.observation == "newton":  # the shipped model's: the Newton action after σ
-                _newton(q[i], e, jac, loop.chain, loop.params, desc[instrument.dof + 2:])
+            if form.observation == "newton":  # the shipped model's: the Newton action after the descent
+                _newton(q[i], e, jac, loop.chain, loop.params, desc[instrument.dof + 1:])
         _observe(q[i], e, pos, rot, on_goal, form.goal_size_mm, form.goal_rot_deg, loop.chain, kind, desc, obs)
         assert np.array_equal(obs[0], obs_np[i])
 

@@ -103,7 +103,7 @@ EXPECTED: dict[str, tuple[int, tuple[str, ...]]] = {
     "endo-ik client --query --position 0 0 56.5 --goal position": (0, ('"goal": "position"', '"status": "reached"')),
     "endo-ik health": (0, ("healthy: ", '"instrument": "left"')),
     "endo-ik replay recordings/regression/session.mcap": (0, ("0 changed", "OK: everything matches")),
-    "endo-ik replay recordings/regression/session.mcap --model tests/data/early_policy.onnx --json diff.json":
+    "endo-ik replay recordings/regression/session.mcap --model experiments/models/policy_descent.onnx --json diff.json":
         (1, ("| changed |", "REGRESSION")),
     "endo-ik replay --check recordings/": (0, ("0 problems", "OK: everything matches")),
     "endo-ik model-info service/data/policy.onnx": (0, ("serves the family around 'i2snake-5dof'",
@@ -113,7 +113,7 @@ EXPECTED: dict[str, tuple[int, tuple[str, ...]]] = {
         (0, ("wrote viz.mcap", "viewer messages")),
 }
 
-LINKED = ("tests", "schemas", "scripts", "config", "docs", "service", "training")
+LINKED = ("tests", "schemas", "scripts", "config", "docs", "service", "training", "experiments")
 
 
 def readme_commands() -> list[tuple[str, str]]:

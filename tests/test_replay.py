@@ -13,7 +13,7 @@ from service.edge.mcap_files import read_complete_records
 
 ROOT = Path(__file__).parents[1]
 REGRESSION = ROOT / "recordings" / "regression" / "session.mcap"
-EARLY_MODEL = ROOT / "tests" / "data" / "early_policy.onnx"
+EARLY_MODEL = ROOT / "experiments" / "models" / "policy_descent.onnx"  # another model: the one shipped before
 
 
 def run(capsys, *args: str) -> tuple[int, str]:

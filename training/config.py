@@ -22,7 +22,7 @@ from typing import Any
 
 from service.core.description import InstrumentDescription, load_description, parse_description
 from service.core.family import InstrumentFamily, Spread
-from service.core.formulation import ABSENT_MEANS, Formulation
+from service.core.formulation import ABSENT_MEANS, RETIRED, Formulation
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 NETWORKS = ("mlp", "joints_local")  # SB3's MLP, or the network shared across joints (training.shared)
@@ -235,7 +235,11 @@ def written_config(raw: dict[str, Any]) -> TrainConfig:
     a formulation field it lacks did not exist then and means what :data:`~service.core.formulation.ABSENT_MEANS`
     says (a preset, by contrast, names what it changes from today's defaults: :func:`config_from_dict`)."""
     raw = dict(raw)
-    raw["formulation"] = {**ABSENT_MEANS, **raw.get("formulation", {})}
+    formulation = {**ABSENT_MEANS, **raw.get("formulation", {})}
+    for name, off in RETIRED.items():  # a field since retired, written at its "off" value
+        if formulation.pop(name, off) != off:
+            raise ValueError(f"config: formulation.{name} is retired; this version cannot train or serve with it")
+    raw["formulation"] = formulation
     return config_from_dict(raw)
 
 

@@ -14,7 +14,8 @@ on :mod:`service.core.formulation` (the observation and step the service uses).
   ``[1, targets.unreachable_scale_max]`` (mostly unreachable: the policy learns a best effort).
 - *Reset*: new target; q uniform inside the limits.
 - *Action*: ``a ∈ [-1, 1]⁵``; ``q ← clamp(q + a·ε·s)`` (:func:`service.core.policy_step.step`).
-- *Observation*: :func:`service.core.policy_step.observe` (13 floats ``paper``, 16 ``scaled``, 22 ``descent``).
+- *Observation*: :func:`service.core.policy_step.observe` (13 floats ``paper``, 22 ``descent``, 27 ``newton``,
+  ``12 + 14·J`` ``joints``).
 - *Reward*: ``progress_weight·(log ρ_prev − log ρ) + reach_bonus·[reached] − (position_cost_weight·e_p
   + rot_cost_factor·e_r + time_cost + angle_cost·Σq_rot² + moving_cost_factor·‖Δq‖ + displacement_cost·Δd
   + correction_cost·mean(clip(a, -1, 1)²))`` (``d`` the range-scaled distance from the episode's start: over an

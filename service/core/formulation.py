@@ -19,7 +19,7 @@ entries and everything after it moves along; the descent direction takes ``J``: 
     12     on goal now (1.0 or 0.0)                         –
     ====== ================================================ =====================
 
-``scaled`` (16 floats, scale-invariant)
+``descent`` (22 floats: scale-invariant, then where the error measure falls fastest)
     ====== ================================================ =====================
     index  value                                            range
     ====== ================================================ =====================
@@ -31,13 +31,6 @@ entries and everything after it moves along; the descent direction takes ``J``: 
     13     on goal now (1.0 or 0.0)                         {0, 1}
     14     log10(goal_size / 1 mm) / 3                      current tolerance
     15     log10(goal_rot / 1°) / 3                         current tolerance
-    ====== ================================================ =====================
-
-``descent`` (22 floats: ``scaled``, then where the error measure falls fastest; the shipped one)
-    ====== ================================================ =====================
-    index  value                                            range
-    ====== ================================================ =====================
-    0-15   as ``scaled``
     16-20  unit direction, in action space, of steepest     [-1, 1]
            descent of ``ρ`` (:func:`~service.core.policy_step.relative_error`, at the
            tolerance shown): ``-∇ρ`` through the Jacobian
@@ -107,10 +100,7 @@ unless ``command_step_rad`` / ``command_trans_step_mm`` are smaller: then a poli
 interpolated moves within them (:func:`command_steps`, the fast preset's 0.5 rad steps as 0.05 rad moves).
 With ``gain_action`` the action has one more component ``a_g`` and ``g = gain_min^((1 − a_g)/2)`` (from
 ``gain_min`` at ``a_g = −1`` to 1 at ``a_g = 1``): the policy may slow down where the error cannot shrink
-(an unreachable target's best effort); otherwise ``g = 1``. With ``cancellation_scale`` ``σ₀``, ``s`` is
-also multiplied by ``min(1, σ / σ₀)``, ``σ`` the :func:`~service.core.policy_step.cancellation` of the descent:
-where the position and the orientation error ask for opposite moves (near a best effort's optimum) the step shrinks with
-what is left of their sum, so that the policy settles there instead of circling it.
+(an unreachable target's best effort); otherwise ``g = 1``.
 """
 
 from __future__ import annotations
@@ -136,15 +126,15 @@ Kinematics = Instrument | InstrumentBatch  # one instrument, or one per row (the
 
 
 def _observation_width(kind: str, dof: int) -> int:
-    """``J + 8`` (paper), ``J + 11`` (scaled), ``2·J + 12`` (descent: ``scaled``, then ``J + 1`` descent features),
+    """``J + 8`` (paper), ``2·J + 12`` (descent: ``J + 11`` of the error, then ``J + 1`` descent features),
     ``3·J + 12`` (newton: ``descent``, then the ``J`` floats of the Newton action), ``JOINT_GLOBALS + J·JOINT_FEATURES``
     (joints: what every joint shares, then each joint's own)."""
-    return {"paper": dof + 8, "scaled": dof + 11, "descent": 2 * dof + 12, "newton": 3 * dof + 12,
+    return {"paper": dof + 8, "descent": 2 * dof + 12, "newton": 3 * dof + 12,
             "joints": layout.JOINT_GLOBALS + dof * layout.JOINT_FEATURES}[kind]
 
 
-OBSERVATION_KINDS = ("paper", "scaled", "descent", "newton", "joints")
-OBSERVATION_CODE = {"paper": layout.OBS_PAPER, "scaled": layout.OBS_SCALED, "descent": layout.OBS_DESCENT,
+OBSERVATION_KINDS = ("paper", "descent", "newton", "joints")
+OBSERVATION_CODE = {"paper": layout.OBS_PAPER, "descent": layout.OBS_DESCENT,
                     "newton": layout.OBS_NEWTON, "joints": layout.OBS_JOINTS}  # the kernels' kind
 
 
@@ -157,7 +147,7 @@ class Formulation:
     stall stop; a preset or a model file names every field it changes (a file written before a field existed:
     :data:`ABSENT_MEANS`).
 
-    :param observation: ``paper`` (13 raw floats), ``scaled`` (16), ``descent`` (22), ``newton`` (27) or ``joints``
+    :param observation: ``paper`` (13 raw floats), ``descent`` (22), ``newton`` (27) or ``joints``
         (``12 + 14·J``), widths at ``J = 5``; see the module docstring.
     :param step_size_rad: largest step of a rotational (rolling, revolute) joint per policy step, rad.
     :param trans_step_size_mm: largest step of the prismatic joint per policy step, mm.
@@ -176,11 +166,6 @@ class Formulation:
         answer may trade more of one error for less of the other.
     :param best_effort_mm_per_deg: mm of position error that weigh as much as 1° of orientation error in
         that measure; ``None``: the tolerance's own ratio ``goal_size_mm / goal_rot_deg``.
-    :param cancellation_scale: ``σ₀``: with it, the step is also scaled by ``min(1, σ / σ₀)``, ``σ`` the
-        descent's cancellation (:func:`~service.core.policy_step.cancellation`): 1 where moving lowers both errors
-        together, 0 at
-        a best effort's trade-off, where the position and the orientation error pull apart. Needs the
-        ``descent`` observation and ``best_effort_mm_per_deg``.
     :param command_step_rad: the largest move of a rotational joint between two commanded path points, rad:
         a policy step larger than it is commanded as that many interpolated points (:func:`command_steps`);
         ``None``: the policy step (``step_size_rad``) is the bound.
@@ -224,7 +209,6 @@ class Formulation:
     gain_min: float = 0.01
     best_effort_norm: float = 1.5
     best_effort_mm_per_deg: float | None = 0.2
-    cancellation_scale: float | None = None
     goal: PolicyGoal = "pose"
     command_step_rad: float | None = 0.05
     command_trans_step_mm: float | None = 1.0
@@ -255,13 +239,6 @@ class Formulation:
         w = self.best_effort_mm_per_deg
         if w is not None and not (np.isfinite(w) and w > 0):
             raise ValueError(f"best_effort_mm_per_deg: expected a positive finite number or null, got {w!r}")
-        c = self.cancellation_scale
-        if c is not None:
-            if not (np.isfinite(c) and c > 0):
-                raise ValueError(f"cancellation_scale: expected a positive finite number or null, got {c!r}")
-            if self.observation not in ("descent", "newton", "joints") or w is None:
-                raise ValueError("cancellation_scale: needs observation 'descent', 'newton' or 'joints' and "
-                                 "best_effort_mm_per_deg")
         if self.newton_residual and self.observation not in ("newton", "joints"):
             raise ValueError("newton_residual: needs observation 'newton' or 'joints'")
         if self.observation == "joints" and (self.gain_action or not self.newton_residual):
@@ -302,6 +279,12 @@ class Formulation:
         version = raw.pop("version", None)
         if version != FORMULATION_VERSION:
             raise ValueError(f"formulation version: expected {FORMULATION_VERSION!r}, got {version!r}")
+        for name, off in RETIRED.items():  # written by earlier versions, at the value that changes nothing
+            if name in raw and raw.pop(name) != off:
+                raise ValueError(f"formulation: {name} is retired (no shipped model used it); this version serves "
+                                 f"it only at {off!r}: retrain with this version")
+        if "observation" not in raw:
+            raise ValueError("formulation: no observation (every version names it)")
         known = {f.name for f in fields(cls)}
         unknown = set(raw) - known
         if unknown:
@@ -312,15 +295,22 @@ class Formulation:
 # What a field missing from a written formulation meant: a model file or recording written before the field
 # existed, or (``goal``, ``newton_active_set``, ``newton_damping``, ``restarts``) by a writer that left fields at
 # the then defaults out. The defaults of the dataclass are the shipped formulation (``policy.onnx``'s); these are
-# the values a file written under the earlier defaults (the paper's step, the ``scaled`` observation) relied on.
+# the values a file written under the earlier defaults (the paper's step, no residual) relied on. Every file names
+# its observation (the first version wrote it), so a formulation without one is refused.
 ABSENT_MEANS: dict[str, Any] = {
-    "observation": "scaled", "step_size_rad": 0.05, "trans_step_size_mm": 1.0, "adaptive_step": True,
+    "step_size_rad": 0.05, "trans_step_size_mm": 1.0, "adaptive_step": True,
     "step_scale_position_mm": 2.0, "step_scale_orientation_deg": 4.0, "goal_size_mm": 0.01, "goal_rot_deg": 0.01,
     "on_goal_num": 5, "max_steps": 300, "gain_action": False, "gain_min": 0.01, "best_effort_norm": 2.0,
-    "best_effort_mm_per_deg": None, "cancellation_scale": None, "goal": "pose", "command_step_rad": None,
+    "best_effort_mm_per_deg": None, "goal": "pose", "command_step_rad": None,
     "command_trans_step_mm": None, "newton_residual": False, "stall_steps": 0, "newton_active_set": False,
     "newton_damping": None, "restarts": 0,
 }
+
+
+# Fields earlier versions wrote that no shipped model used, each with the value that meant "off": a file that has it
+# at that value reads as before; at another it is refused (``cancellation_scale``: a step shrunk where the position
+# and orientation errors pull apart: trained, it measured worse in position, docs/model_card.md, ship_q).
+RETIRED: dict[str, Any] = {"cancellation_scale": None}
 
 
 def step_sizes(formulation: Formulation, instrument: Kinematics) -> Array:
@@ -356,7 +346,6 @@ def step_params(formulation: Formulation, instrument: Kinematics) -> Array:
     params[layout.P_ADAPTIVE], params[layout.P_GAIN] = float(f.adaptive_step), float(f.gain_action)
     params[layout.P_GAIN_MIN] = f.gain_min
     params[layout.P_ON_GOAL_NUM], params[layout.P_NORM] = float(f.on_goal_num), f.best_effort_norm
-    params[layout.P_CANCELLATION] = f.cancellation_scale or 0.0
     params[layout.P_OBSERVATION] = OBSERVATION_CODE[f.observation]
     params[layout.P_GOAL] = GOAL_CODE[f.goal]
     params[layout.P_RESIDUAL] = float(f.newton_residual)

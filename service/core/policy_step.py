@@ -23,8 +23,8 @@ _LOG_FLOOR = 1e-9  # below any error the float64 kinematics resolves, keeps log1
 
 def descent_features(instrument: Kinematics, formulation: Formulation, q: Array, error: Array, s_p: Array,
                      s_r: Array) -> Array:
-    """The ``descent`` observation's last ``J + 1`` floats, then the cancellation σ, ``(N, J + 2)`` (then, for a
-    ``newton`` observation, its ``J`` Newton floats: ``(N, 2·J + 2)``), for ``q``
+    """The ``descent`` observation's last ``J + 1`` floats, ``(N, J + 1)`` (then, for a ``newton`` or ``joints``
+    observation, its ``J`` Newton floats: ``(N, 2·J + 1)``), for ``q``
     ``(N, J)`` and its pose error ``(N, 6)``, with the error scales ``s_p``, ``s_r`` ``(N,)`` (mm, deg;
     :func:`error_scales`)."""
     return descent_batch(np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(error, dtype=np.float64),
@@ -85,20 +85,20 @@ def observe(
             kernel_chains(instrument), step_params(formulation, instrument),
             np.ascontiguousarray(np.broadcast_to(s_p, (n,)), dtype=np.float64),
             np.ascontiguousarray(np.broadcast_to(s_r, (n,)), dtype=np.float64))
-    parts = [_scaled_observation(instrument, q, m, on_goal, tol_p, tol_r)]
-    if formulation.observation in ("descent", "newton"):
-        s_p, s_r = error_scales(formulation, tol_p, tol_r)
-        features = descent_features(instrument, formulation, q, m.error, np.broadcast_to(s_p, tol_p.shape),
-                                    np.broadcast_to(s_r, tol_r.shape))
-        parts.append(features[:, : instrument.dof + 1])
-        if formulation.observation == "newton":
-            parts.append(features[:, instrument.dof + 2:])
+    parts = [_error_observation(instrument, q, m, on_goal, tol_p, tol_r)]  # descent or newton
+    s_p, s_r = error_scales(formulation, tol_p, tol_r)
+    features = descent_features(instrument, formulation, q, m.error, np.broadcast_to(s_p, tol_p.shape),
+                                np.broadcast_to(s_r, tol_r.shape))
+    parts.append(features[:, : instrument.dof + 1])
+    if formulation.observation == "newton":
+        parts.append(features[:, instrument.dof + 1:])
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 
-def _scaled_observation(instrument: Kinematics, q: Array, m: Measurement, on_goal: Array, tol_p: Array,
+def _error_observation(instrument: Kinematics, q: Array, m: Measurement, on_goal: Array, tol_p: Array,
                         tol_r: Array) -> Array:
-    """The 16 floats of the ``scaled`` observation, float64."""
+    """The first ``J + 11`` floats of the ``descent`` and ``newton`` observations (q in its range, the errors'
+    directions and sizes, on goal, the tolerance shown), float64."""
     q_unit = 2.0 * (q - instrument.lower) / (instrument.upper - instrument.lower) - 1.0
     pos_norm = np.maximum(m.position_mm, _LOG_FLOOR)
     rot_norm_rad = np.maximum(np.linalg.norm(m.error[:, 3:], axis=1), _LOG_FLOOR)
@@ -124,16 +124,6 @@ def step_scale(formulation: Formulation, m: Measurement) -> Array:
     return np.minimum(ratio, 1.0)
 
 
-def cancellation(formulation: Formulation, instrument: Kinematics, q: Array, m: Measurement) -> Array:
-    """``σ = ‖∇ρ‖ / (‖∇ρ_p‖ + ‖∇ρ_r‖)`` ``(N,)`` in [0, 1], in action space at the formulation's tolerance:
-    how much of what the position and the orientation error each ask for survives their sum (a joint at
-    a limit that the sum would push out held). 1 where both fall together; 0 at a trade-off optimum."""
-    s_p, s_r = error_scales(formulation, formulation.goal_size_mm, formulation.goal_rot_deg)
-    n = q.shape[0]
-    features = descent_features(instrument, formulation, q, m.error, np.full(n, float(s_p)), np.full(n, float(s_r)))
-    return features[:, instrument.dof + 1]
-
-
 def step(formulation: Formulation, instrument: Kinematics, q: Array, action: Array, m: Measurement) -> Array:
     """The next configuration ``(N, J)``: ``clamp(q + clip(a, -1, 1)·ε·s)``; never outside the limits.
 
@@ -141,15 +131,13 @@ def step(formulation: Formulation, instrument: Kinematics, q: Array, action: Arr
     """
     a = np.clip(np.nan_to_num(np.asarray(action, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0), -1.0, 1.0)
     scale = step_scale(formulation, m)
-    if formulation.cancellation_scale is not None:
-        scale = scale * np.minimum(cancellation(formulation, instrument, q, m) / formulation.cancellation_scale, 1.0)
     if formulation.gain_action:
         scale = scale * libm.power(formulation.gain_min, 0.5 * (1.0 - a[:, -1]))
     if formulation.newton_residual:  # the policy's action corrects the Newton action (the kernel's, as observed)
         s_p, s_r = error_scales(formulation, formulation.goal_size_mm, formulation.goal_rot_deg)
         n = q.shape[0]
         newton = descent_features(instrument, formulation, q, m.error, np.full(n, float(s_p)),
-                                  np.full(n, float(s_r)))[:, instrument.dof + 2:]
+                                  np.full(n, float(s_r)))[:, instrument.dof + 1:]
         a = a.copy()
         a[:, : instrument.dof] = np.clip(a[:, : instrument.dof] + newton, -1.0, 1.0)
     delta = a[:, : instrument.dof] * step_sizes(formulation, instrument) * scale[:, None]

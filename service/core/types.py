@@ -15,5 +15,5 @@ Errors = tuple[float, float]  # a pose's position error (mm) and orientation err
 JointType = Literal["prismatic", "revolute", "rolling"]
 Goal = Literal["pose", "position", "position_priority"]  # what a request asks (service.core.goals)
 PolicyGoal = Literal["pose", "position"]  # what a policy is trained to meet (Formulation.goal)
-ObservationKind = Literal["paper", "scaled", "descent", "newton", "joints"]  # service.core.formulation
+ObservationKind = Literal["paper", "descent", "newton", "joints"]  # service.core.formulation
 Status = Literal["reached", "unreachable", "failed"]  # a solver's verdict (service.solvers.result)

@@ -27,7 +27,7 @@ C_TOOL = 23  # the tool length along the last z, mm, the same in every column
 C_ROWS = 24
 
 # The observation kinds (service.core.formulation's module docstring has their layouts).
-OBS_PAPER, OBS_SCALED, OBS_DESCENT, OBS_NEWTON, OBS_JOINTS = 0, 1, 2, 3, 4
+OBS_PAPER, OBS_DESCENT, OBS_NEWTON, OBS_JOINTS = 0, 1, 2, 3
 # The joints observation (formulation's module docstring): JOINT_GLOBALS floats shared by every joint, then
 # JOINT_FEATURES per joint; its Jacobian columns in units of JOINT_LEVER_MM per full action (the lever's part).
 JOINT_GLOBALS, JOINT_FEATURES = 12, 14
@@ -46,14 +46,13 @@ P_GAIN = 3  # gain_action, 1.0 or 0.0
 P_GAIN_MIN = 4  # gain_min
 P_ON_GOAL_NUM = 5  # on_goal_num
 P_NORM = 6  # best_effort_norm k of the relative error
-P_CANCELLATION = 7  # cancellation_scale σ₀ (0.0: none)
-P_OBSERVATION = 8  # OBS_PAPER, OBS_SCALED or OBS_DESCENT
-P_GOAL = 9  # formulation.goal: 0.0 pose, 1.0 position (the orientation rows of the error not measured)
-P_RESIDUAL = 10  # newton_residual, 1.0 or 0.0: the Newton action is added to the policy's
-P_STALL = 11  # stall_steps: a solve stops when its best is this many steps old (0.0: off)
-P_ACTIVE = 12  # newton_active_set, 1.0 or 0.0: a joint at a limit that the error pushes outward: out of the Newton step
-P_DAMPING = 13  # the Newton step's damping λ (newton_damping, else NEWTON_DAMPING)
-P_STEP = 14  # P_STEP + j: joint j's largest step (mm or rad), formulation.step_sizes
+P_OBSERVATION = 7  # the observation kind, OBS_*
+P_GOAL = 8  # formulation.goal: 0.0 pose, 1.0 position (the orientation rows of the error not measured)
+P_RESIDUAL = 9  # newton_residual, 1.0 or 0.0: the Newton action is added to the policy's
+P_STALL = 10  # stall_steps: a solve stops when its best is this many steps old (0.0: off)
+P_ACTIVE = 11  # newton_active_set, 1.0 or 0.0: a joint at a limit that the error pushes outward: out of the Newton step
+P_DAMPING = 12  # the Newton step's damping λ (newton_damping, else NEWTON_DAMPING)
+P_STEP = 13  # P_STEP + j: joint j's largest step (mm or rad), formulation.step_sizes
 
 # The tolerances of one request (formulation.tolerance_array), T_SIZE floats.
 T_REACH_MM = 0  # the reach tolerance: when the loop stops and whether the result is reached
@@ -62,7 +61,7 @@ T_SHOWN_MM = 2  # the tolerance shown to the policy (the formulation's own) and 
 T_SHOWN_DEG = 3
 T_SCALE_MM = 4  # the relative error's scales (formulation.error_scales) at the reach tolerance:
 T_SCALE_DEG = 5  # the best-effort pick ranks by them
-T_SHOWN_SCALE_MM = 6  # the scales at the shown tolerance: the descent observation and its σ
+T_SHOWN_SCALE_MM = 6  # the scales at the shown tolerance: the descent observation
 T_SHOWN_SCALE_DEG = 7
 T_SIZE = 8
 
@@ -75,11 +74,10 @@ S_ROT = 4  # orientation error now, deg
 S_REACHED = 5  # 1.0 once reached
 S_BEST_POS = 6  # errors of the best step, mm
 S_BEST_ROT = 7  # deg
-S_SIGMA = 8  # the descent's cancellation σ now (1.0 without a descent observation)
-S_START_POS = 9  # errors of the start, mm
-S_START_ROT = 10  # deg
-S_NEWTON = 11  # S_NEWTON + j: the Newton action at the current configuration (newton observation), up to 8 joints
-S_SIZE = 19
+S_START_POS = 8  # errors of the start, mm
+S_START_ROT = 9  # deg
+S_NEWTON = 10  # S_NEWTON + j: the Newton action at the current configuration (newton observation), up to 8 joints
+S_SIZE = 18
 
 
 def chain_array(instrument: Instrument) -> Array:

@@ -22,8 +22,8 @@ from service.core.types import F32, Array
 def _observe(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: bool, tol_p: float, tol_r: float,
              chain: Array, kind: int, desc: Array, obs: F32) -> None:
     """The observation of ``kind`` (``OBS_*``, layouts in service.core.formulation) into ``obs`` (1, width)
-    float32; ``desc`` (8·J + 2,) is :func:`_descent_of`'s: the descent features (``OBS_DESCENT``, ``OBS_NEWTON``,
-    ``OBS_JOINTS``), σ, the Newton action (``OBS_NEWTON``, ``OBS_JOINTS``), then the Jacobian's columns
+    float32; ``desc`` (8·J + 1,) is :func:`_descent_of`'s: the descent features (``OBS_DESCENT``, ``OBS_NEWTON``,
+    ``OBS_JOINTS``), the Newton action (``OBS_NEWTON``, ``OBS_JOINTS``), then the Jacobian's columns
     (``OBS_JOINTS``, :func:`_columns`)."""
     dof = q.shape[0]
     if kind == layout.OBS_JOINTS:
@@ -52,12 +52,11 @@ def _observe(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: bool, t
     obs[0, dof + 8] = 1.0 if on_goal else 0.0
     obs[0, dof + 9] = math.log10(tol_p) / 3.0
     obs[0, dof + 10] = math.log10(tol_r) / 3.0
-    if kind == layout.OBS_DESCENT or kind == layout.OBS_NEWTON:
-        for i in range(dof + 1):
-            obs[0, dof + 11 + i] = desc[i]
+    for i in range(dof + 1):  # descent or newton: the descent's features
+        obs[0, dof + 11 + i] = desc[i]
     if kind == layout.OBS_NEWTON:
         for j in range(dof):
-            obs[0, 2 * dof + 12 + j] = desc[dof + 2 + j]
+            obs[0, 2 * dof + 12 + j] = desc[dof + 1 + j]
 
 
 @njit(cache=True, fastmath=False)
@@ -85,14 +84,14 @@ def _observe_joints(q: Array, e: Array, pos_mm: float, rot_deg: float, on_goal: 
         obs[0, base] = 1.0  # present (a padded joint in a training batch is all zeros)
         obs[0, base + 1] = 2.0 * (q[j] - lower) / (chain[layout.C_UPPER, j] - lower) - 1.0
         obs[0, base + 2] = desc[j]
-        obs[0, base + 3] = desc[dof + 2 + j] / layout.NEWTON_CLIP
+        obs[0, base + 3] = desc[dof + 1 + j] / layout.NEWTON_CLIP
         prismatic = chain[layout.C_PRISMATIC, j] > 0.5
         rolling = chain[layout.C_TWO_R, j] > 0.0
         obs[0, base + 4] = 1.0 if prismatic else 0.0
         obs[0, base + 5] = 1.0 if rolling else 0.0
         obs[0, base + 6] = 0.0 if prismatic or rolling else 1.0
         for i in range(6):
-            obs[0, base + 7 + i] = desc[2 * dof + 2 + 6 * j + i]
+            obs[0, base + 7 + i] = desc[2 * dof + 1 + 6 * j + i]
         obs[0, base + 13] = j / (dof - 1.0) if dof > 1 else 0.0
 
 
@@ -110,14 +109,12 @@ def _columns(J: Array, params: Array, out: Array) -> None:
 
 @njit(cache=True, fastmath=False)
 def _descent(q: Array, e: Array, J: Array, chain: Array, params: Array, s_p: float, s_r: float, out: Array) -> None:
-    """The ``descent`` observation's J + 1 floats into ``out[:J + 1]``, the cancellation σ into ``out[J + 1]``
-    (see :mod:`service.core.formulation`).
+    """The ``descent`` observation's J + 1 floats into ``out[:J + 1]`` (see :mod:`service.core.formulation`).
 
     ``ρ^k = x^k + y^k`` with ``x = ‖e_p‖/s_p``, ``y = ‖e_r‖/s_r`` (degrees); with ``e`` linearized as
     ``-J·Δq``, ``-∇(ρ^k) = k·x^(k-1)/s_p·J_pᵀu_p + k·y^(k-1)/s_r·J_ωᵀu_r``; times the step sizes
     (action space), a joint at a limit that it would push out held at 0; its direction, then
-    ``log10(‖·‖ / (k·ρ^k)) / 3``, the relative fall of ρ per unit action; ``σ = ‖g‖ / (‖g_p‖ + ‖g_r‖)``
-    of the position and orientation parts before the sum (and before the limits hold a joint).
+    ``log10(‖·‖ / (k·ρ^k)) / 3``, the relative fall of ρ per unit action.
     """
     floor = 1e-9
     norm = params[layout.P_NORM]
@@ -128,15 +125,11 @@ def _descent(q: Array, e: Array, J: Array, chain: Array, params: Array, s_p: flo
     cx = norm * math.pow(x, norm - 1.0) / (s_p * pn)
     cy = norm * math.pow(y, norm - 1.0) * math.degrees(1.0) / (s_r * rn)
     total = 0.0
-    part_p = 0.0
-    part_r = 0.0
     dof = q.shape[0]
     for j in range(dof):
         eps = params[layout.P_STEP + j]
         gp = J[0, j] * e[0] + J[1, j] * e[1] + J[2, j] * e[2]
         gr = J[3, j] * e[3] + J[4, j] * e[4] + J[5, j] * e[5]
-        part_p += (cx * gp * eps) * (cx * gp * eps)
-        part_r += (cy * gr * eps) * (cy * gr * eps)
         g = (cx * gp + cy * gr) * eps
         if (q[j] <= chain[layout.C_LOWER, j] and g < 0.0) or (q[j] >= chain[layout.C_UPPER, j] and g > 0.0):
             g = 0.0
@@ -147,8 +140,6 @@ def _descent(q: Array, e: Array, J: Array, chain: Array, params: Array, s_p: flo
         out[j] = out[j] / size if size > 0.0 else 0.0
     f = math.pow(x, norm) + math.pow(y, norm)
     out[dof] = math.log10(max(size / (norm * f), floor)) / 3.0
-    parts = math.sqrt(part_p) + math.sqrt(part_r)
-    out[dof + 1] = min(size / parts, 1.0) if parts > 0.0 else 1.0
 
 
 @njit(cache=True, fastmath=False)
@@ -234,13 +225,13 @@ def _cholesky_solve(A: Array, b: Array) -> bool:
 @njit(cache=True, fastmath=False)
 def descent_batch(Q: Array, E: Array, chains: Array, params: Array, s_p: Array, s_r: Array) -> Array:
     """:func:`_descent` of each row of ``Q`` ``(N, J)`` with its pose error ``E`` ``(N, 6)`` and the error
-    scales ``s_p``, ``s_r`` ``(N,)`` (mm, deg): ``(N, J + 2)``; row ``r`` on instrument ``chains[r]``
+    scales ``s_p``, ``s_r`` ``(N,)`` (mm, deg): ``(N, J + 1)``; row ``r`` on instrument ``chains[r]``
     (``chains`` ``(N, C_ROWS, J)``, or ``(1, C_ROWS, J)`` for all rows); with a ``newton`` or ``joints``
-    observation ``(N, 2·J + 2)``, the Newton action (:func:`_newton`) last."""
+    observation ``(N, 2·J + 1)``, the Newton action (:func:`_newton`) last."""
     n, dof = Q.shape
     kind = params[layout.P_OBSERVATION]
     newton = kind == layout.OBS_NEWTON or kind == layout.OBS_JOINTS
-    out = np.empty((n, 2 * dof + 2 if newton else dof + 2))
+    out = np.empty((n, 2 * dof + 1 if newton else dof + 1))
     tip = np.empty((4, 4))
     frames = np.empty((dof, 4, 4))
     for r in range(n):
@@ -250,7 +241,7 @@ def descent_batch(Q: Array, E: Array, chains: Array, params: Array, s_p: Array, 
         J = jacobian(q, tip, frames, chain)
         _descent(q, E[r], J, chain, params, s_p[r], s_r[r], out[r])
         if newton:
-            _newton(q, E[r], J, chain, params, out[r, dof + 2:])
+            _newton(q, E[r], J, chain, params, out[r, dof + 1:])
     return out
 
 
@@ -265,7 +256,7 @@ def joints_observation_batch(Q: Array, E: Array, pos: Array, rot: Array, on_goal
     out = np.empty((n, layout.JOINT_GLOBALS + dof * layout.JOINT_FEATURES), dtype=np.float32)
     tip = np.empty((4, 4))
     frames = np.empty((dof, 4, 4))
-    desc = np.zeros(8 * dof + 2)
+    desc = np.zeros(8 * dof + 1)
     row = np.empty((1, out.shape[1]), dtype=np.float32)
     for r in range(n):
         chain = chains[r if chains.shape[0] > 1 else 0]
@@ -274,8 +265,8 @@ def joints_observation_batch(Q: Array, E: Array, pos: Array, rot: Array, on_goal
         fk_frames(q, chain, tip, frames)
         J = jacobian(q, tip, frames, chain)
         _descent(q, e, J, chain, params, s_p[r], s_r[r], desc)
-        _newton(q, e, J, chain, params, desc[dof + 2:])
-        _columns(J, params, desc[2 * dof + 2:])
+        _newton(q, e, J, chain, params, desc[dof + 1:])
+        _columns(J, params, desc[2 * dof + 1:])
         _observe_joints(q, e, pos[r], rot[r], on_goal[r], tol_p[r], tol_r[r], chain, desc, row)
         out[r] = row[0]
     return out
@@ -285,22 +276,19 @@ def joints_observation_batch(Q: Array, E: Array, pos: Array, rot: Array, on_goal
 def _descent_of(q: Array, e: Array, tip: Array, frames: Array, chain: Array, params: Array, tols: Array,
                 state: Array) -> Array:
     """:func:`_descent` at ``q`` (the frames of its measure) for a ``descent``, ``newton`` or ``joints`` observation
-    (then :func:`_newton` after σ, and for ``joints`` the Jacobian's columns, :func:`_columns`), else zeros and
-    σ = 1; σ is kept in the state for the next step's scale."""
+    (then :func:`_newton` after it, and for ``joints`` the Jacobian's columns, :func:`_columns`), else zeros."""
     dof = q.shape[0]
-    desc = np.zeros(8 * dof + 2)
-    desc[dof + 1] = 1.0
+    desc = np.zeros(8 * dof + 1)
     kind = params[layout.P_OBSERVATION]
     if kind == layout.OBS_DESCENT or kind == layout.OBS_NEWTON or kind == layout.OBS_JOINTS:
         J = jacobian(q, tip, frames, chain)
         _descent(q, e, J, chain, params, tols[layout.T_SHOWN_SCALE_MM], tols[layout.T_SHOWN_SCALE_DEG], desc)
         if kind == layout.OBS_NEWTON or kind == layout.OBS_JOINTS:
-            _newton(q, e, J, chain, params, desc[dof + 2:])
+            _newton(q, e, J, chain, params, desc[dof + 1:])
             for j in range(dof):  # kept for the step: a residual step adds it to the policy's action
-                state[layout.S_NEWTON + j] = desc[dof + 2 + j]
+                state[layout.S_NEWTON + j] = desc[dof + 1 + j]
         if kind == layout.OBS_JOINTS:
-            _columns(J, params, desc[2 * dof + 2:])
-    state[layout.S_SIGMA] = desc[dof + 1]
+            _columns(J, params, desc[2 * dof + 1:])
     return desc
 
 
@@ -329,7 +317,7 @@ def _relative(pos: float, rot: float, tols: Array, norm: float) -> float:
 @njit(cache=True, fastmath=False)
 def _next_observation(q: Array, e: Array, pos: float, rot: float, tip: Array, frames: Array, chain: Array,
                       params: Array, tols: Array, obs: F32, state: Array) -> None:
-    """The observation at ``q`` (just measured) into ``obs``, σ into the state."""
+    """The observation at ``q`` (just measured) into ``obs`` (the Newton action, if any, into the state)."""
     desc = _descent_of(q, e, tip, frames, chain, params, tols, state)
     # the on-goal flag is against the tolerance the policy is shown (service.solvers.policy)
     shown_p, shown_r = tols[layout.T_SHOWN_MM], tols[layout.T_SHOWN_DEG]
@@ -364,8 +352,6 @@ def advance(k: int, q: Array, action: F32, target: Array, chain: Array, params: 
     stalled (its best ``stall_steps`` steps old, ``P_STALL``)."""
     dof = q.shape[0]
     scale = step_scale_at(state[layout.S_POS], state[layout.S_ROT], params)
-    if params[layout.P_CANCELLATION] > 0.0:  # the step shrinks where the two errors pull apart
-        scale = scale * min(state[layout.S_SIGMA] / params[layout.P_CANCELLATION], 1.0)
     a = np.empty(action.shape[1])
     for i in range(action.shape[1]):
         v = float(action[0, i])
