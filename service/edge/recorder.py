@@ -41,7 +41,6 @@ import os
 import shutil
 import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -51,6 +50,7 @@ from mcap.writer import CompressionType, Writer
 
 from service.edge import retention
 from service.edge.config import RecorderConfig, SettingsError
+from service.edge.held_records import Entry, HeldRecords
 from service.edge.live_files import LiveRecording, create_held
 from service.edge.mcap_files import find_unfinished, repair
 from service.edge.private_files import create_private
@@ -71,14 +71,13 @@ def topic(instrument: str, kind: str) -> str:
 
 
 _MSGPACK, _JSON = "m", "j"
-RECORD_OVERHEAD = 160  # bytes a held record costs beyond its data (its tuple, its bytes object): the bound counts both
 MIN_FREE_BYTES = 64 * 1024  # below this, a recovery is not tried (a file made now would fail at once)
 SUMMARY_SECONDS = 30.0  # while recording fails, the log says so once, then this often
 RETENTION_SECONDS = 60.0  # the age bound is applied this often (and the size bound after each rotation)
 
-# One record as written: (channel spec, data, log time ns, sequence). The spec is
+# One record as written (held_records.Entry): (channel spec, data, log time ns, sequence). The spec is
 # (_MSGPACK, instrument, kind, source, message encoding) or (_JSON, topic, schema name, schema body).
-_Entry = tuple[tuple, bytes, int, int]
+_Entry = Entry
 
 
 class Recorder:
@@ -88,11 +87,11 @@ class Recorder:
     is handled the same whatever the cause: :attr:`state` turns failing with its cause (the node reports
     it), the file is abandoned as it is on disk (complete up to its last flush; the next start repairs
     it), and the records that were not yet on disk, then every new one, are held in memory up to
-    ``pending_bytes``; past that the oldest requests' records are dropped, whole requests at a time, and
-    counted. Every flush period a new file is tried; when one can be written it opens with an
-    ``endo_ik.gap`` metadata record (since, until, cause, records lost, records written from memory, the
-    file before) and the held records, and :attr:`state` is ok again. The folder is never recreated while
-    serving (a missing folder may be an unmounted volume): recording resumes when it exists again.
+    ``pending_bytes`` (:class:`~service.edge.held_records.HeldRecords`: past that the oldest requests' records are
+    dropped, whole requests at a time, and counted). Every flush period a new file is tried; when one can be
+    written it opens with an ``endo_ik.gap`` metadata record (since, until, cause, records lost, records written
+    from memory, the file before) and the held records, and :attr:`state` is ok again. The folder is never
+    recreated while serving (a missing folder may be an unmounted volume): recording resumes when it exists again.
 
     :param metadata: the ``endo_ik`` metadata record of every file (string values).
     """
@@ -110,8 +109,7 @@ class Recorder:
         self._count = 0
         self._file_messages = 0  # records in the open file (lost if the file is removed)
         self._unflushed: list[_Entry] = []  # added since the last fsync: held again if the file fails
-        self._pending: OrderedDict[int, list[_Entry]] = OrderedDict()  # while failing, by request, oldest first
-        self._evicted_upto = -1  # the newest sequence dropped past the bound: its later records go too
+        self._held = HeldRecords(config.pending_bytes)  # while failing: for the next file
         self._failed_file: str | None = None  # the file abandoned at the failure
         self._lost_before = 0  # records lost before the current failure
         self._retention_due = True
@@ -305,23 +303,8 @@ class Recorder:
 
     def _hold(self, entry: _Entry) -> None:
         """Keep a record for the next file, within the bound (the oldest requests' records go first)."""
-        sequence = entry[3]
-        group = self._pending.get(sequence)
-        if group is None:
-            if sequence <= self._evicted_upto:
-                self._lost(1)  # a request whose first records were dropped: the rest goes with them
-                return
-            group = self._pending[sequence] = []
-        group.append(entry)
-        pending = self._state.bytes_pending + len(entry[1]) + RECORD_OVERHEAD
-        records, lost = self._state.records_pending + 1, 0
-        while pending > self.config.pending_bytes and self._pending:
-            old_sequence, old = self._pending.popitem(last=False)
-            self._evicted_upto = max(self._evicted_upto, old_sequence)
-            pending -= sum(len(e[1]) + RECORD_OVERHEAD for e in old)
-            records -= len(old)
-            lost += len(old)
-        self._state = replace(self._state, records_pending=records, bytes_pending=pending,
+        lost = self._held.add(entry)
+        self._state = replace(self._state, records_pending=self._held.records, bytes_pending=self._held.bytes,
                               records_lost=self._state.records_lost + lost)
 
     def _lost(self, n: int) -> None:
@@ -334,7 +317,7 @@ class Recorder:
         if first:
             self._failed_file = self.path.name if self.path is not None else None
             self._lost_before = self._state.records_lost
-            self._evicted_upto = -1
+            self._held.new_failure()
         unflushed, self._unflushed = self._unflushed, []
         self._abandon()
         self.path = None
@@ -367,7 +350,7 @@ class Recorder:
             except OSError:
                 pass
             state = self._state
-            held = [e for group in self._pending.values() for e in group]
+            held = self._held.entries()
             now, written_before = time.time_ns(), self.messages_written
             gap = {"since_ns": str(state.since_ns), "until_ns": str(now), "cause": state.cause or "",
                    "records_lost": str(state.records_lost - self._lost_before), "records_from_memory": str(len(held)),
@@ -387,7 +370,7 @@ class Recorder:
                 self.messages_written = written_before  # counted by _add, not kept
                 self._state = self._state.failing(cause_of(err, where), time.time_ns())
                 return
-            self._pending.clear()
+            self._held.clear()
             assert self.path is not None
             self._state = state.recovered(self.path.name)
             self._retention_due = True
