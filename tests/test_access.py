@@ -156,7 +156,9 @@ def _start(tmp: Path, config: Path, port: int) -> ServiceProcess:
                                  "--instrument", "left", "--instrument", "right", "--recordings", str(tmp / "rec")],
                                 stdout=log, stderr=subprocess.STDOUT)
     service = ServiceProcess(proc, port, tmp / "rec", log_path)
-    deadline = time.monotonic() + 60
+    # the suite's first service: on a fresh clone it compiles every kernel before ready (about 40 s alone, longer
+    # on a busy 2-core machine); the tests after it find them cached
+    deadline = time.monotonic() + 240
     while not (accepts(port) and "ready" in log_path.read_text()):
         if proc.poll() is not None or time.monotonic() > deadline:
             stop_service(service)
