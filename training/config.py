@@ -22,7 +22,7 @@ from typing import Any
 
 from service.core.description import InstrumentDescription, load_description, parse_description
 from service.core.family import InstrumentFamily, Spread
-from service.core.formulation import ABSENT_MEANS, RETIRED, Formulation
+from service.core.formulation import Formulation, as_written
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 NETWORKS = ("mlp", "joints_local")  # SB3's MLP, or the network shared across joints (training.shared)
@@ -234,13 +234,7 @@ def written_config(raw: dict[str, Any]) -> TrainConfig:
     """The :class:`TrainConfig` a model file records (``endo_ik.train_config``): written whole when it was made, so
     a formulation field it lacks did not exist then and means what :data:`~service.core.formulation.ABSENT_MEANS`
     says (a preset, by contrast, names what it changes from today's defaults: :func:`config_from_dict`)."""
-    raw = dict(raw)
-    formulation = {**ABSENT_MEANS, **raw.get("formulation", {})}
-    for name, off in RETIRED.items():  # a field since retired, written at its "off" value
-        if formulation.pop(name, off) != off:
-            raise ValueError(f"config: formulation.{name} is retired; this version cannot train or serve with it")
-    raw["formulation"] = formulation
-    return config_from_dict(raw)
+    return config_from_dict({**raw, "formulation": as_written(raw.get("formulation", {}))})
 
 
 def with_overrides(config: TrainConfig, assignments: list[str]) -> TrainConfig:

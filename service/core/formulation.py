@@ -279,17 +279,27 @@ class Formulation:
         version = raw.pop("version", None)
         if version != FORMULATION_VERSION:
             raise ValueError(f"formulation version: expected {FORMULATION_VERSION!r}, got {version!r}")
-        for name, off in RETIRED.items():  # written by earlier versions, at the value that changes nothing
-            if name in raw and raw.pop(name) != off:
-                raise ValueError(f"formulation: {name} is retired (no shipped model used it); this version serves "
-                                 f"it only at {off!r}: retrain with this version")
         if "observation" not in raw:
             raise ValueError("formulation: no observation (every version names it)")
-        known = {f.name for f in fields(cls)}
-        unknown = set(raw) - known
+        written = as_written(raw)
+        unknown = set(written) - {f.name for f in fields(cls)}
         if unknown:
             raise ValueError(f"formulation: unknown fields {sorted(unknown)}")
-        return cls(**{**ABSENT_MEANS, **raw})
+        return cls(**written)
+
+
+def as_written(raw: dict[str, Any]) -> dict[str, Any]:
+    """A formulation's fields as a model file, recording or recorded train config wrote them, read as they meant
+    then: a field it lacks at :data:`ABSENT_MEANS`, a retired one (:data:`RETIRED`) dropped at its "off" value.
+
+    :raises ValueError: for a retired field at any other value (this version cannot serve it).
+    """
+    written = {**ABSENT_MEANS, **raw}
+    for name, off in RETIRED.items():  # written by earlier versions, at the value that changes nothing
+        if name in written and written.pop(name) != off:
+            raise ValueError(f"formulation: {name} is retired (no shipped model used it); this version serves "
+                             f"it only at {off!r}: retrain with this version")
+    return written
 
 
 # What a field missing from a written formulation meant: a model file or recording written before the field
