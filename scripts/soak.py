@@ -1,6 +1,6 @@
-"""Soak: a 500 Hz teleoperation stream for N minutes with queries beside it; per-window memory, latency, drops.
+"""Soak: a haptic master's 1 kHz stream for N minutes with queries beside it; per-window memory, latency, drops.
 
-    python scripts/soak.py [--minutes 30] [--rate 500] [--window 30] [--warmup 1] [-- SERVE OPTIONS]
+    python scripts/soak.py [--minutes 30] [--rate 1000] [--window 30] [--warmup 1] [-- SERVE OPTIONS]
 
 The service runs as its own process on a loopback port (``service/tools/spawn.py``), recording to a
 temporary folder (or ``--recordings``). One client session puts teleoperation targets at ``--rate``
@@ -8,8 +8,9 @@ temporary folder (or ``--recordings``). One client session puts teleoperation ta
 every IKResult, matched to its target by id; another session sends a query every second beside it,
 alternately a ``status`` and a ``solve``. Every ``--window`` seconds one line: the service's RSS
 (``/proc/PID/status`` VmRSS), target→result p50/p99 of the targets answered in the window, targets
-sent, answered and dropped (conflated: counted by the service), the queries' p50/p99, and the
-recording folder's size. At the end a summary: the RSS growth after the ``--warmup`` windows, the
+p99.9/max, targets sent, answered and dropped (conflated: counted by the service), the service's CPU per target
+(all of it, and the part outside Zenoh's runtime threads: :func:`service.tools.stream.thread_cpu_s`), the queries'
+p50/p99, and the recording folder's size. At the end a summary: the RSS growth after the ``--warmup`` windows, the
 spread of the windows' p99, the totals. Exit code 1 when the service died, the recording failed, or
 a query went unanswered.
 """
@@ -33,11 +34,12 @@ from service.core.rotations import quaternion_from_matrix
 from service.edge.config import DEFAULT_INSTRUMENT, DEFAULT_PREFIX
 from service.edge.wire import ENCODING, pack
 from service.tools import spawn as harness
+from service.tools.stream import thread_cpu_s
 
 KEY = f"{DEFAULT_PREFIX}/{DEFAULT_INSTRUMENT}"
 WALK = 20_000  # targets of the precomputed walk; played forward then backward, so it never jumps
-MOVE_SIGMA = (0.05, 0.0025, 0.0025, 0.0025, 0.0025)  # per target (2 ms at 500 Hz), mm then rad: a quarter of
-# endo-ik bench service's teleoperation move, still 25 mm/s
+MOVE_SIGMA = (0.025, 0.00125, 0.00125, 0.00125, 0.00125)  # per target (1 ms at 1 kHz), mm then rad: an eighth
+# of endo-ik bench service's teleoperation move, still 25 mm/s
 
 
 def folder_bytes(folder: Path) -> int:
@@ -154,7 +156,7 @@ def pct(values: list[float], q: float) -> float:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=30.0)
-    parser.add_argument("--rate", type=float, default=500.0, help="targets per second (default 500)")
+    parser.add_argument("--rate", type=float, default=1000.0, help="targets per second (default 1000)")
     parser.add_argument("--window", type=float, default=30.0, help="seconds per line (default 30)")
     parser.add_argument("--warmup", type=int, default=1, help="windows before RSS growth is measured (default 1)")
     parser.add_argument("--recordings", type=Path, default=None, help="recording folder (default: a temporary one)")
@@ -169,9 +171,9 @@ def main() -> int:
                         log_path=Path(tmp.name) / "service.log")
     print(f"soak: {args.minutes:g} min at {args.rate:g} Hz, windows of {args.window:g} s, service pid {svc.proc.pid}, "
           f"recordings {folder}", flush=True)
-    print("| window | t s | RSS MiB | target→result p50 ms | p99 ms | max ms | sent | answered | dropped | "
-          "queries | query p50 ms | p99 ms | recording MiB | recording |", flush=True)
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|", flush=True)
+    print("| window | t s | RSS MiB | target→result p50 ms | p99 ms | p99.9 ms | max ms | sent | answered | dropped | "
+          "CPU µs/target | outside Zenoh | queries | query p50 ms | p99 ms | recording MiB | recording |", flush=True)
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|", flush=True)
     code = 0
     rows = []
     status: dict = {}
@@ -187,9 +189,13 @@ def main() -> int:
             q_thread.start()
             n_windows = max(1, round(args.minutes * 60 / args.window))
             dropped_before = 0
+            cpu_before = thread_cpu_s(svc.proc.pid)
             for i in range(n_windows):
                 time.sleep(max(0.0, began + (i + 1) * args.window - time.monotonic()))
                 w = stream.take()
+                cpu_now = thread_cpu_s(svc.proc.pid)
+                cpu = {k: cpu_now[k] - cpu_before[k] for k in cpu_now}
+                cpu_before = cpu_now
                 if svc.proc.poll() is not None:
                     print(f"service exited with {svc.proc.returncode}", flush=True)
                     code = 1
@@ -199,7 +205,9 @@ def main() -> int:
                 recording = status.get("recording") or {}
                 rec_ok = recording.get("ok", True)
                 row = {"window": i + 1, "t": round(time.monotonic() - began), "rss": rss,
-                       "p50": pct(w.latency_ms, 50), "p99": pct(w.latency_ms, 99),
+                       "p50": pct(w.latency_ms, 50), "p99": pct(w.latency_ms, 99), "p999": pct(w.latency_ms, 99.9),
+                       "cpu_us": 1e6 * (cpu["zenoh"] + cpu["service"]) / max(w.sent, 1),
+                       "cpu_own_us": 1e6 * cpu["service"] / max(w.sent, 1),
                        "max": max(w.latency_ms) if w.latency_ms else float("nan"), "sent": w.sent,
                        "answered": w.answered, "dropped": dropped - dropped_before, "queries": len(w.query_ms),
                        "queries_failed": w.queries_failed, "q50": pct(w.query_ms, 50), "q99": pct(w.query_ms, 99),
@@ -207,7 +215,8 @@ def main() -> int:
                 dropped_before = dropped
                 rows.append(row)
                 print(f"| {row['window']} | {row['t']} | {rss:.1f} | {row['p50']:.2f} | {row['p99']:.2f} | "
-                      f"{row['max']:.1f} | {w.sent} | {w.answered} | {row['dropped']} | {len(w.query_ms)}"
+                      f"{row['p999']:.2f} | {row['max']:.1f} | {w.sent} | {w.answered} | {row['dropped']} | "
+                      f"{row['cpu_us']:.0f} | {row['cpu_own_us']:.0f} | {len(w.query_ms)}"
                       f"{f' ({w.queries_failed} failed)' if w.queries_failed else ''} | {row['q50']:.2f} | "
                       f"{row['q99']:.2f} | {row['rec_mib']:.1f} | {'ok' if rec_ok else 'FAILING'} |", flush=True)
                 if w.queries_failed or not rec_ok:
@@ -242,8 +251,14 @@ def main() -> int:
         print(f"RSS {rows[0]['rss']:.1f} MiB after window 1, {after[0]['rss']:.1f} after warm-up (window "
               f"{args.warmup}), {rows[-1]['rss']:.1f} at the end: growth after warm-up {growth:.1f} MiB (max over "
               f"windows − warm-up)")
-        print(f"target→result p50 {min(p50s):.2f}–{max(p50s):.2f} ms, p99 {min(p99s):.2f}–{max(p99s):.2f} ms over "
-              f"windows after warm-up; queries answered {sum(r['queries'] for r in rows)}, failed "
+        p999s = [r["p999"] for r in rows[args.warmup:]] or [r["p999"] for r in rows]
+        maxes = [r["max"] for r in rows[args.warmup:]] or [r["max"] for r in rows]
+        print(f"target→result p50 {min(p50s):.2f}–{max(p50s):.2f} ms, p99 {min(p99s):.2f}–{max(p99s):.2f} ms, p99.9 "
+              f"{min(p999s):.2f}–{max(p999s):.2f} ms, max {min(maxes):.1f}–{max(maxes):.1f} ms over windows after "
+              f"warm-up; dropped per window {min(r['dropped'] for r in rows)}–{max(r['dropped'] for r in rows)}; "
+              f"service CPU per target {min(r['cpu_us'] for r in rows):.0f}–{max(r['cpu_us'] for r in rows):.0f} µs "
+              f"(outside Zenoh's threads {min(r['cpu_own_us'] for r in rows):.0f}–"
+              f"{max(r['cpu_own_us'] for r in rows):.0f}); queries answered {sum(r['queries'] for r in rows)}, failed "
               f"{sum(r['queries_failed'] for r in rows)}")
         print(f"recording {rec:.1f} MiB, {rec * 2**20 / max(sent, 1):.0f} B per target sent, "
               f"{rec * 60 / max(minutes, 1e-9):.0f} MiB an hour at this rate")

@@ -219,6 +219,8 @@ def _cmd_client(args: argparse.Namespace) -> int:
         request["seed"] = args.seed
     if args.allow_approximate:
         request["allow_approximate"] = True
+    if args.deadline_us is not None:
+        request["deadline_us"] = args.deadline_us
     settings = _client_settings(args)
     init_log()
     try:
@@ -231,7 +233,7 @@ def _cmd_client(args: argparse.Namespace) -> int:
         print(f"endo-ik client: no result within {settings.timeout_s} s: {no_answer_hint(settings)}", file=sys.stderr)
         return 2
     print("result", _readable(result))
-    return 0 if result["status"] in ("reached", "unreachable") else 1
+    return 0 if result["status"] in ("reached", "unreachable", "timed_out") else 1
 
 
 def _readable(body: dict) -> str:
@@ -338,7 +340,13 @@ def _cmd_warm_up(args: argparse.Namespace) -> int:
         seen = statuses.setdefault(str(body["goal"]), [])
         if body["status"] not in seen:
             seen.append(str(body["status"]))
-    solved = ", ".join(f"{goal} {' and '.join(seen)}" for goal, seen in statuses.items())
+    order = ("reached", "unreachable", "timed_out", "failed", "rejected")
+
+    def listed(seen: list[str]) -> str:
+        names = [s.replace("_", " ") for s in sorted(seen, key=lambda s: order.index(s) if s in order else 9)]
+        return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} and {names[-1]}"
+
+    solved = ", ".join(f"{goal} {listed(seen)}" for goal, seen in statuses.items())
     actor = "C API" if solver.fused is not None and solver.fused.native is not None else "Python binding"
     print(f"warm-up: {solver.model_id} on {instrument.description.name}: {solved}; kernels compiled or loaded from "
           f"their cache in {time.perf_counter() - began:.1f} s; the actor through onnxruntime's {actor}")
@@ -409,9 +417,17 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             serve_args += ("--instrument", f"{DEFAULT_INSTRUMENT}={args.instrument}")
         if args.model is not None:
             serve_args += ("--model", f"{DEFAULT_INSTRUMENT}={args.model}")
-        results = bench_service(n=args.n, connect=connect, seed=args.seed, serve_args=serve_args,
-                                instrument=_instrument(args.instrument))
-        write(results, service_table(results), args.out)
+        if args.rate is not None:
+            from service.tools.bench import bench_stream, stream_table
+
+            results = bench_stream(rate_hz=args.rate, seconds=args.seconds, connect=connect, seed=args.seed,
+                                   serve_args=serve_args, instrument=_instrument(args.instrument),
+                                   recordings=args.recordings)
+            write(results, stream_table(results), args.out, "bench_stream")
+        else:
+            results = bench_service(n=args.n, connect=connect, seed=args.seed, serve_args=serve_args,
+                                    instrument=_instrument(args.instrument))
+            write(results, service_table(results), args.out)
     return 0
 
 
@@ -628,7 +644,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="pose (default); position: the position alone (no orientation sent); position_priority: "
                          "the position first, then the orientation (priority: position)")
     cl.add_argument("--id", default=None)
-    cl.add_argument("--allow-approximate", action="store_true", help="command an unreachable target's best effort")
+    cl.add_argument("--allow-approximate", action="store_true",
+                    help="command an unreachable (or timed-out) target's best effort")
+    cl.add_argument("--deadline-us", type=float, default=None, metavar="US",
+                    help="the solve's time budget, µs: cut short, it answers timed_out with its best so far")
     cl.add_argument("--query", action="store_true", help="use the solve queryable instead of a put on target")
     zenoh_client_options(cl)
     cl.set_defaults(func=_cmd_client)
@@ -655,6 +674,12 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("what", choices=("solvers", "service", "all"),
                     help="solvers: every solver on the protocol's targets; service: latency over Zenoh; all: both")
     be.add_argument("--n", type=int, default=300, help="service: requests per case (default 300)")
+    be.add_argument("--rate", type=float, default=None, metavar="HZ",
+                    help="service: stream targets at this rate (a haptic master's: 1000) beside a bare Zenoh echo, "
+                         "instead of one request at a time")
+    be.add_argument("--seconds", type=float, default=60.0, help="service --rate: the stream's length (default 60)")
+    be.add_argument("--recordings", type=Path, default=None, metavar="DIR",
+                    help="service --rate: keep the service's recording here (to replay and --check it)")
     be.add_argument("--targets", type=int, default=2000, help="solvers: protocol targets (default 2000)")
     be.add_argument("--passes", type=int, default=3,
                     help="solvers: passes over the targets; a target's time is the fastest of its passes (default 3)")

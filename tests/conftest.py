@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 
 from service.core.kinematics import Instrument
+from service.edge.wire import Workspace
+from service.solvers.policy import PolicySolver
 
 DATA = Path(__file__).parent / "data"
 
@@ -42,6 +44,18 @@ _HOME = pytest.StashKey[Path]()
 @pytest.fixture(scope="session")
 def instrument() -> Instrument:
     return Instrument.default()
+
+
+@pytest.fixture(scope="module")
+def shipped_solver() -> PolicySolver:
+    """The shipped pose model on Table I, as the service loads it (its goal models beside it)."""
+    return PolicySolver.load()
+
+
+@pytest.fixture(scope="module")
+def table_workspace() -> Workspace:
+    """Where the decoder accepts targets for Table I."""
+    return Workspace.of(Instrument.default())
 
 
 @pytest.fixture(scope="session")

@@ -42,3 +42,20 @@ def test_the_service_bench_compares_target_to_result_with_the_bare_round_trip():
         # a result cannot arrive before the solve that produced it is done
         assert r[f"{case}_target_to_result_us"]["p50"] > r[f"{case}_solve_us"]["p50"]
     assert "bare round trips" in service_table(r)
+
+
+def test_the_stream_bench_puts_targets_at_a_rate_beside_the_bare_echo_and_every_one_is_recorded(tmp_path):
+    from service.tools.bench import bench_stream, stream_table
+
+    r = bench_stream(rate_hz=200.0, seconds=2.0, recordings=tmp_path / "recordings")
+    echo, service = r["echo"], r["service"]
+    assert echo["sent"] == service["sent"] == 400 and echo["answered"] == 400
+    # each target is answered or conflated (counted by the service), never lost between the two
+    assert service["answered"] + service["dropped_by_service"] == 400
+    assert service["requests_recorded"] == 400
+    for side in (echo, service):
+        assert 0 < side["p50"] <= side["p99"] <= side["p99.9"] <= side["max"]
+        assert side["cpu_us_per_target"] > 0 and side["cpu_us_per_target_zenoh"] > 0
+    table = stream_table(r)
+    assert "bare Python Zenoh echo" in table and "endo-ik serve, target → IKResult" in table
+    assert "requests recorded 400 of 400" in table

@@ -56,13 +56,13 @@ def fake_clock() -> Clock:
 
 
 @pytest.fixture(scope="module")
-def solver() -> PolicySolver:
-    return PolicySolver.load()
+def solver(shipped_solver) -> PolicySolver:
+    return shipped_solver
 
 
 @pytest.fixture(scope="module")
-def workspace() -> Workspace:
-    return Workspace.of(INST)
+def workspace(table_workspace) -> Workspace:
+    return table_workspace
 
 
 @pytest.fixture
@@ -309,6 +309,9 @@ class CraftedSolver:
     def model_for(self, goal: Goal) -> str:
         return self.model_id
 
+    def step_cost_us(self, goal: Goal = "pose") -> float:
+        return 1.0
+
 
 def crafted(path: Array) -> SolveResult:
     return SolveResult(status="reached", q=path[-1].copy(), path=path, steps=len(path) - 1, position_error_mm=0.0,
@@ -527,9 +530,9 @@ def test_each_event_counts_once_for_the_totals_and_the_window(handler):
     assert tally.take_window() == Counters()
     assert tally.totals.requests == 3
     status = msgpack.unpackb(status_reply("left", "m", tally.as_dict()))
-    assert status == {"instrument": "left", "model": "m", "requests": 3, "reached": 1, "unreachable": 1, "failed": 0,
-                      "rejected": 1, "dropped": 2, "commands": tally.totals.commands, "solve_us_p50": 250.0,
-                      "solve_us_p99": 250.0}
+    assert status == {"instrument": "left", "model": "m", "requests": 3, "reached": 1, "unreachable": 1,
+                      "timed_out": 0, "failed": 0, "rejected": 1, "dropped": 2, "commands": tally.totals.commands,
+                      "solve_us_p50": 250.0, "solve_us_p99": 250.0}
 
 
 def test_the_totals_keep_the_newest_solve_times_only():

@@ -148,5 +148,5 @@ def test_bench_and_warm_up_take_an_instrument_by_description(capsys):
     assert r["solvers"]["gn"]["reachable"]["limit_violations"] == 0
     assert main(["warm-up", "--instrument", "snake-6dof"]) == 0
     out = capsys.readouterr().out
-    assert "on snake-6dof: pose reached and unreachable" in out
+    assert "on snake-6dof: pose reached, unreachable and timed out" in out
     assert model_info(shipped_model_path().parent / "snake6.onnx").model_id in out

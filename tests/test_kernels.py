@@ -89,6 +89,28 @@ def test_the_kernels_kinematics_are_the_numpy_ones_for_any_number_of_joints(chai
         np.testing.assert_allclose(jacobian(q[i], tip, frames, chain), jacobians[i], rtol=1e-12, atol=1e-12)
 
 
+def test_the_handlers_compiled_checks_are_the_numpy_ones(chain_instrument, rng):
+    """The pointing and roll of an answer, and the last line of defence's limits check, bit for bit."""
+    from service.core.goals import orientation_parts_deg
+
+    inst = chain_instrument
+    chain = chain_array(inst)
+    q = inst.random_q(rng, 300)
+    targets = inst.fk_batch(inst.random_q(rng, 300))
+    targets[:10] = inst.fk_batch(q[:10])  # on the answer: both parts 0
+    for i in range(len(q)):
+        assert kernels.orientation_parts_deg(q[i], targets[i], chain) == orientation_parts_deg(inst.fk(q[i]),
+                                                                                                targets[i])
+    path = inst.random_q(rng, 6)
+    assert kernels.rows_within_limits(path, chain) and kernels.rows_within_limits(inst.lower[None].copy(), chain)
+    for value in (np.nan, np.inf, -np.inf, inst.upper[2] + 1e-9):
+        bad = path.copy()
+        bad[3, 2] = value
+        assert not kernels.rows_within_limits(bad, chain) and not np.all(inst.within_limits(bad))
+    assert not kernels.rows_within_limits(np.empty((0, inst.dof)), chain)
+    assert not kernels.rows_within_limits(np.zeros((2, inst.dof + 1)), chain)
+
+
 def test_the_descent_features_follow_the_numpy_jacobian_for_any_number_of_joints(chain_instrument, rng):
     """``descent_features`` ``(N, J + 1)`` against the formula written out over ``Instrument.jacobian``."""
     inst = chain_instrument

@@ -53,6 +53,11 @@ SKIPPED = {
     "endo-ik eval --solvers policy,gn,dls --targets 10000 --seed 1 --out results/eval":
         "about a minute of measurement (tests/test_evaluate.py runs the protocol on a few targets)",
     "endo-ik bench all --out results/bench": "minutes of measurement (tests/test_bench.py runs it small)",
+    "endo-ik bench service --rate 1000 --seconds 60 --recordings /tmp/stream --out results/realtime":
+        "two minutes of streaming (tests/test_bench.py streams 2 s at 200 Hz and counts the recorded requests)",
+    "endo-ik replay --check /tmp/stream": "needs that stream's recording (tests/test_deadlines.py checks a live one)",
+    "python scripts/worker_cost.py": "a measurement, about a minute (docs/performance.md has its figures)",
+    "python scripts/soak.py --minutes 30": "thirty minutes (docs/results/soak.md has its output)",
     "endo-ik eval --goal position --solvers policy,gn,lsq,dls --targets 500 --out results/goals":
         "about two minutes of measurement (tests/test_goals.py runs it on 60 targets)",
     "endo-ik eval --goal position_priority --solvers policy,gn,lsq,dls --targets 500 --out results/goals":

@@ -137,3 +137,39 @@ def test_the_state_names_the_open_file_through_rotations_and_a_normal_run_loses_
     assert len(rec.files) > 1 and rec.state.file == rec.path.name == rec.files[-1].name
     rec.close()
     assert rec.state.ok and rec.state.records_lost == 0 and _count(rec.files) == 300
+
+
+def test_the_fast_message_path_writes_the_files_mcaps_writer_writes_byte_for_byte(tmp_path):
+    """service/edge/mcap_fast.py against mcap's own Writer.add_message: the same records, chunks, indexes and
+    summary, on several channels, across chunk boundaries, with times out of order."""
+    import io
+    import random
+
+    from mcap.writer import CompressionType, Writer
+
+    from service.edge.mcap_fast import MessageAdder
+
+    rng = random.Random(5)
+    messages = [(rng.randrange(3), 1_797_000_000_000_000_000 + rng.randrange(10**9), rng.randbytes(rng.randrange(400)),
+                 rng.randrange(2**32)) for _ in range(3000)]
+    files = []
+    for fast in (False, True):
+        buffer = io.BytesIO()
+        writer = Writer(buffer, compression=CompressionType.ZSTD, chunk_size=64 * 1024)
+        writer.start(profile="", library="endo-ik")
+        schema = writer.register_schema(name="s", encoding="jsonschema", data=b"{}")
+        channels = [writer.register_channel(topic=f"/t{k}", message_encoding="msgpack", schema_id=schema)
+                    for k in range(3)]
+        adder = MessageAdder(writer)
+        assert adder.fast
+        for channel, log_time, data, sequence in messages:
+            if fast:
+                adder.add(channels[channel], log_time, data, log_time, sequence)
+            else:
+                writer.add_message(channels[channel], log_time=log_time, data=data, publish_time=log_time,
+                                   sequence=sequence)
+        writer.finish()
+        files.append(buffer.getvalue())
+    assert files[0] == files[1]
+    read = list(make_reader(io.BytesIO(files[1])).iter_messages(log_time_order=False))
+    assert [(m.log_time, m.data, m.sequence) for _, _, m in read] == [(t, d, s) for _, t, d, s in messages]

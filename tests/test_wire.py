@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from jsonschema import Draft202012Validator
 
 from service.core.kinematics import FieldError, check_finite_array, check_transform
@@ -17,9 +20,13 @@ from service.edge.wire import (
     WireError,
     Workspace,
     check_schema,
+    common_target,
     decode_joint_state,
+    decode_message,
     decode_target,
+    full_target,
     pack,
+    pose_fields,
     schema,
 )
 from tests.pages import guide_text
@@ -241,3 +248,106 @@ def test_json_bytes_is_the_same_map_and_valid_json():
     assert json.loads(json_bytes(result)) == result
     text = json_bytes({"message": "x -20.0…20.0 mm, 50.4°", "e": float("inf")}).decode()
     assert "…" in text and "°" in text and json.loads(text) == {"message": "x -20.0…20.0 mm, 50.4°", "e": None}
+
+
+# -- the common request's decoder: what it accepts, the full decoder accepts, into the same request ---------------
+
+def _same_request(a, b) -> bool:
+    return (a.id == b.id and type(a.id) is type(b.id) and a.seed is None and b.seed is None and a.tolerance is None
+            and b.tolerance is None and a.allow_approximate == b.allow_approximate and a.stamp_ns == b.stamp_ns
+            and a.goal == b.goal and a.deadline_us == b.deadline_us
+            and a.target2base.tobytes() == b.target2base.tobytes())
+
+
+def _agrees(message, instrument, workspace, goals=("pose", "position", "position_priority")) -> bool | None:
+    """Whether the common decoder agrees with the full one on ``message``: ``True`` when it accepted (and the full
+    decoder made the same request), ``None`` when it left the message to the full decoder; raises otherwise."""
+    common = common_target(message, workspace, goals)
+    if common is None:
+        return None
+    full = full_target(message, instrument, workspace, goals)  # raises WireError if the common one let bad input by
+    assert _same_request(common, full), (message, common, full)
+    return True
+
+
+def test_the_common_decoder_accepts_none_of_the_refusal_catalogue(instrument, workspace):
+    for case, payload, _, _ in BAD:
+        try:
+            message = decode_message(payload)
+        except WireError:
+            continue
+        assert common_target(message, workspace) is None, case
+
+
+def test_the_common_decoder_takes_the_common_request_as_the_full_decoder_does(instrument, workspace):
+    rng = np.random.default_rng(3)
+    taken = 0
+    for k in range(300):
+        T = instrument.fk(instrument.random_q(rng))
+        fields = pose_fields(T)
+        message = {"id": k if k % 2 else f"r-{k}", **fields}
+        if k % 3 == 0:
+            message |= {"allow_approximate": bool(k % 2), "stamp_ns": 1_797_000_000_000_000_000 + k}
+        if k % 5 == 0:
+            message["priority"] = "position" if k % 2 else "pose"
+        if k % 7 == 0:
+            message["deadline_us"] = 500 if k % 2 else 250.5
+        for payload in (pack(message), json.dumps(message).encode()):
+            assert _agrees(decode_message(payload), instrument, workspace)
+            taken += 1
+    assert taken == 600
+    # served the full way: a goal the solver does not serve, a seed, a tolerance, integers past 2^53, outside the box
+    T = pose_fields(instrument.fk(instrument.random_q(rng)))
+    assert common_target({"id": 1, **T, "priority": "position"}, workspace, ("pose",)) is None
+    assert common_target({"id": 1, **T, "seed": [0.0] * 5}, workspace) is None
+    assert common_target({"id": 1, **T, "tolerance": {"position_mm": 0.1}}, workspace) is None
+    assert common_target({"id": 1, **T, "position": [2**60, 0, 0]}, workspace) is None
+    beyond = workspace.upper_mm + 1.0  # within the margin: the full decoder's best-effort target
+    assert common_target({"id": 1, **T, "position": beyond.tolist()}, workspace) is None
+    assert full_target({"id": 1, **T, "position": beyond.tolist()}, instrument, workspace).id == 1
+
+
+_numbers = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-200, 200),
+                     st.integers(-(2**64), 2**64), st.booleans(), st.none(), st.text(max_size=3))
+_near_unit = st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1),
+                       st.floats(-2e-6, 2e-6)).map(lambda v: _unit(v))
+
+
+def _unit(v):
+    n = math.sqrt(sum(x * x for x in v[:4])) or 1.0
+    return [x / n * (1.0 + v[4]) for x in v[:4]]
+
+
+_fields = st.fixed_dictionaries({}, optional={
+    "id": st.one_of(st.integers(-(2**64), 2**64), st.text(max_size=130), st.booleans(), st.floats(), st.none()),
+    "position": st.one_of(st.lists(_numbers, max_size=4), st.lists(st.floats(-60, 60), min_size=3, max_size=3),
+                          st.text(max_size=3)),
+    "orientation": st.one_of(_near_unit, st.lists(_numbers, max_size=5)),
+    "allow_approximate": st.one_of(st.booleans(), st.integers(0, 1), st.none()),
+    "stamp_ns": st.one_of(st.integers(-5, 2**65), st.floats(), st.booleans()),
+    "priority": st.one_of(st.sampled_from(["pose", "position", "orientation", "Pose"]), st.integers(0, 1)),
+    "seed": st.lists(st.floats(-1, 1), min_size=5, max_size=5),
+    "deadline_us": st.one_of(st.floats(), st.integers(-5, 2 * 10**6), st.booleans(), st.just(1e6), st.just(0.0)),
+    "matrix": st.just(np.eye(4).tolist()),
+    "colour": st.text(max_size=3),
+})
+
+
+@settings(max_examples=3000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(message=_fields, through=st.sampled_from(["dict", "msgpack", "json"]))
+def test_whatever_the_common_decoder_accepts_the_full_decoder_accepts_the_same(instrument, workspace, message,
+                                                                               through):
+    if through == "msgpack":
+        try:
+            message = decode_message(pack(message))
+        except (WireError, OverflowError, TypeError, ValueError):
+            return  # not packable or not readable: the common decoder is never asked
+    elif through == "json":
+        try:
+            message = decode_message(json.dumps(message, allow_nan=True).encode())
+        except WireError:
+            return
+    try:
+        _agrees(message, instrument, workspace)
+    except WireError as err:  # the common decoder accepted what the full one refuses
+        pytest.fail(f"accepted by the common decoder, refused by the full one: {err} ({message!r})")

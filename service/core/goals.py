@@ -20,11 +20,15 @@ limited by one and not the other.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from service.core import libm
 from service.core.types import Array, Goal
 
 GOALS: tuple[Goal, ...] = ("pose", "position", "position_priority")
+DEGREES = 180.0 / math.pi  # degrees per radian (the pointing and roll parts, both twins)
 
 
 def orientation_parts_deg(tip2base: Array, target2base: Array) -> tuple[float, float]:
@@ -32,11 +36,13 @@ def orientation_parts_deg(tip2base: Array, target2base: Array) -> tuple[float, f
 
     With ``R = R_tipᵀ·R_target`` (the target in the tool frame): pointing ``= atan2(‖(R_xz, R_yz)‖, R_zz)``, the
     angle between the two tool axes (``acos(R_zz)``, precise near 0); roll ``= |atan2(R_yx − R_xy, R_xx + R_yy)|``,
-    the twist of ``R`` about the tool axis (``2·atan2(q_z, q_w)`` of its quaternion).
+    the twist of ``R`` about the tool axis (``2·atan2(q_z, q_w)`` of its quaternion). ``atan2`` and ``hypot`` are the
+    C library's (:mod:`service.core.libm`), as in the compiled twin the handler calls
+    (:func:`service.core.kernels.kinematics.orientation_parts_deg`).
     """
     R = np.asarray(tip2base)[:3, :3].T @ np.asarray(target2base)[:3, :3]
-    pointing = float(np.degrees(np.arctan2(np.hypot(R[0, 2], R[1, 2]), R[2, 2])))
-    roll = float(abs(np.degrees(np.arctan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1]))))
+    pointing = float(libm.atan2(libm.hypot(R[0, 2], R[1, 2]), R[2, 2])) * DEGREES
+    roll = abs(float(libm.atan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1]))) * DEGREES
     return pointing, roll
 
 

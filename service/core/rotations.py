@@ -36,6 +36,16 @@ def quaternion_from_matrix(R: Array) -> Array:
     return np.where(q[..., 3:4] < 0.0, -q, q)
 
 
+def rotation_rows(x: float, y: float, z: float, w: float) -> list[list[float]]:
+    """The rotation matrix of one unit quaternion ``[x, y, z, w]`` (scalar last) as three rows of Python floats:
+    :func:`matrix_from_quaternion`'s formulas, for a caller that builds its own array."""
+    return [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ]
+
+
 def matrix_from_quaternion(quat: Array) -> Array:
     """Rotation matrices ``(..., 3, 3)`` from unit quaternions ``(..., 4)`` scalar-last.
 
@@ -44,11 +54,7 @@ def matrix_from_quaternion(quat: Array) -> Array:
     quat = np.asarray(quat, dtype=np.float64)
     if quat.ndim == 1:  # one quaternion (every request): the same formulas on floats, 8 times faster
         x, y, z, w = (float(v) for v in quat)
-        return np.array([
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ])
+        return np.array(rotation_rows(x, y, z, w))
     x, y, z, w = np.moveaxis(quat, -1, 0)
     return np.stack(
         [

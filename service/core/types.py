@@ -16,4 +16,4 @@ JointType = Literal["prismatic", "revolute", "rolling"]
 Goal = Literal["pose", "position", "position_priority"]  # what a request asks (service.core.goals)
 PolicyGoal = Literal["pose", "position"]  # what a policy is trained to meet (Formulation.goal)
 ObservationKind = Literal["paper", "descent", "newton", "joints"]  # service.core.formulation
-Status = Literal["reached", "unreachable", "failed"]  # a solver's verdict (service.solvers.result)
+Status = Literal["reached", "unreachable", "timed_out", "failed"]  # a solver's verdict (service.solvers.result)

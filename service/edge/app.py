@@ -9,6 +9,7 @@ command line). Zenoh configuration, in order: Zenoh's defaults; the file of ``--
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import os
@@ -146,6 +147,10 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
         instrument, settings = loaded[name]  # one request of each kind, every goal, through the handler as served
         RequestHandler(solver, settings, Workspace.of(instrument)).warm_up()
     warm_s = time.perf_counter() - warm_s
+    # What start-up made (models, kernels, descriptions) lives as long as the service: out of the collector's
+    # reach, so that a collection in the stream walks only what requests make (docs/performance.md)
+    gc.collect()
+    gc.freeze()
     try:  # before the recorder: a start that fails here (a port in use) leaves no file behind
         session = zenoh.open(zenoh_config)
     except zenoh.ZError as err:
@@ -187,9 +192,11 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
                     w = node.take_window()
                     if w.requests or w.dropped:
                         d = w.as_dict()
-                        log.info("%s: %d requests in %.0f s (reached %d, unreachable %d, failed %d, rejected %d), "
+                        log.info("%s: %d requests in %.0f s (reached %d, unreachable %d, timed out %d, failed %d, "
+                                 "rejected %d), "
                                  "%d dropped, solve p50 %.0f µs p99 %.0f µs", node.name, w.requests,
-                                 config.summary_seconds, w.reached, w.unreachable, w.failed, w.rejected, w.dropped,
+                                 config.summary_seconds, w.reached, w.unreachable, w.timed_out, w.failed, w.rejected,
+                                 w.dropped,
                                  d["solve_us_p50"], d["solve_us_p99"])
         log.info("stopping")
     finally:

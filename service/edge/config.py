@@ -140,6 +140,8 @@ class InstrumentSettings:
         first, since the start, from the last commanded q) is refused, not used as a start.
     :param joint_state_margin_s: added to the elapsed time of that bound (two states measured apart may
         arrive together; encoder noise), s.
+    :param deadline_us: the deadline of a request that names none, µs (``None``: none, the model's step budget
+        alone); a solve it cuts short answers ``timed_out`` (see the guide's deadlines).
     """
 
     name: str
@@ -152,6 +154,7 @@ class InstrumentSettings:
     home_q: tuple[float, ...] = ()
     max_joint_speed: tuple[float, ...] = ()
     joint_state_margin_s: float = 0.02
+    deadline_us: float | None = None
 
     def __post_init__(self) -> None:
         _check_name(self.name, "instrument name")
@@ -164,6 +167,11 @@ class InstrumentSettings:
         if not all(math.isfinite(v) and v > 0 for v in self.max_joint_speed):
             raise SettingsError(f"instrument {self.name!r}: max_joint_speed: expected finite numbers > 0 "
                                 f"(mm/s, then rad/s), got {list(self.max_joint_speed)}")
+        if self.deadline_us is not None and (isinstance(self.deadline_us, bool)
+                                              or not isinstance(self.deadline_us, int | float)
+                                              or not 0 < self.deadline_us <= 1e6):
+            raise SettingsError(f"instrument {self.name!r}: deadline_us: expected a number of microseconds in "
+                                f"(0, 1e6], or null, got {self.deadline_us!r}")
         if not (math.isfinite(self.joint_state_margin_s) and self.joint_state_margin_s >= 0):
             raise SettingsError(f"instrument {self.name!r}: joint_state_margin_s: expected a finite number >= 0, "
                                 f"got {self.joint_state_margin_s!r}")

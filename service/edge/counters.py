@@ -15,7 +15,7 @@ KEEP_SOLVE_TIMES = 10_000  # the totals keep about this many solve times (for p5
 @dataclass(frozen=True)
 class Count:
     """What one event adds to the counters: requests served, a verdict (``reached``, ``unreachable``,
-    ``failed``), inputs rejected, targets dropped, joint commands sent, and a solve time (µs)."""
+    ``timed_out``, ``failed``), inputs rejected, targets dropped, joint commands sent, and a solve time (µs)."""
 
     requests: int = 0
     verdict: str | None = None
@@ -32,6 +32,7 @@ class Counters:
     requests: int = 0
     reached: int = 0
     unreachable: int = 0
+    timed_out: int = 0
     failed: int = 0
     rejected: int = 0
     dropped: int = 0
@@ -43,6 +44,7 @@ class Counters:
         self.requests += count.requests
         self.reached += count.verdict == "reached"
         self.unreachable += count.verdict == "unreachable"
+        self.timed_out += count.verdict == "timed_out"
         self.failed += count.verdict == "failed"
         self.rejected += count.rejected
         self.dropped += count.dropped
@@ -55,7 +57,8 @@ class Counters:
     def as_dict(self) -> dict[str, Any]:
         times = np.array(self.solve_us) if self.solve_us else np.zeros(1)
         return {
-            "requests": self.requests, "reached": self.reached, "unreachable": self.unreachable, "failed": self.failed,
+            "requests": self.requests, "reached": self.reached, "unreachable": self.unreachable,
+            "timed_out": self.timed_out, "failed": self.failed,
             "rejected": self.rejected, "dropped": self.dropped, "commands": self.commands,
             "solve_us_p50": float(np.percentile(times, 50)), "solve_us_p99": float(np.percentile(times, 99)),
         }

@@ -16,8 +16,8 @@ from typing import Protocol
 
 import numpy as np
 
-from service.core.goals import Goal, limited_by, orientation_parts_deg
-from service.core.kernels.kinematics import tip_pose
+from service.core.goals import Goal, limited_by
+from service.core.kernels.kinematics import orientation_parts_deg, rows_within_limits
 from service.core.kernels.layout import chain_array
 from service.core.kinematics import Array, Instrument
 from service.core.rotations import quaternion_from_matrix
@@ -63,10 +63,14 @@ class ServedSolver(Protocol):
     def goals(self) -> tuple[Goal, ...]: ...
 
     def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None,
-              goal: Goal = "pose") -> SolveResult: ...
+              goal: Goal = "pose", max_steps: int | None = None) -> SolveResult: ...
 
     def model_for(self, goal: Goal) -> str:
         """The id of the model that solves ``goal``."""
+        ...
+
+    def step_cost_us(self, goal: Goal = "pose") -> float:
+        """What one step of ``goal``'s loop costs, µs (a deadline's step budget is ``deadline / this``)."""
         ...
 
 
@@ -99,7 +103,7 @@ class InstrumentState:
                        measured_ns=self.measured_ns if at_ns is None else at_ns)
 
     def with_command(self, q: Array) -> InstrumentState:
-        return replace(self, last_commanded=np.array(q, dtype=np.float64))
+        return InstrumentState(np.array(q, dtype=np.float64), self.measured, self.measured_ns)
 
 
 Sent = tuple[int, Array, int]  # a joint command sent: path index, q (J,), stamp_ns
@@ -200,8 +204,14 @@ def merged_tolerance(model: Tolerance, asked: RequestedTolerance | None) -> Tole
 
 
 def may_move(status: str, allow_approximate: bool) -> bool:
-    """The verdict's rule: ``reached`` moves; ``unreachable`` only with ``allow_approximate``; ``failed`` never."""
-    return status == "reached" or (status == "unreachable" and allow_approximate)
+    """The verdict's rule: ``reached`` moves; ``unreachable`` and ``timed_out`` only with ``allow_approximate``;
+    ``failed`` never."""
+    return status == "reached" or (status in ("unreachable", "timed_out") and allow_approximate)
+
+
+def step_budget(deadline_us: float, step_cost_us: float) -> int:
+    """The policy steps a deadline allows: ``deadline_us / step_cost_us``, at least one."""
+    return max(1, int(deadline_us // step_cost_us))
 
 
 def is_near(r: SolveResult, settings: InstrumentSettings) -> bool:
@@ -221,8 +231,9 @@ def verdict_message(r: SolveResult, commanded: bool) -> str:
     steps = f"{r.steps} step{'' if r.steps == 1 else 's'}"
     if r.status == "reached":
         return f"reached in {steps}"
-    if r.status == "unreachable":
-        return (f"best effort after {steps}: {r.position_error_mm:.3g} mm, "
+    if r.status in ("unreachable", "timed_out"):
+        why = "deadline reached: best so far" if r.status == "timed_out" else "best effort"
+        return (f"{why} after {steps}: {r.position_error_mm:.3g} mm, "
                 f"{r.orientation_error_deg:.3g}° from the target; "
                 + ("commanded (allow_approximate)" if commanded else "not commanded"))
     return "no usable solution; the instrument does not move"
@@ -285,6 +296,11 @@ class RequestHandler:
         return chain_array(self.solver.instrument)
 
     @cached_property
+    def _answerers(self) -> dict[Goal, Answerer]:
+        """Who the results of each goal name: :attr:`answerer` with the goal's model."""
+        return {goal: replace(self.answerer, model=self.solver.model_for(goal)) for goal in self.solver.goals}
+
+    @cached_property
     def answerer(self) -> Answerer:
         """Who the results name (the solver, its model, the instrument: fixed for the handler's life)."""
         return Answerer(self.solver.name, self.solver.model_id, self.settings.name)
@@ -320,9 +336,12 @@ class RequestHandler:
         beyond = inst.fk(home).copy()
         beyond[:3, 3] = self.workspace.upper_mm  # a corner of the box the decoder accepts: beyond reach
         requests: list[dict[str, object]] = []
+        for goal in self.solver.goals:  # measured now: a deadline's step budget needs it
+            self.solver.step_cost_us(goal)
         for i, T in enumerate((near, away, beyond)):
             pose = {"position": T[:3, 3].tolist(), "orientation": quaternion_from_matrix(T[:3, :3]).tolist()}
             requests.append({"id": f"warm-{i}", **pose, "allow_approximate": True})
+            requests.append({"id": f"warm-deadline-{i}", **pose, "allow_approximate": True, "deadline_us": 50.0})
             requests.append({"id": f"warm-seed-{i}", **pose, "seed": inst.clamp(home + 0.2).tolist()})
             if "position" in self.solver.goals:
                 requests.append({"id": f"warm-position-{i}", "position": pose["position"]})
@@ -338,30 +357,31 @@ class RequestHandler:
         """Solve a valid request from its start state and decide what is commanded."""
         q_start, start_source = start_of(request, state)
         tol = merged_tolerance(self.solver.tolerance, request.tolerance)
+        deadline = request.deadline_us if request.deadline_us is not None else self.settings.deadline_us
+        budget = step_budget(deadline, self.solver.step_cost_us(request.goal)) if deadline is not None else None
         t0 = self.clock.perf_ns()
-        r = self.solver.solve(request.target2base, q_start, tolerance=tol, goal=request.goal)
+        r = self.solver.solve(request.target2base, q_start, tolerance=tol, goal=request.goal) if budget is None else \
+            self.solver.solve(request.target2base, q_start, tolerance=tol, goal=request.goal, max_steps=budget)
         solve_us = (self.clock.perf_ns() - t0) / 1e3
         start = start_record(request.id, floats(q_start), start_source, tol.position_mm, tol.orientation_deg,
-                             request.allow_approximate, source, received_ns)
+                             request.allow_approximate, source, received_ns, deadline, budget)
         steps, alarm = self._steps(request, r)
         # Python floats, one conversion for the whole path
         commands = joint_commands(request.id, r.path.tolist(), steps, self.clock.wall_ns) if steps else ()
         commanded = bool(commands)
         # a position goal has no orientation to be off from, a failed solve no usable q: their parts are null
         oriented = request.goal != "position"
-        pointing, roll = orientation_parts_deg(tip_pose(np.ascontiguousarray(r.q, dtype=np.float64), self._chain),
-                                               request.target2base) \
-            if oriented and r.status != "failed" else (None, None)
-        answerer = replace(self.answerer, model=self.solver.model_for(request.goal))  # the goal's model
+        pointing, roll = orientation_parts_deg(np.ascontiguousarray(r.q, dtype=np.float64), request.target2base,
+                                               self._chain) if oriented and r.status != "failed" else (None, None)
         result = ik_result(
-            answerer, rid=request.id, status=r.status, q=floats(r.q), q_start=floats(q_start),
+            self._answerers[request.goal], rid=request.id, status=r.status, q=floats(r.q), q_start=floats(q_start),
             start_source=start_source, position_error_mm=r.position_error_mm,
             orientation_error_deg=r.orientation_error_deg if oriented else None, steps=r.steps, commanded=commanded,
             solve_time_us=solve_us,
             solver=r.solver, message=verdict_message(r, commanded), stamp_ns=self.clock.wall_ns(),
             goal=request.goal, pointing_error_deg=pointing, roll_error_deg=roll,
             limited_by=limited_by(request.goal, r.position_error_mm, r.orientation_error_deg, tol.position_mm,
-                                  tol.orientation_deg) if r.status == "unreachable" else None,
+                                  tol.orientation_deg) if r.status in ("unreachable", "timed_out") else None,
         )
         return Outcome(
             result, commands, (start,), Count(requests=1, verdict=r.status, commands=len(commands), solve_us=solve_us),
@@ -373,11 +393,10 @@ class RequestHandler:
         """The path indices to command (none when nothing may move) and, when a path is withheld, why."""
         if not may_move(r.status, request.allow_approximate):
             return (), None
-        path = np.asarray(r.path)
+        path = np.ascontiguousarray(r.path, dtype=np.float64)
         # The last line of defence: nothing non-finite or outside the limits leaves this process, whatever
-        # the solver returned (within_limits is False for NaN and inf).
-        inst = self.solver.instrument
-        if path.ndim != 2 or len(path) == 0 or path.shape[1] != inst.dof or not np.all(inst.within_limits(path)):
+        # the solver returned (rows_within_limits is False for NaN and inf, and for a path of another shape).
+        if path.ndim != 2 or not rows_within_limits(path, self._chain):
             return (), "produced a path outside the limits (or not finite); not commanded"
         return commanded_steps(len(path), is_near(r, self.settings)), None
 

@@ -69,9 +69,9 @@ def ik_result(
     solver: str, message: str, stamp_ns: int, goal: str = "pose", pointing_error_deg: float | None = None,
     roll_error_deg: float | None = None, limited_by: str | None = None,
 ) -> Message:
-    """The IKResult of a solved request (``status`` reached, unreachable or failed); q's in mm then rad; the
-    orientation error split into pointing and roll (:func:`service.core.goals.orientation_parts_deg`), and for
-    an unreachable answer the component that limited it."""
+    """The IKResult of a solved request (``status`` reached, unreachable, timed_out or failed); q's in mm then rad;
+    the orientation error split into pointing and roll (:func:`service.core.goals.orientation_parts_deg`), and for
+    an unreachable or timed-out answer the component that limited it."""
     return Message.of({
         "id": rid, "status": status, "q": q, "q_start": q_start, "start_source": start_source,
         "position_error_mm": position_error_mm, "orientation_error_deg": orientation_error_deg,
@@ -94,14 +94,19 @@ def rejected_result(who: Answerer, rid: str | int | None, message: str, stamp_ns
 
 def start_record(
     rid: str | int, q_start: list[float], start_source: str, position_mm: float, orientation_deg: float,
-    allow_approximate: bool, source: str, received_ns: int,
+    allow_approximate: bool, source: str, received_ns: int, deadline_us: float | None = None,
+    max_steps: int | None = None,
 ) -> Record:
-    """How a solve began (RecordStart): replay solves the request again from it, with this tolerance (mm, deg)."""
-    return Record("start", pack({
+    """How a solve began (RecordStart): replay solves the request again from it, with this tolerance (mm, deg)
+    and, when it had a deadline, the step budget it was given (``max_steps``)."""
+    body: dict[str, Any] = {
         "id": rid, "q_start": q_start, "start_source": start_source,
         "tolerance": {"position_mm": position_mm, "orientation_deg": orientation_deg},
         "allow_approximate": allow_approximate, "source": source, "received_ns": received_ns,
-    }))
+    }
+    if deadline_us is not None:
+        body |= {"deadline_us": deadline_us, "max_steps": max_steps}
+    return Record("start", pack(body))
 
 
 def rejected_record(rid: str | int | None, key: str, err: WireError, payload: bytes | None = None) -> Record:

@@ -31,7 +31,7 @@ from service.edge.counters import Count, Counters, Tally
 from service.edge.foxglove import LiveViz, VizJob
 from service.edge.handler import InstrumentState, Outcome, RequestHandler, conflate
 from service.edge.messages import status_body
-from service.edge.recorder import Recorder
+from service.edge.recorder import MESSAGE_ENCODING, Recorder
 from service.edge.wire import (
     ENCODING,
     ENCODINGS,
@@ -272,13 +272,19 @@ class InstrumentNode:
         now = time.time_ns()  # when the worker took them from Zenoh's channel
         items = [_Pending(self._sequence.next(), b, now, "target", encoding=_format_of(b, s.encoding))
                  for s, b in ((s, s.payload.to_bytes()) for s in waiting)]
-        with self._cv:  # a waiting query goes first
-            while self._queries and not self._stop:
-                self._cv.wait(0.05)
-            stopping = self._stop
+        stopping = self._stop
+        if self._queries or stopping:  # a waiting query goes first (read unlocked: appended under the lock)
+            with self._cv:
+                while self._queries and not self._stop:
+                    self._cv.wait(0.05)
+                stopping = self._stop
         if stopping:  # received but never solved: their bytes are kept all the same
             for item in items:
                 self._record_request(item)
+            return
+        if len(items) == 1:  # the common case in a stream the worker keeps up with: nothing to conflate
+            with self._busy:
+                self._serve(items[0])
             return
         by_sequence = {item.sequence: item for item in items}
         batch = conflate(list(by_sequence), self._tally.dropped())  # only this worker drops: no race on the total
@@ -355,20 +361,27 @@ class InstrumentNode:
     # -- recording --------------------------------------------------------------------------------
 
     def _record(self, item: _Pending, outcome: Outcome) -> None:
-        """The request's bytes, then the outcome's records."""
-        self._record_request(item)
-        self._write(item, outcome)
+        """The request's bytes (once), then the outcome's records: one hand-over to the recorder."""
+        records = [] if item.recorded else [self._request_record(item)]
+        item.recorded = True
+        sequence = item.sequence
+        records += [(record.kind, record.data, sequence, None, None, MESSAGE_ENCODING) for record in outcome.records]
+        self.recorder.write_request(self.name, records)
 
     def _write(self, item: _Pending, outcome: Outcome) -> None:
         for record in outcome.records:
             self.recorder.write(self.name, record.kind, record.data, item.sequence)
 
+    @staticmethod
+    def _request_record(item: _Pending) -> tuple[str, bytes, int, str | None, int | None, str]:
+        """The request's exact bytes as a record (``request`` channel of its format, ``source`` target|solve)."""
+        return ("request", item.payload, item.sequence, item.source, item.received_ns, item.encoding)
+
     def _record_request(self, item: _Pending) -> None:
         """The request's exact bytes, once (``request`` channel of its format, ``source`` target|solve)."""
         if not item.recorded:
             item.recorded = True
-            self.recorder.write(self.name, "request", item.payload, item.sequence, source=item.source,
-                                log_time_ns=item.received_ns, message_encoding=item.encoding)
+            self.recorder.write_request(self.name, [self._request_record(item)])
 
     def take_window(self) -> Counters:
         """The counters since the last call (for periodic log summaries)."""

@@ -41,7 +41,7 @@ import os
 import shutil
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import BinaryIO
@@ -52,6 +52,7 @@ from service.edge import retention
 from service.edge.config import RecorderConfig, SettingsError
 from service.edge.held_records import Entry, HeldRecords
 from service.edge.live_files import LiveRecording, create_held
+from service.edge.mcap_fast import MessageAdder
 from service.edge.mcap_files import find_unfinished, repair
 from service.edge.private_files import create_private
 from service.edge.recording_state import RecordingState, cause_of
@@ -103,7 +104,9 @@ class Recorder:
         self._closed = False
         self._file: BinaryIO | None = None
         self._writer: Writer | None = None
+        self._adder: MessageAdder | None = None
         self._channels: dict[tuple[str, ...], int] = {}
+        self._channel_ids: dict[tuple, int] = {}  # a record's spec → its channel in the open file
         self._schemas: dict[str, int] = {}
         self._opened_at = 0.0
         self._count = 0
@@ -171,8 +174,9 @@ class Recorder:
                 continue
         self.path = path
         writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=512 * 1024)
-        self._writer, self._channels, self._schemas = writer, {}, {}
+        self._writer, self._channels, self._schemas, self._channel_ids = writer, {}, {}, {}
         writer.start(profile="", library="endo-ik")
+        self._adder = MessageAdder(writer)
         writer.add_metadata("endo_ik", self.metadata)
         if gap is not None:
             writer.add_metadata("endo_ik.gap", gap)
@@ -227,6 +231,15 @@ class Recorder:
     # -- records ----------------------------------------------------------------------------------
 
     def _channel(self, spec: tuple) -> int:
+        if spec[0] != _MSGPACK:  # a JSON spec holds its schema (a dict): keyed by its topic
+            return self._register(spec)
+        known = self._channel_ids.get(spec)  # the spec itself first: no topic string made per record
+        if known is not None:
+            return known
+        self._channel_ids[spec] = channel = self._register(spec)
+        return channel
+
+    def _register(self, spec: tuple) -> int:
         key: tuple[str, ...]
         if spec[0] == _MSGPACK:
             _, instrument, kind, source, encoding = spec
@@ -258,10 +271,9 @@ class Recorder:
         return self._channels[key]
 
     def _add(self, entry: _Entry) -> None:
-        assert self._writer is not None
+        assert self._adder is not None
         spec, data, log_time, sequence = entry
-        self._writer.add_message(self._channel(spec), log_time=log_time, data=data, publish_time=log_time,
-                                 sequence=sequence & 0xFFFFFFFF)
+        self._adder.add(self._channel(spec), log_time, data, log_time, sequence & 0xFFFFFFFF)
         self._file_messages += 1
         self.messages_written += 1
 
@@ -277,19 +289,33 @@ class Recorder:
         """Record a JSON message (a derived, human-facing channel) with its JSON Schema."""
         self._put(((_JSON, topic_name, schema_name, schema_body), data, log_time_ns, sequence))
 
+    def write_request(self, instrument: str, records: Sequence[tuple[str, bytes, int, str | None, int | None, str]]
+                      ) -> None:
+        """Record one request's records at once, in order: each ``(kind, data, sequence, source, log_time_ns,
+        message_encoding)`` as :meth:`write` takes them (one lock and one rotation check for them all)."""
+        now = time.time_ns()
+        self._put_many([((_MSGPACK, instrument, kind, source or "", encoding), data,
+                          now if log_time is None else log_time, sequence)
+                        for kind, data, sequence, source, log_time, encoding in records])
+
     def _put(self, entry: _Entry) -> None:
+        self._put_many((entry,))
+
+    def _put_many(self, entries: Sequence[_Entry]) -> None:
         with self._lock:
             if self._closed:
                 return  # the service is stopping
             if not self._state.ok:
-                self._hold(entry)
+                for entry in entries:
+                    self._hold(entry)
                 return
             assert self._file is not None
-            added = False
+            added = 0
             try:
-                self._add(entry)
-                self._unflushed.append(entry)
-                added = True
+                for entry in entries:
+                    self._add(entry)
+                    self._unflushed.append(entry)
+                    added += 1
                 too_big = self._file.tell() > self.config.max_bytes
                 too_old = time.monotonic() - self._opened_at > self.config.max_seconds
                 if too_big or too_old:
@@ -298,7 +324,7 @@ class Recorder:
                     self._open()
             except OSError as err:
                 self._fail(err)
-                if not added:
+                for entry in entries[added:]:
                     self._hold(entry)
 
     def _hold(self, entry: _Entry) -> None:

@@ -33,7 +33,7 @@ from jsonschema import Draft202012Validator
 
 from service.core.goals import GOALS, Goal
 from service.core.kinematics import Array, FieldError, Instrument, check_finite_array, check_transform
-from service.core.rotations import matrix_from_quaternion, quaternion_from_matrix
+from service.core.rotations import quaternion_from_matrix, rotation_rows
 
 ENCODING = "application/msgpack"
 JSON_ENCODING = "application/json"
@@ -268,6 +268,7 @@ class TargetRequest:
     :param stamp_ns: sender's time, or ``None``.
     :param goal: what the target asks (:mod:`service.core.goals`): ``pose``, ``position`` (its orientation
         is the identity and unused) or ``position_priority``.
+    :param deadline_us: the solve's time budget, µs, or ``None`` (the instrument's).
     """
 
     id: str | int
@@ -277,6 +278,7 @@ class TargetRequest:
     allow_approximate: bool
     stamp_ns: int | None
     goal: Goal = "pose"
+    deadline_us: float | None = None
 
 
 def request_id_of(message: Any) -> str | int | None:
@@ -290,6 +292,92 @@ def request_id_of(message: Any) -> str | int | None:
     return None
 
 
+def quaternion_norm(quat: list[float]) -> float:
+    """The norm of a quaternion of four Python floats (the decoder's one computation of it, both paths)."""
+    x, y, z, w = quat
+    return math.sqrt(x * x + y * y + z * z + w * w)
+
+
+def pose_matrix(position: list[float], quat: list[float], norm: float) -> Array:
+    """``(4, 4)`` the pose of a position (mm) and a quaternion of norm ``norm`` (normalized here), from Python
+    floats: the decoder's one construction of a target, both paths."""
+    x, y, z, w = (v / norm for v in quat)
+    r = rotation_rows(x, y, z, w)
+    return np.array([[*r[0], position[0]], [*r[1], position[1]], [*r[2], position[2]], [0.0, 0.0, 0.0, 1.0]])
+
+
+_COMMON_KEYS = frozenset(("id", "position", "orientation", "allow_approximate", "stamp_ns", "priority", "deadline_us"))
+MAX_DEADLINE_US = 1e6
+_EXACT = float(2**53)  # integers up to here are floats exactly, as numpy converts them
+
+
+def _common_floats(values: Any, n: int) -> list[float] | None:
+    """``values`` as ``n`` finite Python floats when it is a list of ``n`` plain numbers, else ``None``."""
+    if type(values) is not list or len(values) != n:
+        return None
+    out = []
+    for v in values:
+        kind = type(v)
+        if kind is int:
+            if not -_EXACT <= v <= _EXACT:
+                return None
+            v = float(v)
+        elif kind is not float or not math.isfinite(v):
+            return None
+        out.append(v)
+    return out
+
+
+def common_target(message: Any, workspace: Workspace, goals: tuple[str, ...] = GOALS) -> TargetRequest | None:
+    """The :class:`TargetRequest` of the common request, a pose by position and quaternion (with at most an id,
+    ``allow_approximate``, ``stamp_ns``, ``priority``, ``deadline_us``) that every check accepts, built without the
+    schema validator or numpy's per-field calls; ``None`` for anything else, which :func:`decode_target` then
+    decodes in full (and refuses, when it must, with the full decoder's message).
+
+    It accepts only what the full decoder accepts, into the same request bit for bit (tests/test_wire.py checks
+    both over the refusal catalogue and random requests): the same types as the schema (a number is a float or
+    an integer, not a boolean), finite numbers, the quaternion's norm computed the same way
+    (:func:`quaternion_norm`), the same pose (:func:`pose_matrix`), a goal the solver serves, and a position
+    inside the workspace's box (beyond the box, within its margin, is the full decoder's)."""
+    if type(message) is not dict or not message.keys() <= _COMMON_KEYS:
+        return None
+    rid = message.get("id")
+    if type(rid) is int:
+        if not -(2**63) <= rid < 2**63:
+            return None
+    elif type(rid) is not str or not 0 < len(rid) <= 128:
+        return None
+    position = _common_floats(message.get("position"), 3)
+    quat = _common_floats(message.get("orientation"), 4)
+    if position is None or quat is None:
+        return None
+    allow = message.get("allow_approximate", False)
+    stamp = message.get("stamp_ns")
+    priority = message.get("priority", "pose")
+    if type(allow) is not bool or (stamp is not None and (type(stamp) is not int or not 0 <= stamp < 2**64)):
+        return None
+    if priority == "pose" and type(priority) is str:
+        goal: Goal = "pose"
+    elif priority == "position" and type(priority) is str:
+        goal = "position_priority"
+    else:
+        return None
+    deadline = None
+    if "deadline_us" in message:
+        value = _common_floats([message["deadline_us"]], 1)
+        if value is None or not 0.0 < value[0] <= MAX_DEADLINE_US:
+            return None
+        deadline = value[0]
+    norm = quaternion_norm(quat)
+    if goal not in goals or not abs(norm - 1.0) <= QUATERNION_NORM_TOL:
+        return None
+    lo, hi = workspace.lower_mm, workspace.upper_mm
+    if not (lo[0] <= position[0] <= hi[0] and lo[1] <= position[1] <= hi[1] and lo[2] <= position[2] <= hi[2]):
+        return None
+    return TargetRequest(id=rid, target2base=pose_matrix(position, quat, norm), seed=None, tolerance=None,
+                         allow_approximate=allow, stamp_ns=stamp, goal=goal, deadline_us=deadline)
+
+
 def decode_target(payload: bytes, instrument: Instrument, workspace: Workspace,
                   encoding: str | None = None, goals: tuple[str, ...] = GOALS) -> TargetRequest:
     """Bytes of a TargetPose to a :class:`TargetRequest`.
@@ -301,6 +389,17 @@ def decode_target(payload: bytes, instrument: Instrument, workspace: Workspace,
         rotation properness, a goal the solver does not serve, seed limits, workspace.
     """
     message = decode_message(payload, encoding)
+    common = common_target(message, workspace, goals)  # the common request, accepted without the full checks
+    return common if common is not None else full_target(message, instrument, workspace, goals)
+
+
+def full_target(message: Any, instrument: Instrument, workspace: Workspace, goals: tuple[str, ...] = GOALS
+                ) -> TargetRequest:
+    """A decoded TargetPose's objects to a :class:`TargetRequest` through every check (the schema, then the rules
+    no schema says), for any request; :func:`decode_target` takes the common one by :func:`common_target` first.
+
+    :raises WireError: as :func:`decode_target`.
+    """
     check_schema("target_pose", message)
     # Finite but huge numbers (1e308) overflow in the norms below: the checks then refuse them, quietly.
     with np.errstate(over="ignore", invalid="ignore"):
@@ -324,13 +423,14 @@ def _target_request(message: dict[str, Any], instrument: Instrument, workspace: 
         position = _finite(message["position"], "position")
         T = np.eye(4)  # a position goal's orientation is the identity: no solver reads it
         if "orientation" in message:
-            quat = _finite(message["orientation"], "orientation")
-            norm = float(np.linalg.norm(quat))
+            quat = _finite(message["orientation"], "orientation").tolist()
+            norm = quaternion_norm(quat)
             if abs(norm - 1.0) > QUATERNION_NORM_TOL:
                 raise WireError("orientation", f"quaternion [qx, qy, qz, qw] has norm {norm:.9g}, expected 1 "
                                                f"within {QUATERNION_NORM_TOL}")
-            T[:3, :3] = matrix_from_quaternion(quat / norm)
-        T[:3, 3] = position
+            T = pose_matrix(position.tolist(), quat, norm)
+        else:
+            T[:3, 3] = position
     goal = goal_of(message)
     if goal not in goals:
         field = "orientation" if goal == "position" else "priority"
@@ -366,6 +466,7 @@ def _target_request(message: dict[str, Any], instrument: Instrument, workspace: 
     return TargetRequest(
         id=message["id"], target2base=T, seed=seed, tolerance=tolerance,
         allow_approximate=bool(message.get("allow_approximate", False)), stamp_ns=stamp, goal=goal,
+        deadline_us=float(message["deadline_us"]) if "deadline_us" in message else None,
     )
 
 
@@ -426,4 +527,6 @@ def pose_fields(target2base: Array) -> dict[str, list[float]]:
 
 
 def floats(values: Array) -> list[float]:
-    return [float(v) for v in np.asarray(values).ravel()]
+    """``values`` flattened to Python floats."""
+    listed: list[float] = np.asarray(values, dtype=np.float64).ravel().tolist()
+    return listed

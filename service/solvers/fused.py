@@ -69,9 +69,11 @@ class FusedLoop:
         if library is not None and model is not None:
             self.native = NativeSession(library, model, inp, out, self.obs, self.action)
 
-    def run(self, target2base: Array, q_start: Array, tols: Array) -> tuple[Array, int, Errors, Errors]:
+    def run(self, target2base: Array, q_start: Array, tols: Array, max_steps: int | None = None
+            ) -> tuple[Array, int, Errors, Errors]:
         """Solve from ``q_start`` ``(J,)`` (clamped to the limits first) toward ``target2base`` ``(4, 4)`` with
-        the tolerances ``tols`` (:func:`service.core.formulation.tolerance_array`).
+        the tolerances ``tols`` (:func:`service.core.formulation.tolerance_array`), in at most ``max_steps`` policy
+        steps (default the formulation's).
 
         :returns: the path ``(n, J)`` as commanded (the clamped start first, the best-effort or reached
             configuration last, with the points between where a policy step may move a joint farther than the
@@ -83,8 +85,9 @@ class FusedLoop:
         if q.shape != (self.instrument.dof,):  # the kernels index by the instrument's joints: refused, not read past
             raise ValueError(f"q_start: expected {self.instrument.dof} joint values, got shape {q.shape}")
         chain, params, e, obs, path, state = self.chain, self.params, self._e, self.obs, self.path, self._state
+        last = self.formulation.max_steps if max_steps is None else min(max_steps, self.formulation.max_steps)
         if self.native is not None:
-            out, steps, status = _drive(self.native.handles, self.formulation.max_steps, q, self.action, target,
+            out, steps, status = _drive(self.native.handles, last, q, self.action, target,
                                         chain, params, tols, e, obs, path, state, self._bounds)
             self.native.library.check(status)
         else:
@@ -92,7 +95,7 @@ class FusedLoop:
             start(q, target, chain, params, tols, e, obs, state)
             steps = 0
             run, binding, action = self._session.run_with_iobinding, self._binding, self.action
-            for steps in range(1, self.formulation.max_steps + 1):
+            for steps in range(1, last + 1):
                 run(binding)
                 if advance(steps, q, action, target, chain, params, tols, e, obs, path, state):
                     break

@@ -36,12 +36,12 @@ class PlainRun:
 
 
 def run_plain(policy: Callable[[np.ndarray], Array], form: Formulation, inst: Instrument, targets2base: Array,
-              q_starts: Array, tols: Array) -> PlainRun:
+              q_starts: Array, tols: Array, max_steps: int | None = None) -> PlainRun:
     """Solve ``N`` targets ``(N, 4, 4)`` from ``q_starts`` ``(N, J)`` with the tolerances ``tols``
     (:func:`service.core.formulation.tolerance_array`). Each row follows the single loop exactly: reached when on
     goal for ``on_goal_num`` consecutive steps, else the best configuration of its path (lowest tolerance-relative
     error) once it has not improved for ``stall_steps`` steps or after ``max_steps``; a row that has stopped stops
-    moving and is not counted on."""
+    moving and is not counted on. ``max_steps``: fewer steps than the formulation's (a deadline's budget)."""
     tol_p, tol_r = float(tols[T_REACH_MM]), float(tols[T_REACH_DEG])
     seen_p, seen_r = float(tols[T_SHOWN_MM]), float(tols[T_SHOWN_DEG])
     n = len(targets2base)
@@ -55,7 +55,8 @@ def run_plain(policy: Callable[[np.ndarray], Array], form: Formulation, inst: In
     best_index = np.zeros(n, dtype=np.int64)
     steps = np.zeros(n, dtype=np.int64)
     active = np.ones(n, dtype=bool)
-    for k in range(1, form.max_steps + 1):
+    last = form.max_steps if max_steps is None else min(max_steps, form.max_steps)
+    for k in range(1, last + 1):
         action = policy(observe(form, inst, q, m, seen_p, seen_r))
         q = np.where(active[:, None], step(form, inst, q, action, m), q)
         m = measure(inst, q, targets2base, form.goal)

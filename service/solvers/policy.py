@@ -4,6 +4,7 @@ plain reference (:mod:`service.solvers.plain_loop`), restarts and the goals' fin
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -64,6 +65,7 @@ class PolicySolver:
         self._command_bounds = command_steps(formulation, self.instrument)  # what one command may move a joint
         self._bounds = path_bounds(formulation, self.instrument)  # a policy step needs the points between
         self._restart_starts = restart_starts(self.instrument, formulation.restarts)
+        self._step_cost_us: float | None = None  # step_cost_us(), measured once
 
     @classmethod
     def load(cls, path: str | Path | None = None, instrument: Instrument | None = None, fused: bool = True,
@@ -97,6 +99,26 @@ class PolicySolver:
                 raise FileNotFoundError(f"goal {err}") from None
         return solver.with_goal_models(loaded)
 
+    def step_cost_us(self, goal: Goal = "pose") -> float:
+        """What one policy step of ``goal``'s loop costs here, µs (its model's): measured once (the first call, at
+        warm-up) on a target beyond reach from the middle of the limits, where the loop runs its whole budget (the
+        median of five runs' time per step). A deadline becomes ``deadline_us / step_cost_us`` steps; the number is
+        recorded with each request that has one, so replay cuts the same solve at the same step on any machine."""
+        if goal not in self.own_goals and goal in self.goal_models:
+            return self.goal_models[goal].step_cost_us(goal)
+        if self._step_cost_us is None:
+            inst = self.instrument
+            middle = (inst.lower + inst.upper) / 2
+            target = inst.fk(middle).copy()
+            target[:3, 3] += 1e3  # a metre away: beyond reach of any instrument the models serve
+            per_step = []
+            for _ in range(6):
+                t0 = time.perf_counter_ns()
+                r = self._loop(target, middle, self.tolerance, self.own_goals[0], self.formulation.max_steps)
+                per_step.append((time.perf_counter_ns() - t0) / 1e3 / max(r.steps, 1))
+            self._step_cost_us = float(np.median(per_step[1:]))
+        return self._step_cost_us
+
     @property
     def goals(self) -> tuple[Goal, ...]:
         """The goals it solves: its model's, then those of the models it serves them with (:meth:`with_goal_models`)."""
@@ -116,7 +138,7 @@ class PolicySolver:
         return self.model_id if goal in self.own_goals else self.goal_models[goal].model_id
 
     def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None,
-              goal: Goal = "pose") -> SolveResult:
+              goal: Goal = "pose", max_steps: int | None = None) -> SolveResult:
         """Solve ``goal`` (:mod:`service.core.goals`) for ``target2base`` ``(4, 4)`` from ``q_start`` ``(J,)``.
 
         A pose: the loop, then the polish (of a best effort by default). A position: the position model's loop
@@ -124,16 +146,24 @@ class PolicySolver:
         orientation finish (the orientation as close as the instrument allows with the position held). A finish goes
         on from the policy's answer in steps no larger than the policy's; ``info`` keeps the policy's own errors.
 
+        ``max_steps`` (a request's deadline as a step budget: :meth:`step_cost_us`) bounds the policy steps of the
+        loop and its restarts together; an answer not reached when they run out is ``timed_out``, the best
+        configuration so far, and is neither restarted nor finished.
+
         :raises ValueError: for a goal neither its model nor one beside it solves (the decoder refuses those first).
         """
         if goal not in self.own_goals:
             if goal not in self.goal_models:
                 raise ValueError(f"goal {goal!r}: model {self.model_id} solves {', '.join(self.goals)} only")
-            return self.goal_models[goal].solve(target2base, q_start, tolerance, goal)
+            return self.goal_models[goal].solve(target2base, q_start, tolerance, goal, max_steps)
         tolerance = tolerance or self.tolerance
-        result = self._loop(target2base, q_start, tolerance, goal)
+        budget = None if max_steps is None else max(1, int(max_steps))  # the steps of all attempts together
+        cap = self.formulation.max_steps if budget is None else min(self.formulation.max_steps, budget)
+        result = self._loop(target2base, q_start, tolerance, goal, cap)
         if result.status == "unreachable" and goal == "pose" and self.formulation.restarts:
-            result = self._restarted(result, target2base, tolerance)
+            result = self._restarted(result, target2base, tolerance, budget)
+        if budget is not None and result.status == "unreachable" and result.steps >= budget:
+            return replace(result, status="timed_out")  # cut by the deadline: no finish (it would cost more time)
         if result.status == "failed":
             return result
         if goal != "pose":
@@ -146,16 +176,21 @@ class PolicySolver:
             return result
         return self._polished(result, target2base, tolerance, cap)
 
-    def _loop(self, target2base: Array, q_start: Array, tolerance: Tolerance, goal: Goal) -> SolveResult:
-        """One run of the loop from ``q_start``: the fused one, or the plain one without it."""
+    def _loop(self, target2base: Array, q_start: Array, tolerance: Tolerance, goal: Goal, max_steps: int
+              ) -> SolveResult:
+        """One run of the loop from ``q_start``, at most ``max_steps`` policy steps: the fused one, or the plain one
+        without it."""
         if self.fused is None:
-            return self.solve_reference(target2base, q_start, tolerance, goal)
-        path, steps, errors, start_errors = self.fused.run(target2base, q_start, self._tolerances(tolerance))
+            return self.solve_batch(np.asarray(target2base)[None], np.asarray(q_start)[None], tolerance, goal,
+                                    max_steps)[0]
+        path, steps, errors, start_errors = self.fused.run(target2base, q_start, self._tolerances(tolerance),
+                                                           max_steps)
         if self.formulation.goal != "pose":  # the loop's errors lack the orientation it does not measure
             errors, start_errors = self._errors(path[-1], target2base), self._errors(path[0], target2base)
         return finish(self.instrument, "policy", path, target2base, tolerance, steps, start_errors, errors, goal)
 
-    def _restarted(self, first: SolveResult, target2base: Array, tolerance: Tolerance) -> SolveResult:
+    def _restarted(self, first: SolveResult, target2base: Array, tolerance: Tolerance, budget: int | None
+                   ) -> SolveResult:
         """A best effort's restarts (``formulation.restarts``, :func:`~service.solvers.restarts.restart_starts`): the
         first attempt that
         reaches, else the best of all by the measure best efforts are ranked by; its path the bounded move from the
@@ -169,7 +204,10 @@ class PolicySolver:
 
         best, steps = first, first.steps
         for q0 in self._restart_starts:
-            attempt = self._loop(target2base, q0, tolerance, "pose")
+            if budget is not None and steps >= budget:  # the deadline's steps are spent
+                break
+            left = self.formulation.max_steps if budget is None else min(self.formulation.max_steps, budget - steps)
+            attempt = self._loop(target2base, q0, tolerance, "pose", left)
             steps += attempt.steps
             if attempt.status == "failed":
                 continue
@@ -225,13 +263,15 @@ class PolicySolver:
         return self.solve_batch(np.asarray(target2base)[None], np.asarray(q_start)[None], tolerance, goal)[0]
 
     def solve_batch(
-        self, targets2base: Array, q_starts: Array, tolerance: Tolerance | None = None, goal: Goal = "pose"
+        self, targets2base: Array, q_starts: Array, tolerance: Tolerance | None = None, goal: Goal = "pose",
+        max_steps: int | None = None,
     ) -> list[SolveResult]:
         """Solve ``N`` targets ``(N, 4, 4)`` from ``q_starts`` ``(N, J)`` in lockstep: the plain loop
-        (:func:`~service.solvers.plain_loop.run_plain`), one policy call per step, each row as the single loop."""
+        (:func:`~service.solvers.plain_loop.run_plain`), one policy call per step, each row as the single loop
+        (at most ``max_steps`` steps, default the model's)."""
         inst, tolerance = self.instrument, tolerance or self.tolerance
         tols = tolerance_array(self.formulation, tolerance.position_mm, tolerance.orientation_deg)
-        run = run_plain(self.policy, self.formulation, inst, targets2base, q_starts, tols)
+        run = run_plain(self.policy, self.formulation, inst, targets2base, q_starts, tols, max_steps)
         paths, steps, best_index, start_errors = run.paths, run.steps, run.best_index, run.start_errors
         n = len(targets2base)
         ends: list[tuple[float, float] | None] = [None] * n

@@ -5,6 +5,7 @@ it visits inside the joint limits. Status values:
 
 - ``reached``: position and orientation errors within the solver's tolerance;
 - ``unreachable``: the budget ran out or the solver stalled; ``q`` is the best effort within limits;
+- ``timed_out``: a request's deadline (a step budget) cut the solve short; ``q`` is the best so far within limits;
 - ``failed``: the solver produced no usable configuration (a non-finite value); ``q`` is the start.
 """
 

@@ -27,6 +27,7 @@ from service.edge.site import existing_local_site
 from service.edge.wire import ENCODING, pack, pose_fields
 from service.edge.zenoh_config import client_config, zenoh_config
 from service.tools import spawn as harness
+from service.tools import stream
 
 IDLE_GAP_S = 1e-3  # the idle measurement's sleep before each solve: a 1 kHz stream's gap
 IDLE_N = 300  # its targets, the first of the reachable half
@@ -155,6 +156,102 @@ def bench_service(n: int = 300, connect: str | None = None, seed: int = 1, instr
     return out
 
 
+def bench_stream(rate_hz: float = 1000.0, seconds: float = 60.0, connect: str | None = None, seed: int = 0,
+                 instrument_name: str = DEFAULT_INSTRUMENT, prefix: str = DEFAULT_PREFIX,
+                 serve_args: tuple[str, ...] = (), instrument: Instrument | None = None,
+                 echo_seconds: float | None = None, recordings: Path | None = None) -> dict[str, Any]:
+    """``endo-ik bench service --rate``: targets along smooth paths of the instrument at ``rate_hz`` for ``seconds``
+    (:mod:`service.tools.stream`), first through the bare Python Zenoh echo, then to the service (started here,
+    recording to ``recordings`` or a temporary folder, unless ``connect`` names one: then its CPU is not measured),
+    from the same client in the same run.
+
+    :returns: the numbers :func:`stream_table` prints: per side p50, p99, p99.9 and max of target → answer (µs),
+        sent, answered, unanswered, the answering process's CPU per target (all of it, and in its Zenoh runtime's
+        threads and its own), and the service's count of targets it dropped (conflated).
+    """
+    inst = instrument or Instrument.default()
+    path = stream.smooth_path(inst, max(1, round(rate_hz * seconds)), rate_hz, seed)
+    payloads = stream.target_payloads(inst, path)
+    echo_payloads = payloads[:max(1, round(rate_hz * (seconds if echo_seconds is None else echo_seconds)))]
+    out: dict[str, Any] = {"rate_hz": rate_hz, "seconds": seconds, "instrument": instrument_name}
+    echo = stream.start_echo(harness.free_port())
+    try:
+        with zenoh.open(client_config(echo.endpoint)) as session:
+            out["echo"] = stream.stream(session, stream.ECHO_IN, stream.ECHO_OUT, echo_payloads, rate_hz,
+                                        pid=echo.proc.pid).summary()
+    finally:
+        echo.stop()
+    service = None
+    tmp = tempfile.TemporaryDirectory()
+    if connect is None:
+        service = harness.start(recordings or Path(tmp.name) / "recordings", "--log-level", "warning", *serve_args,
+                                log_path=Path(tmp.name) / "service.log")
+        connect = harness.loopback(service.port)
+    key = f"{prefix}/{instrument_name}"
+    try:
+        site = existing_local_site()
+        config = zenoh_config("client", connect=(connect,), config_file=site.client_config("console")) if site \
+            else client_config(connect)
+        with zenoh.open(config) as session:
+            before = _status(session, key)
+            out["service"] = stream.stream(session, f"{key}/target", f"{key}/result", payloads, rate_hz,
+                                           pid=service.proc.pid if service is not None else None).summary()
+            after = _status(session, key)
+            out["service"]["dropped_by_service"] = int(after.get("dropped", 0)) - int(before.get("dropped", 0))
+            out["service"]["solve_us_p50"] = after.get("solve_us_p50")
+    finally:
+        if service is not None:
+            records = _recorded_requests(service, key)
+            harness.stop(service)
+            out["service"]["requests_recorded"] = records()
+        tmp.cleanup()
+    out["machine"] = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+                      "cpus": os.cpu_count()}
+    return out
+
+
+def _status(session: zenoh.Session, key: str) -> dict[str, Any]:
+    replies = list(session.get(f"{key}/status", timeout=5.0))
+    return dict(msgpack.unpackb(replies[0].ok.payload.to_bytes())) if replies and replies[0].ok is not None else {}
+
+
+def _recorded_requests(service: harness.ServiceProcess, key: str) -> Any:
+    """A function that, once the service has stopped, counts the ``request`` records of its recordings."""
+    from service.edge.mcap_files import read_complete_records
+
+    instrument = key.rsplit("/", 1)[1]
+
+    def count() -> int:
+        n = 0
+        for path in sorted(service.recordings.glob("*.mcap")):
+            _, channels, messages, _, _ = read_complete_records(path)
+            requests = {c.id for c in channels if c.topic == f"/endo_ik/{instrument}/request"}
+            n += sum(m.channel_id in requests for m in messages)
+        return n
+
+    return count
+
+
+def stream_table(r: dict[str, Any]) -> str:
+    """The stream bench's table (µs), the service beside the bare echo, and the ratios."""
+    e, s = r["echo"], r["service"]
+    lines = [f"Target stream at {r['rate_hz']:g} Hz for {r['seconds']:g} s along smooth paths of the instrument, one "
+             "client, in one run: the bare Python Zenoh echo, then `endo-ik serve` (recording).", "",
+             "| | sent | answered | not answered | p50 µs | p99 µs | p99.9 µs | max µs | CPU µs/target: all | "
+             "Zenoh threads | the rest |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, x in (("bare Python Zenoh echo", e), ("endo-ik serve, target → IKResult", s)):
+        lines.append(f"| {name} | {x['sent']} | {x['answered']} | {x['unanswered']} ({x['unanswered_pct']:.2f} %) | "
+                     f"{x['p50']:.0f} | {x['p99']:.0f} | {x['p99.9']:.0f} | {x['max']:.0f} | "
+                     f"{x['cpu_us_per_target']:.0f} | {x.get('cpu_us_per_target_zenoh', float('nan')):.0f} | "
+                     f"{x.get('cpu_us_per_target_service', float('nan')):.0f} |")
+    lines += ["", f"service / echo: p50 {s['p50'] / e['p50']:.2f}×, p99 {s['p99'] / e['p99']:.2f}×, p99.9 "
+                  f"{s['p99.9'] / e['p99.9']:.2f}×; dropped by the service (conflated) {s.get('dropped_by_service')}; "
+                  f"requests recorded {s.get('requests_recorded', '–')} of {s['sent']}; solve p50 in the service "
+                  f"{s.get('solve_us_p50') or float('nan'):.0f} µs; puts behind schedule: echo {e['late_puts']}, "
+                  f"service {s['late_puts']}."]
+    return "\n".join(lines) + "\n"
+
+
 def service_table(r: dict[str, Any]) -> str:
     rows = [("bare Zenoh round trip (ping get)", r["zenoh_round_trip_us"])]
     for case in ("teleoperation", "random"):
@@ -172,12 +269,12 @@ def service_table(r: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write(results: dict[str, Any], table: str, out: Path | None) -> None:
+def write(results: dict[str, Any], table: str, out: Path | None, name: str = "bench_service") -> None:
     print(table)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "bench_service.json").write_text(json.dumps(results, indent=2) + "\n")
-        (out / "bench_service.md").write_text(table)
+        (out / f"{name}.json").write_text(json.dumps(results, indent=2) + "\n")
+        (out / f"{name}.md").write_text(table)
 
 
 def machine_jitter(solver: Any, target2base: np.ndarray, q_start: np.ndarray, n: int = 1000) -> dict[str, float]:

@@ -183,7 +183,7 @@ def replay_request(req: Request, solver: PolicySolver, workspace: Workspace, tol
     q_start = np.array(req.start["q_start"], dtype=np.float64)
     t = req.start["tolerance"]
     r = solver.solve(request.target2base, q_start, tolerance=Tolerance(t["position_mm"], t["orientation_deg"]),
-                     goal=request.goal)
+                     goal=request.goal, max_steps=req.start.get("max_steps"))  # a deadline's cut, as recorded
     old_q = np.array(old["q"], dtype=np.float64)
     dq = float(np.max(np.abs(r.q - old_q)))
     dpos = abs(r.position_error_mm - _num(old["position_error_mm"]))
@@ -220,7 +220,8 @@ def check_request(req: Request, instrument: Instrument, workspace: Workspace,
     for c, q in zip(req.commands, qs, strict=True):
         if not (np.all(np.isfinite(q)) and instrument.within_limits(q)):
             problems.append(f"command step {c['step']}: q {q.tolist()} non-finite or outside the limits")
-    if res["status"] in ("rejected", "failed") or (res["status"] == "unreachable" and not res.get("commanded")):
+    if res["status"] in ("rejected", "failed") or (res["status"] in ("unreachable", "timed_out")
+                                                   and not res.get("commanded")):
         if req.commands:
             problems.append(f"{len(req.commands)} joint commands for a {res['status']} request that must not move")
         return problems

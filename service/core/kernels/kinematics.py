@@ -24,7 +24,17 @@ from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
 
-from service.core.kernels.layout import C_CONSTANT, C_D, C_PRISMATIC, C_THETA, C_THETA_OFF, C_TOOL, C_TWO_R
+from service.core.kernels.layout import (
+    C_CONSTANT,
+    C_D,
+    C_LOWER,
+    C_PRISMATIC,
+    C_THETA,
+    C_THETA_OFF,
+    C_TOOL,
+    C_TWO_R,
+    C_UPPER,
+)
 from service.core.types import Array
 
 
@@ -41,6 +51,7 @@ def _fma_intrinsic(typingctx: Any, a: Any, b: Any, c: Any) -> Any:
 
 
 _fma: Any = _fma_intrinsic
+_DEGREES = 180.0 / math.pi  # as service.core.goals.DEGREES (the kernels import nothing above the kinematics)
 
 
 @njit(cache=True, fastmath=False)
@@ -196,3 +207,30 @@ def fk_rows(Q: Array, chains: Array) -> Array:
     for r in range(n):
         fk_frames(Q[r].copy(), chains[r if chains.shape[0] > 1 else 0], tips[r], frames)
     return tips
+
+
+@njit(cache=True, fastmath=False)
+def orientation_parts_deg(q: Array, target: Array, chain: Array) -> tuple[float, float]:
+    """``(pointing, roll)``, degrees, of ``target`` ``(4, 4)`` relative to the tip of ``q`` ``(J,)``, compiled: the
+    numbers of :func:`service.core.goals.orientation_parts_deg` (its formulas, its product and the C library's
+    ``atan2`` and ``hypot``) in a tenth of its time (the handler's, once per answer)."""
+    tip = tip_pose(q, chain)
+    R = np.empty((3, 3))
+    matmul(tip[:3, :3].T.copy(), target[:3, :3].copy(), R)
+    pointing = math.atan2(math.hypot(R[0, 2], R[1, 2]), R[2, 2]) * _DEGREES
+    roll = abs(math.atan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1])) * _DEGREES
+    return pointing, roll
+
+
+@njit(cache=True, fastmath=False)
+def rows_within_limits(rows: Array, chain: Array) -> bool:
+    """Whether every value of ``rows`` ``(n, J)`` is finite and inside its joint's limits (``n`` ≥ 1), compiled:
+    :meth:`service.core.kinematics.Instrument.within_limits` of every row (the last line of defence's check)."""
+    if rows.shape[0] == 0 or rows.shape[1] != chain.shape[1]:
+        return False
+    for r in range(rows.shape[0]):
+        for j in range(rows.shape[1]):
+            v = rows[r, j]
+            if not (v >= chain[C_LOWER, j] and v <= chain[C_UPPER, j]):  # False for NaN
+                return False
+    return True

@@ -1,0 +1,229 @@
+"""A target stream at a fixed rate, as a haptic master sends it, and the bare Zenoh echo it is compared with.
+
+``endo-ik bench service --rate HZ`` and ``scripts/soak.py`` measure with it. One client session puts targets on
+``…/target`` at the rate (each a msgpack ``TargetPose`` with an integer id, packed before the stream starts) and
+takes every sample on the answer key in a callback, timing it by id: target put → IKResult received. The same
+client, in the same run, streams the same payloads through :func:`echo` (``python -m service.tools.stream echo``):
+a separate Python process, a Zenoh peer listening on its own loopback port, whose subscriber republishes each
+payload, the least any Python service on Zenoh can do per target. The client cost (packing, unpacking the id)
+is the same on both sides.
+
+The path: smooth motions of the instrument, sums of slow sines in joint space inside the limits
+(:func:`smooth_path`), so every target is reachable and near the last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import zenoh
+
+from service.core.kinematics import Array, Instrument
+from service.edge.wire import ENCODING, pack, pose_fields
+from service.edge.zenoh_config import client_config, zenoh_config
+
+ECHO_IN, ECHO_OUT = "endo_ik_echo/in", "endo_ik_echo/out"
+_TICKS = os.sysconf("SC_CLK_TCK")
+_ZENOH_THREAD = re.compile(r"(acc|tx|rx|net|app)-\d+$")
+
+
+def smooth_path(inst: Instrument, n: int, rate_hz: float, seed: int = 0) -> Array:
+    """``(n, J)`` joint vectors at ``rate_hz``: per joint three sines of 0.05–0.4 Hz about the range's middle,
+    together within 80 % of the range (mm, rad)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n)[:, None] / rate_hz
+    middle, half = (inst.lower + inst.upper) / 2, (inst.upper - inst.lower) / 2
+    q = np.repeat(middle[None, :], n, axis=0)
+    for _ in range(3):
+        f = rng.uniform(0.05, 0.4, size=inst.dof)
+        phase = rng.uniform(0, 2 * np.pi, size=inst.dof)
+        q += 0.8 / 3 * half * np.sin(2 * np.pi * f * t + phase)
+    return inst.clamp(q)
+
+
+def target_payloads(inst: Instrument, path: Array, first_id: int = 0) -> list[bytes]:
+    """Each joint vector's tip as a msgpack ``TargetPose`` (id ``first_id + k``)."""
+    return [pack({"id": first_id + k, **pose_fields(inst.fk(q))}) for k, q in enumerate(path)]
+
+
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """User plus system CPU seconds of process ``pid`` so far in two parts: ``zenoh`` (the Zenoh runtime's own
+    threads, named ``acc-N``, ``tx-N``, ``rx-N``, ``net-N``, ``app-N``: links, routing, I/O) and ``service`` (every
+    other thread: those that run Python, the workers, callbacks and the recorder); ``/proc/PID/task``."""
+    out = {"zenoh": 0.0, "service": 0.0}
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return {"zenoh": float("nan"), "service": float("nan")}
+    for task in tasks:
+        try:
+            name, rest = (task / "stat").read_text().rsplit(")", 1)
+        except OSError:  # ended meanwhile
+            continue
+        fields = rest.split()
+        part = "zenoh" if _ZENOH_THREAD.match(name.split("(", 1)[1]) else "service"
+        out[part] += (int(fields[11]) + int(fields[12])) / _TICKS
+    return out
+
+
+def process_cpu_s(pid: int) -> float:
+    """User plus system CPU seconds of process ``pid`` so far (``/proc/PID/stat``; NaN where there is none)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / _TICKS  # utime, stime (fields 14 and 15 of stat)
+
+
+@dataclass(frozen=True)
+class StreamRun:
+    """One stream's timings. :param sent_ns: ``(n,)`` when each target was put (``perf_counter_ns``).
+    :param received_ns: ``(n,)`` when its answer arrived, 0 where none did. :param cpu_s: the answering
+    process's CPU during the stream (NaN when not measured). :param seconds: the stream's wall time.
+    :param late: puts more than one period behind their schedule (the client's own lag).
+    :param cpu_parts_s: that CPU in the parts of :func:`thread_cpu_s` (``zenoh``, ``service``)."""
+
+    sent_ns: np.ndarray
+    received_ns: np.ndarray
+    cpu_s: float
+    seconds: float
+    late: int
+    cpu_parts_s: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def answered(self) -> int:
+        return int(np.count_nonzero(self.received_ns))
+
+    def summary(self) -> dict[str, Any]:
+        """p50, p99, p99.9 and max of target → answer (µs) over the answered, the counts, the CPU per target."""
+        got = self.received_ns > 0
+        latency = (self.received_ns[got] - self.sent_ns[got]) / 1e3
+        n = len(self.sent_ns)
+        out: dict[str, Any] = {"sent": n, "answered": self.answered, "unanswered": n - self.answered,
+                               "unanswered_pct": 100 * (n - self.answered) / max(n, 1), "seconds": self.seconds,
+                               "rate_hz": n / max(self.seconds, 1e-9), "late_puts": self.late,
+                               "cpu_us_per_target": 1e6 * self.cpu_s / max(n, 1)}
+        for part, seconds in self.cpu_parts_s.items():
+            out[f"cpu_us_per_target_{part}"] = 1e6 * seconds / max(n, 1)
+        for name, q in (("p50", 50), ("p99", 99), ("p99.9", 99.9)):
+            out[name] = float(np.percentile(latency, q)) if latency.size else float("nan")
+        out["max"] = float(latency.max()) if latency.size else float("nan")
+        return out
+
+
+def stream(session: zenoh.Session, put_key: str, answer_key: str, payloads: list[bytes], rate_hz: float,
+           pid: int | None = None, settle_s: float = 0.5, first_id: int = 0) -> StreamRun:
+    """Put ``payloads`` on ``put_key`` at ``rate_hz`` and time each answer on ``answer_key`` by its id
+    (``first_id + k``; an answer is a msgpack map with ``id``). ``pid``: the answering process, for its CPU.
+
+    Waits ``settle_s`` after the last put for the last answers."""
+    n = len(payloads)
+    sent = np.zeros(n, dtype=np.int64)
+    received = np.zeros(n, dtype=np.int64)
+
+    def on_answer(sample: zenoh.Sample) -> None:
+        now = time.perf_counter_ns()
+        rid = msgpack.unpackb(sample.payload.to_bytes()).get("id")
+        if isinstance(rid, int) and 0 <= rid - first_id < n and not received[rid - first_id]:
+            received[rid - first_id] = now
+
+    sub = session.declare_subscriber(answer_key, on_answer)
+    pub = session.declare_publisher(put_key, encoding=ENCODING)
+    try:
+        time.sleep(0.3)  # the subscriber's declaration reaches the other side
+        period = 1.0 / rate_hz
+        late = 0
+        cpu0 = process_cpu_s(pid) if pid is not None else float("nan")
+        parts0 = thread_cpu_s(pid) if pid is not None else {}
+        t0 = time.perf_counter()
+        for k, payload in enumerate(payloads):
+            wait = t0 + k * period - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+            elif -wait > period:
+                late += 1
+            sent[k] = time.perf_counter_ns()
+            pub.put(payload)
+        seconds = time.perf_counter() - t0
+        cpu = process_cpu_s(pid) - cpu0 if pid is not None else float("nan")
+        parts = {k: v - parts0[k] for k, v in thread_cpu_s(pid).items()} if pid is not None else {}
+        time.sleep(settle_s)
+    finally:
+        sub.undeclare()
+        pub.undeclare()
+    return StreamRun(sent, received.copy(), cpu, seconds, late, parts)
+
+
+@dataclass
+class EchoProcess:
+    proc: subprocess.Popen
+    endpoint: str
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def start_echo(port: int, timeout_s: float = 30.0) -> EchoProcess:
+    """:func:`echo` as its own process on ``tcp/127.0.0.1:port``, ready (it answered) when this returns."""
+    endpoint = f"tcp/127.0.0.1:{port}"
+    proc = subprocess.Popen([sys.executable, "-m", "service.tools.stream", "echo", endpoint],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    echo = EchoProcess(proc, endpoint)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            said = proc.stderr.read().decode() if proc.stderr else ""
+            raise RuntimeError(f"the echo exited with {proc.returncode}: {said}")
+        try:
+            with zenoh.open(client_config(endpoint)) as session:
+                if any(r.ok is not None for r in session.get(f"{ECHO_IN}/ready", timeout=1.0)):
+                    return echo
+        except zenoh.ZError:
+            pass
+        time.sleep(0.1)
+    echo.stop()
+    raise RuntimeError(f"the echo did not answer on {endpoint} within {timeout_s} s")
+
+
+def echo(endpoint: str) -> None:
+    """A bare Zenoh echo: a peer listening on ``endpoint`` whose subscriber on :data:`ECHO_IN` republishes each
+    payload on :data:`ECHO_OUT`, until terminated."""
+    import signal
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    with zenoh.open(zenoh_config("peer", listen=(endpoint,))) as session:
+        pub = session.declare_publisher(ECHO_OUT, encoding=ENCODING, congestion_control=zenoh.CongestionControl.BLOCK)
+        session.declare_subscriber(ECHO_IN, lambda sample: pub.put(sample.payload.to_bytes()))
+        session.declare_queryable(f"{ECHO_IN}/ready", lambda query: query.reply(query.key_expr, b"ready"))
+        while not stop.wait(0.2):
+            pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="the bare Zenoh echo of endo-ik bench service --rate")
+    parser.add_argument("role", choices=("echo",))
+    parser.add_argument("endpoint")
+    args = parser.parse_args(argv)
+    echo(args.endpoint)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
