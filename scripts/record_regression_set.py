@@ -6,7 +6,8 @@ The session (fixed seed): reachable targets by put and by query, from the last c
 measured joint state; unreachable targets with and without allow_approximate; master poses off the
 instrument's set; a request of every goal kind (position, position priority, pose); every kind of bad input
 of tests/wire_examples.py; a teleoperation stream of 300 small moves put as fast as possible (the
-service conflates it: drops are recorded). When a model is retrained, run this again and read
+service conflates it: drops are recorded); requests with a deadline, cut short and met. When a model is
+retrained, run this again and read
 `endo-ik replay` of the old set against the new model: that diff is what a reviewer reads.
 """
 
@@ -41,7 +42,9 @@ def target(rid: str, q: np.ndarray, **extra: object) -> bytes:
     return pack({"id": rid, **pose_fields(INST.fk(q)), **extra})
 
 
-def session_script(session: zenoh.Session, key: str) -> dict[str, int]:
+def session_script(session: zenoh.Session, robot: zenoh.Session, key: str) -> dict[str, int]:
+    """The scripted session: requests from a console's ``session``, joint states from the ``robot``'s (the only
+    user whose joint state the service accepts)."""
     rng = np.random.default_rng(2026)
     results: list[dict] = []
     session.declare_subscriber(f"{key}/result", lambda s: results.append(msgpack.unpackb(s.payload.to_bytes())))
@@ -62,11 +65,11 @@ def session_script(session: zenoh.Session, key: str) -> dict[str, int]:
         solve(target(f"reach-query-{i}", INST.random_q(rng)))
     for i in range(5):
         solve(target(f"reach-seed-{i}", INST.random_q(rng), seed=INST.random_q(rng).tolist()))
-    session.put(f"{key}/joint_state", msgpack.packb({"q": INST.random_q(rng).tolist()}))
+    robot.put(f"{key}/joint_state", msgpack.packb({"q": INST.random_q(rng).tolist()}))
     time.sleep(0.2)
     for i in range(3):
         solve(target(f"reach-measured-{i}", INST.random_q(rng)))
-    session.put(f"{key}/joint_state", msgpack.packb({"q": [99.0, 0, 0, 0, 0]}))  # refused: outside the limits
+    robot.put(f"{key}/joint_state", msgpack.packb({"q": [99.0, 0, 0, 0, 0]}))  # refused: outside the limits
     for i in range(5):
         solve(target(f"far-{i}", INST.random_q(rng) * 1.2))
     for i in range(5):
@@ -90,6 +93,10 @@ def session_script(session: zenoh.Session, key: str) -> dict[str, int]:
         session.put(f"{key}/target", target(f"teleop-{i}", q), encoding=ENCODING)
         time.sleep(0.0005)
     put_and_wait(target("teleop-end", q), "teleop-end")
+    # deadlines: best efforts cut short (timed_out; the first commanded), a reachable target within its deadline
+    for i in range(3):
+        solve(target(f"deadline-far-{i}", INST.random_q(rng) * 1.2, deadline_us=30.0, allow_approximate=i == 0))
+    solve(target("deadline-met", INST.random_q(rng), deadline_us=1e5))
     time.sleep(0.5)
     return {"results": len(results)}
 
@@ -102,8 +109,9 @@ def main() -> None:
         # raw channels only: the viewer channels are derived (endo-ik replay --export-foxglove makes them)
         service = harness.start(Path(tmp) / "rec", "--log-level", "warning", "--viz", "off")
         try:
-            with zenoh.open(harness.client_config(service.port)) as session:
-                stats = session_script(session, KEY)
+            with zenoh.open(harness.client_config(service.port)) as session, \
+                    zenoh.open(harness.client_config(service.port, "robot")) as robot:
+                stats = session_script(session, robot, KEY)
         finally:
             harness.stop(service)
         files = sorted((Path(tmp) / "rec").glob("*.mcap"))

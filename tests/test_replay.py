@@ -42,7 +42,8 @@ def test_the_committed_set_covers_every_kind_of_request(capsys):
 
     rec = read_recording(REGRESSION)
     statuses = {r.result["status"] for r in rec.requests if r.result}
-    assert statuses >= {"reached", "unreachable", "rejected"}
+    assert statuses >= {"reached", "unreachable", "timed_out", "rejected"}
+    assert any(r.start and r.start.get("max_steps") for r in rec.requests)  # a deadline's cut, replayed there
     assert any(r.dropped for r in rec.requests)
     assert {r.source for r in rec.requests if r.payload} == {"target", "solve"}
     assert {r.start["start_source"] for r in rec.requests if r.start} == {"seed", "joint_state", "last_command"}

@@ -19,6 +19,7 @@ complete chunk), then for each request:
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -33,7 +34,7 @@ from service.core.formulation import Formulation, step_sizes
 from service.core.goals import goal_met, orientation_parts_deg
 from service.core.kinematics import Instrument, orientation_error_deg, position_error_mm
 from service.edge.mcap_files import read_complete_records
-from service.edge.wire import JSON, MSGPACK, WireError, Workspace, decode_target
+from service.edge.wire import JSON, MAX_PAYLOAD_BYTES, MSGPACK, WireError, Workspace, decode_target
 from service.solvers.policy import PolicySolver
 from service.solvers.result import Tolerance
 
@@ -153,6 +154,16 @@ def _num(x: Any) -> float:
     return float("nan") if x is None else float(x)
 
 
+_UNREAD = re.compile(r"payload: (\d+) bytes, at most \d+ accepted")
+
+
+def refused_unread(payload: bytes, result: dict[str, Any]) -> int | None:
+    """The size of a request refused before it was read (a query over the size limit: recorded with its size, not
+    its bytes), else ``None``."""
+    match = _UNREAD.fullmatch(str(result.get("message"))) if result.get("status") == "rejected" else None
+    return int(match.group(1)) if match and not payload else None
+
+
 def replay_request(req: Request, solver: PolicySolver, workspace: Workspace, tol: ReplayTolerance) -> Replayed:
     rid = req.result.get("id") if req.result else None
     base = Replayed(req.file, req.sequence, req.instrument, rid, "")
@@ -163,6 +174,14 @@ def replay_request(req: Request, solver: PolicySolver, workspace: Workspace, tol
         base.verdict, base.detail = "incomplete", "request or result missing (recording cut short?)"
         return base
     old = req.result
+    size = refused_unread(req.payload, old)
+    if size is not None:  # nothing to decode again: the refusal by size, at today's limit
+        now = f"payload: {size} bytes, at most {MAX_PAYLOAD_BYTES} accepted" if size > MAX_PAYLOAD_BYTES else None
+        base.verdict = "identical" if now == old["message"] else "changed"
+        if now != old["message"]:
+            base.detail = (f"recorded refused unread at {size} bytes; now {now or 'within the size limit'} (its bytes "
+                           "were not kept: nothing else to compare)")
+        return base
     try:
         request = decode_target(req.payload, solver.instrument, workspace, req.encoding, solver.goals)
     except WireError as err:
