@@ -26,6 +26,7 @@ import zenoh
 
 from service.core.kinematics import Instrument
 from service.edge.identity import default_runtime_file
+from service.edge.wire import MAX_DEADLINE_US
 from service.edge.zenoh_config import MODES, client_config, zenoh_config
 
 DEFAULT_PREFIX = "endo/ik"
@@ -169,9 +170,9 @@ class InstrumentSettings:
                                 f"(mm/s, then rad/s), got {list(self.max_joint_speed)}")
         if self.deadline_us is not None and (isinstance(self.deadline_us, bool)
                                               or not isinstance(self.deadline_us, int | float)
-                                              or not 0 < self.deadline_us <= 1e6):
+                                              or not 0 < self.deadline_us <= MAX_DEADLINE_US):
             raise SettingsError(f"instrument {self.name!r}: deadline_us: expected a number of microseconds in "
-                                f"(0, 1e6], or null, got {self.deadline_us!r}")
+                                f"(0, {MAX_DEADLINE_US:.0f}], or null, got {self.deadline_us!r}")
         if not (math.isfinite(self.joint_state_margin_s) and self.joint_state_margin_s >= 0):
             raise SettingsError(f"instrument {self.name!r}: joint_state_margin_s: expected a finite number >= 0, "
                                 f"got {self.joint_state_margin_s!r}")

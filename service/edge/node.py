@@ -362,15 +362,15 @@ class InstrumentNode:
 
     def _record(self, item: _Pending, outcome: Outcome) -> None:
         """The request's bytes (once), then the outcome's records: one hand-over to the recorder."""
-        records = [] if item.recorded else [self._request_record(item)]
+        head = [] if item.recorded else [self._request_record(item)]
         item.recorded = True
-        sequence = item.sequence
-        records += [(record.kind, record.data, sequence, None, None, MESSAGE_ENCODING) for record in outcome.records]
-        self.recorder.write_request(self.name, records)
+        self._write(item, outcome, head)
 
-    def _write(self, item: _Pending, outcome: Outcome) -> None:
-        for record in outcome.records:
-            self.recorder.write(self.name, record.kind, record.data, item.sequence)
+    def _write(self, item: _Pending, outcome: Outcome, head: list[Any] | None = None) -> None:
+        """The outcome's records, after ``head`` (records already made), in one hand-over to the recorder."""
+        sequence = item.sequence
+        self.recorder.write_request(self.name, [*(head or ()), *((record.kind, record.data, sequence, None, None,
+                                                                  MESSAGE_ENCODING) for record in outcome.records)])
 
     @staticmethod
     def _request_record(item: _Pending) -> tuple[str, bytes, int, str | None, int | None, str]:

@@ -281,8 +281,7 @@ class Recorder:
               log_time_ns: int | None = None, message_encoding: str = MESSAGE_ENCODING) -> None:
         """Record ``data`` (msgpack bytes; a request's exact bytes may be ``json``, ``message_encoding`` says:
         a channel per encoding) on ``/endo_ik/<instrument>/<kind>``, linked by ``sequence``."""
-        now = time.time_ns() if log_time_ns is None else log_time_ns
-        self._put(((_MSGPACK, instrument, kind, source or "", message_encoding), data, now, sequence))
+        self.write_request(instrument, ((kind, data, sequence, source, log_time_ns, message_encoding),))
 
     def write_json(self, topic_name: str, schema_name: str, schema_body: dict, data: bytes, sequence: int,
                    log_time_ns: int) -> None:

@@ -307,7 +307,7 @@ def pose_matrix(position: list[float], quat: list[float], norm: float) -> Array:
 
 
 _COMMON_KEYS = frozenset(("id", "position", "orientation", "allow_approximate", "stamp_ns", "priority", "deadline_us"))
-MAX_DEADLINE_US = 1e6
+MAX_DEADLINE_US = float(schema("target_pose")["properties"]["deadline_us"]["maximum"])  # a deadline's bound, µs
 _EXACT = float(2**53)  # integers up to here are floats exactly, as numpy converts them
 
 

@@ -57,6 +57,14 @@ def target_payloads(inst: Instrument, path: Array, first_id: int = 0) -> list[by
     return [pack({"id": first_id + k, **pose_fields(inst.fk(q))}) for k, q in enumerate(path)]
 
 
+def _stat(path: Path) -> tuple[str, float]:
+    """The name and the user plus system CPU seconds of one ``/proc`` ``stat`` file (utime and stime, fields 14
+    and 15; the name, in parentheses, may hold spaces). :raises OSError: when it is gone."""
+    head, rest = path.read_text().rsplit(")", 1)
+    fields = rest.split()
+    return head.split("(", 1)[1], (int(fields[11]) + int(fields[12])) / _TICKS
+
+
 def thread_cpu_s(pid: int) -> dict[str, float]:
     """User plus system CPU seconds of process ``pid`` so far in two parts: ``zenoh`` (the Zenoh runtime's own
     threads, named ``acc-N``, ``tx-N``, ``rx-N``, ``net-N``, ``app-N``: links, routing, I/O) and ``service`` (every
@@ -68,29 +76,28 @@ def thread_cpu_s(pid: int) -> dict[str, float]:
         return {"zenoh": float("nan"), "service": float("nan")}
     for task in tasks:
         try:
-            name, rest = (task / "stat").read_text().rsplit(")", 1)
+            name, seconds = _stat(task / "stat")
         except OSError:  # ended meanwhile
             continue
-        fields = rest.split()
-        part = "zenoh" if _ZENOH_THREAD.match(name.split("(", 1)[1]) else "service"
-        out[part] += (int(fields[11]) + int(fields[12])) / _TICKS
+        out["zenoh" if _ZENOH_THREAD.match(name) else "service"] += seconds
     return out
 
 
 def process_cpu_s(pid: int) -> float:
-    """User plus system CPU seconds of process ``pid`` so far (``/proc/PID/stat``; NaN where there is none)."""
+    """User plus system CPU seconds of process ``pid`` so far, its ended threads' too (``/proc/PID/stat``; NaN
+    where there is none)."""
     try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return _stat(Path(f"/proc/{pid}/stat"))[1]
     except OSError:
         return float("nan")
-    return (int(fields[11]) + int(fields[12])) / _TICKS  # utime, stime (fields 14 and 15 of stat)
 
 
 @dataclass(frozen=True)
 class StreamRun:
     """One stream's timings. :param sent_ns: ``(n,)`` when each target was put (``perf_counter_ns``).
     :param received_ns: ``(n,)`` when its answer arrived, 0 where none did. :param cpu_s: the answering
-    process's CPU during the stream (NaN when not measured). :param seconds: the stream's wall time.
+    process's CPU from the first put to the last answer (NaN when not measured). :param seconds: the stream's wall
+    time.
     :param late: puts more than one period behind their schedule (the client's own lag).
     :param cpu_parts_s: that CPU in the parts of :func:`thread_cpu_s` (``zenoh``, ``service``)."""
 
@@ -122,26 +129,40 @@ class StreamRun:
         return out
 
 
+def _matching(publisher: zenoh.Publisher) -> bool:
+    """Whether ``publisher`` has a subscriber (its ``matching_status``, read anew: a MatchingStatus, though zenoh's
+    stubs say bool)."""
+    status: Any = publisher.matching_status
+    return bool(status.matching)
+
+
 def stream(session: zenoh.Session, put_key: str, answer_key: str, payloads: list[bytes], rate_hz: float,
-           pid: int | None = None, settle_s: float = 0.5, first_id: int = 0) -> StreamRun:
+           pid: int | None = None, settle_s: float = 0.5, first_id: int = 0, ready_s: float = 10.0) -> StreamRun:
     """Put ``payloads`` on ``put_key`` at ``rate_hz`` and time each answer on ``answer_key`` by its id
     (``first_id + k``; an answer is a msgpack map with ``id``). ``pid``: the answering process, for its CPU.
 
-    Waits ``settle_s`` after the last put for the last answers."""
+    Starts once the put key has a subscriber (at most ``ready_s``); after the last put, waits for the last answers
+    until every target is answered or none came for ``settle_s`` (at most ``ready_s``), then reads the CPU."""
     n = len(payloads)
     sent = np.zeros(n, dtype=np.int64)
     received = np.zeros(n, dtype=np.int64)
+
+    last_answer = [0.0]  # time.monotonic() of the latest answer
 
     def on_answer(sample: zenoh.Sample) -> None:
         now = time.perf_counter_ns()
         rid = msgpack.unpackb(sample.payload.to_bytes()).get("id")
         if isinstance(rid, int) and 0 <= rid - first_id < n and not received[rid - first_id]:
             received[rid - first_id] = now
+            last_answer[0] = time.monotonic()
 
     sub = session.declare_subscriber(answer_key, on_answer)
     pub = session.declare_publisher(put_key, encoding=ENCODING)
     try:
-        time.sleep(0.3)  # the subscriber's declaration reaches the other side
+        ready = time.monotonic() + ready_s
+        while not _matching(pub) and time.monotonic() < ready:  # the answerer subscribes
+            time.sleep(0.02)
+        time.sleep(0.3)  # and our subscriber's declaration reaches it
         period = 1.0 / rate_hz
         late = 0
         cpu0 = process_cpu_s(pid) if pid is not None else float("nan")
@@ -156,9 +177,13 @@ def stream(session: zenoh.Session, put_key: str, answer_key: str, payloads: list
             sent[k] = time.perf_counter_ns()
             pub.put(payload)
         seconds = time.perf_counter() - t0
+        last_answer[0] = max(last_answer[0], time.monotonic())
+        until = time.monotonic() + ready_s
+        while (np.count_nonzero(received) < n and time.monotonic() < until
+               and time.monotonic() - last_answer[0] < settle_s):
+            time.sleep(0.02)
         cpu = process_cpu_s(pid) - cpu0 if pid is not None else float("nan")
         parts = {k: v - parts0[k] for k, v in thread_cpu_s(pid).items()} if pid is not None else {}
-        time.sleep(settle_s)
     finally:
         sub.undeclare()
         pub.undeclare()
