@@ -104,7 +104,8 @@ def serve_config(args: argparse.Namespace) -> ServiceConfig:
 
     ``--instrument`` chooses the instruments served (each keeps what the file says of it, its description
     replaced when ``NAME=DESCRIPTION``); ``--model NAME=MODEL`` gives one its model; ``--near-*`` and
-    ``--home-q`` apply to each of them; ``--polish`` turns the polish on for those it names.
+    ``--home-q`` apply to each of them; ``--polish`` turns the polish on for those it names; ``--family-only``
+    serves each only where a model's family covers it (no measurement).
 
     :raises SettingsError: on a setting the configuration refuses.
     """
@@ -134,6 +135,8 @@ def serve_config(args: argparse.Namespace) -> ServiceConfig:
             raise SettingsError(f"--polish: no instrument {name!r} is served (serving {', '.join(names)})")
     instruments = tuple(replace(i, polish=True) if i.name in args.polish or "all" in args.polish else i
                         for i in instruments)
+    if args.family_only:
+        instruments = tuple(replace(i, family_only=True) for i in instruments)
     zenoh = _given(config.zenoh, mode=args.mode, listen=tuple(args.listen) if args.listen else None,
                    connect=tuple(args.connect) if args.connect else None, config_file=args.config, scout=args.scout,
                    insecure=True if args.insecure else None)
@@ -322,13 +325,13 @@ def _cmd_warm_up(args: argparse.Namespace) -> int:
 
     from service.edge.handler import RequestHandler
     from service.edge.wire import Workspace
-    from service.solvers.policy import PolicySolver
+    from service.solvers.acceptance import accept
     from service.solvers.polish import PolishConfig
 
     began = time.perf_counter()
     instrument = _instrument(args.instrument)
     try:
-        solver = PolicySolver.load(args.model, instrument=instrument, polish=PolishConfig())
+        solver = accept(instrument, args.model, polish=PolishConfig()).solver
     except (ValueError, OSError) as err:
         raise CommandError(str(err)) from None
     # what serve does before it says ready: one request of every kind, through the request handler
@@ -385,6 +388,50 @@ def _cmd_model_info(args: argparse.Namespace) -> int:
         for name, lo, hi, unit in family.rows():
             print(f"  {name:24s} {lo:10.6g}" + (f" {unit}" if lo == hi else f" … {hi:.6g} {unit}"))
     return 0
+
+
+def _cmd_validate(args: argparse.Namespace) -> int:
+    import json
+
+    from service.solvers.acceptance import VALIDATION_SEED, VALIDATION_TARGETS, NoModelServes, accept, measure
+
+    targets = VALIDATION_TARGETS if args.targets is None else args.targets
+    if targets < 1:
+        raise CommandError(f"--targets: expected at least 1, got {targets}")
+    instrument = _instrument(args.description)
+    try:
+        accepted = accept(instrument, args.model, strict=args.family_only, targets=targets,
+                          seed=VALIDATION_SEED if args.seed is None else args.seed)
+    except NoModelServes as err:
+        if args.json:
+            print(json.dumps({"description": instrument.description.name, "sha256": instrument.description.sha256,
+                              "served": False, "candidates": [_candidate_json(c) for c in err.candidates]}, indent=2))
+            return 1
+        raise CommandError(str(err), code=1) from None
+    except (ValueError, OSError) as err:
+        raise CommandError(str(err)) from None
+    extra = measure(accepted.solver, targets, VALIDATION_SEED if args.seed is None else args.seed) \
+        if args.measure and accepted.measurement is None else None  # a family's member, measured all the same
+    if args.json:
+        print(json.dumps({"description": instrument.description.name, "sha256": instrument.description.sha256,
+                          "served": True, "model": accepted.solver.model_id, **accepted.to_dict(),
+                          **({"measured": extra.to_dict()} if extra is not None else {}),
+                          "candidates": [_candidate_json(c) for c in accepted.candidates]}, indent=2))
+        return 0
+    how = "by its family" if accepted.by == "family" else "by measurement"
+    print(f"{instrument.description.name} (sha256 {instrument.description.sha256[:12]}…): served by "
+          f"{accepted.solver.model_id} ({how})")
+    for candidate in accepted.candidates:
+        print(f"  - {candidate.text()}")
+    if extra is not None:
+        print(f"  measured (--measure): {extra.figure()}" + (f"; worst: {extra.worst_text()}" if extra.worst else ""))
+    return 0
+
+
+def _candidate_json(candidate: Any) -> dict[str, Any]:
+    return {"model": str(candidate.path), "family": candidate.family or "covers it",
+            "measurement": candidate.measurement.to_dict() if candidate.measurement is not None else None,
+            "not_measured": candidate.why_not_measured}
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -568,6 +615,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default $ENDO_IK_RUNTIME_FILE, else none)")
     sv.add_argument("--summary-seconds", type=float, default=None,
                     help=f"log a summary per instrument this often (default {d.summary_seconds:g} s)")
+    sv.add_argument("--family-only", action="store_true",
+                    help="serve an instrument only where a model's family covers it (a strict site); without it, one "
+                         "outside every family is measured at start and served if every target is reached")
     sv.add_argument("--polish", action="append", default=[], metavar="INSTRUMENT",
                     help="polish this instrument's reached solves to ~1e-6 mm too (best efforts are always polished "
                          "to the bounded optimum; repeatable; 'all' for every one)")
@@ -669,6 +719,19 @@ def build_parser() -> argparse.ArgumentParser:
     mi.add_argument("model", type=Path, nargs="?", default=None, help="ONNX policy (default: every shipped one)")
     mi.add_argument("--json", action="store_true", help="print JSON")
     mi.set_defaults(func=_cmd_model_info)
+
+    va = sub.add_parser("validate", help="which model serves a description, and how: its family, or a measurement "
+                                         "of it (what serve does at start)")
+    va.add_argument("description", metavar="DESCRIPTION", help=DESCRIPTION_HELP)
+    va.add_argument("--model", type=Path, default=None, help="the model to judge (default: every shipped one)")
+    va.add_argument("--targets", type=int, default=None, metavar="N",
+                    help="reachable targets the measurement solves (default 3000)")
+    va.add_argument("--seed", type=int, default=None, help="the measurement's draw (default 0: what serve measures)")
+    va.add_argument("--family-only", action="store_true", help="a family alone serves (a strict site's setting)")
+    va.add_argument("--measure", action="store_true",
+                    help="measure the model that serves it even where its family covers it (the figure beside)")
+    va.add_argument("--json", action="store_true", help="print JSON")
+    va.set_defaults(func=_cmd_validate)
 
     be = sub.add_parser("bench", help="benchmarks that print tables: solvers side by side, latency over Zenoh")
     be.add_argument("what", choices=("solvers", "service", "all"),

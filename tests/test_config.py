@@ -146,7 +146,8 @@ def test_the_training_commands_come_from_an_entry_point_of_the_training_package(
     from importlib.metadata import entry_points
 
     assert [ep.value for ep in entry_points(group=COMMANDS_GROUP)] == ["training.commands:add_commands"]
-    assert "{serve,router,site,client,health,warm-up,model-info,bench,replay,eval,train,export}" in _help(capsys)
+    commands = "{serve,router,site,client,health,warm-up,model-info,validate,bench,replay,eval,train,export}"
+    assert commands in _help(capsys)
     assert "--resume" in _help(capsys, "train") and "--checkpoint" in _help(capsys, "export")
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from service.solvers.onnx_policy import model_info, shipped_models
 from tests.zenoh_helpers import free_port, start_service, stop_service
 
 ROOT = Path(__file__).parents[1]
@@ -57,19 +58,27 @@ def test_a_second_service_on_a_port_in_use_says_so_and_leaves_no_file(service, t
 
 def test_a_model_that_does_not_fit_the_instrument_says_which_and_why(tmp_path):
     description = json.loads((ROOT / "service" / "data" / "instrument.json").read_text())
-    description["tool_length"] = 20.0  # outside the Table I model's family (±25 %) and the shared model's (12.5 mm)
+    description["tool_length"] = 40.0  # outside the Table I model's family (±25 %) and the shared model's (25 mm)
     (tmp_path / "other.json").write_text(json.dumps(description))
     port = str(free_port())
     cases = [
         (("--instrument", f"left={tmp_path / 'other.json'}"),
-         "tool_length = 20 mm is outside the model's range [5.3175, 8.8625] mm"),
+         "tool_length = 40 mm is outside the model's range [5.3175, 8.8625] mm"),
         (("--model", f"left={tmp_path / 'missing.onnx'}"), "no such file"),
         (("--model", f"left={ROOT / 'tests' / 'data' / 'fk_golden.json'}"), "onnxruntime cannot load it"),
     ]
-    for args, fragment in cases:
-        out = endo_ik("serve", "--listen", f"tcp/127.0.0.1:{port}", "--recordings", str(tmp_path / "rec"), *args)
+    for k, (args, fragment) in enumerate(cases):
+        out = endo_ik("serve", "--listen", f"tcp/127.0.0.1:{port}", "--recordings", str(tmp_path / "rec"),
+                      "--family-only", *args)
         assert out.returncode == 2, out.stderr
-        line = one_line(out, "serve")
+        if k == 0:  # no model serves it: one message, a line per candidate model and why
+            assert "Traceback" not in out.stderr and out.stderr.startswith("endo-ik serve: instrument 'left': no "
+                                                                           "model serves"), out.stderr
+            assert all(f"- {p.name}: " in out.stderr for p in shipped_models()
+                       if "pose" in model_info(p).goals), out.stderr
+            line = out.stderr
+        else:
+            line = one_line(out, "serve")
         assert "instrument 'left'" in line and fragment in line, line
     assert not (tmp_path / "rec").exists()
 

@@ -79,7 +79,7 @@ def test_the_shipped_model_refuses_outside_its_family_and_another_structure_with
     with pytest.raises(ModelMismatchError, match=re.escape(f"[{lo:.6g}, {hi:.6g}] mm")) as err:
         PolicySolver.load(shipped_model_path(), instrument=Instrument(too_long))
     assert err.value.parameter == "joints[2].a" and "17.178 mm" in str(err.value)
-    # without a model named, the one shared across structures serves it (its links reach 18.75 mm)
+    # without a model named, the one shared across structures serves it (its links reach 25 mm)
     shared = model_info(shipped_model_path().parent / "policy_shared.onnx").model_id
     assert PolicySolver.load(None, instrument=Instrument(too_long)).model_id == shared
     swapped = replace(TABLE_I, joints=(TABLE_I.joints[0], TABLE_I.joints[1], TABLE_I.joints[4], TABLE_I.joints[3],

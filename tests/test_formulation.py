@@ -139,10 +139,11 @@ def test_a_formulation_written_before_a_field_existed_reads_as_it_was_written():
 
 
 def test_a_retired_field_reads_at_its_off_value_and_is_refused_at_any_other():
-    """Every shipped model's formulation names ``cancellation_scale: null`` (an option since retired): it loads;
-    a file that used it cannot be served by this version, and says so."""
-    for path in shipped_models():
-        assert json.loads(model_info(path).metadata["endo_ik.formulation"])["cancellation_scale"] is None
+    """A shipped model made before ``cancellation_scale`` was retired names it ``null``: it loads (one made since
+    leaves it out); a file that used it cannot be served by this version, and says so."""
+    written_by_model = [json.loads(model_info(path).metadata["endo_ik.formulation"]) for path in shipped_models()]
+    older = [f for f in written_by_model if "cancellation_scale" in f]
+    assert older and all(f["cancellation_scale"] is None for f in older)  # policy.onnx, among others
     written = json.loads(Formulation().to_json())
     assert "cancellation_scale" not in written
     assert Formulation.from_json(json.dumps({**written, "cancellation_scale": None})) == Formulation()

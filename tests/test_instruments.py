@@ -80,8 +80,8 @@ def test_serve_refuses_a_model_for_an_instrument_outside_its_family_before_it_st
     code = main(["serve", "--instrument", "snake=snake-6dof", "--model", f"snake={shipped_models()[0]}",
                  "--recordings", str(tmp_path / "rec")])
     err = capsys.readouterr().err
-    assert code == 2 and len(err.splitlines()) == 1, err
-    assert "instrument 'snake'" in err and "structure: the model serves 5 joints" in err
+    assert code == 2 and err.startswith("endo-ik serve: instrument 'snake': no model serves 'snake-6dof'"), err
+    assert "structure: the model serves 5 joints" in err and "not measured: a model of another structure" in err
     assert not (tmp_path / "rec").exists()
 
 

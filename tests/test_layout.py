@@ -119,4 +119,4 @@ def test_the_rules_see_the_imports_they_judge() -> None:
     """The reader itself: a known downward import and a function-level one are found."""
     graph = _graph()
     assert "service.core.kinematics" in graph["service.solvers.result"]
-    assert "service.solvers.policy" in graph["service.solvers.registry"]  # imported inside a function
+    assert "service.solvers.acceptance" in graph["service.solvers.registry"]  # imported inside a function

@@ -56,6 +56,11 @@ SKIPPED = {
     "endo-ik bench service --rate 1000 --seconds 60 --recordings /tmp/stream --out results/realtime":
         "two minutes of streaming (tests/test_bench.py streams 2 s at 200 Hz and counts the recorded requests)",
     "endo-ik replay --check /tmp/stream": "needs that stream's recording (tests/test_deadlines.py checks a live one)",
+    "endo-ik validate my-instrument.json": "a user's description (tests/test_acceptance.py validates one outside "
+                                           "every family, served and refused)",
+    "endo-ik validate my-instrument.json --model M.onnx": "a user's description and model (tests/test_acceptance.py)",
+    "endo-ik serve --instrument arm=my-instrument.json": "a user's description, a second service in the foreground "
+                                                          "(tests/test_acceptance.py serves one measured at start)",
     "python scripts/worker_cost.py": "a measurement, about a minute (docs/performance.md has its figures)",
     "python scripts/soak.py --minutes 30": "thirty minutes (docs/results/soak.md has its output)",
     "endo-ik eval --goal position --solvers policy,gn,lsq,dls --targets 500 --out results/goals":

@@ -90,15 +90,16 @@ def test_a_file_that_is_not_mcap_exits_2(capsys, tmp_path):
     assert code == 2 and "cannot read" in err and "no MCAP records" in err and not out
 
 
-def _rewrite(src: Path, dst: Path, edit) -> None:
-    """Copy a recording record by record; ``edit(topic, body)`` may return a changed body for a message."""
+def _rewrite(src: Path, dst: Path, edit, meta: dict[str, str] | None = None) -> None:
+    """Copy a recording record by record; ``edit(topic, body)`` may return a changed body for a message; ``meta``
+    replaces entries of the ``endo_ik`` metadata."""
     schemas, channels, messages, metas, _ = read_complete_records(src)
     topics = {c.id: c.topic for c in channels}
     with dst.open("wb") as f:
         w = Writer(f)
         w.start()
         for m in metas:
-            w.add_metadata(m.name, m.metadata)
+            w.add_metadata(m.name, {**m.metadata, **(meta or {})} if m.name == "endo_ik" else m.metadata)
         sid = {s.id: w.register_schema(s.name, s.encoding, s.data) for s in schemas}
         cid = {c.id: w.register_channel(c.topic, c.message_encoding, sid[c.schema_id], c.metadata) for c in channels}
         for m in messages:

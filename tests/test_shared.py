@@ -16,6 +16,7 @@ from service.core.family import FamilyError, InstrumentFamily, StructureFamily, 
 from service.core.kernels.layout import JOINT_FEATURES, JOINT_GLOBALS, NEWTON_CLIP, NEWTON_MM_PER_RAD
 from service.core.kinematics import Instrument
 from service.core.policy_step import measure, observe
+from service.core.structure import rest_axes
 from service.edge.wire import pack, pose_fields
 from service.solvers.gauss_newton import GaussNewtonConfig, GaussNewtonSolver
 from service.solvers.onnx_policy import ModelMismatchError, OnnxPolicy, model_for, model_info, shipped_model_path
@@ -154,12 +155,19 @@ def test_the_structure_family_names_what_it_refuses():
     assert family.contains(Instrument.default().description) and family.contains(load_description("snake-6dof"))
     chain = random_structure(rng, 5)
     long_link = replace(chain, joints=(*chain.joints[:2], replace(chain.joints[2], a=40.0), *chain.joints[3:]))
-    with pytest.raises(FamilyError, match=r"joints\[2\].a = 40 mm is outside the model's range \[0.75, 18.75\] mm"):
+    with pytest.raises(FamilyError, match=r"joints\[2\].a = 40 mm is outside the model's range \[0.75, 25\] mm"):
         family.check(long_link)
-    wide = replace(chain, joints=(*chain.joints[:-1], replace(chain.joints[-1], lower=-2.0, upper=2.0)))
-    with pytest.raises(FamilyError, match=r"joints\[4\].lower = -2 rad: its size 2 rad is outside the model's range "
-                                          r"\[0.45, 1.375\] rad"):
-        family.check(wide)
+    # a roll's limits and a bend's have their own ranges: a roll of ±3.1 rad is inside, a bend of ±2.5 is not
+    axes = rest_axes(Instrument(chain))
+    roll, bend = axes.index("roll"), axes.index("bend")
+    rolled = replace(chain, joints=tuple(replace(j, lower=-3.1, upper=3.1) if i == roll else j
+                                         for i, j in enumerate(chain.joints)))
+    assert family.contains(rolled)
+    bent = replace(chain, joints=tuple(replace(j, lower=-2.5, upper=2.5) if i == bend else j
+                                       for i, j in enumerate(chain.joints)))
+    with pytest.raises(FamilyError, match=rf"joints\[{bend}\].lower = -2.5 rad: its size 2.5 rad is outside the "
+                                          r"model's range \[0.375, 1.9635\] rad"):
+        family.check(bent)
 
 
 def test_model_for_prefers_the_structures_own_model_and_serves_a_new_one_with_the_shared():

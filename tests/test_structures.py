@@ -11,7 +11,7 @@ import pytest
 
 from service.core.description import parse_description
 from service.core.kinematics import Instrument
-from training.structures import JOINT_COUNTS, random_structure, rest_axes
+from training.structures import JOINT_COUNTS, RANGES, random_structure, rest_axes
 
 
 def _table_i() -> dict:
@@ -48,11 +48,12 @@ def test_random_structures_are_straight_instruments_of_the_count_asked(n):
         assert tip[0, 2, 3] > 0 and tip[0, 2, 2] == pytest.approx(1.0)
         for joint, axis in zip(description.joints, axes, strict=True):
             if axis == "insertion":
-                assert joint.lower == 0.0 and 15.0 <= joint.upper <= 25.0
-            else:
-                assert joint.lower == -joint.upper and 0.6 <= joint.upper <= 1.1
+                assert joint.lower == 0.0 and 10.0 <= joint.upper <= 80.0
+            else:  # a bend's limits from the bends' range, a roll's from the rolls'
+                low, high = RANGES[f"{axis}_limit_rad"]
+                assert joint.lower == -joint.upper and low <= joint.upper <= high
             if joint.type == "rolling":
-                assert 2.0 <= joint.rolling_radius <= 3.5
+                assert 1.5 <= joint.rolling_radius <= 4.0
         assert parse_description(description.to_dict()).sha256 == description.sha256  # a description like any
 
 

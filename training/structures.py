@@ -3,10 +3,10 @@
 The distribution a policy shared across joints is to train and be tested on: each chain is a snake-like
 instrument in the convention of Table I (modified Denavit-Hartenberg, ``service/core/kinematics.py``):
 
-- an optional insertion first (``prismatic``, along the instrument's axis, 15–25 mm of travel);
-- then bends and rolls: a ``rolling`` joint (two cylinders of 2–3.5 mm radius rolling on each other) always
-  bends; a ``revolute`` joint bends, or rolls about the instrument's axis (a distal roll); links of 3–15 mm
-  between bends, limits of ±0.6–1.1 rad, a tool of 3–10 mm;
+- an optional insertion first (``prismatic``, along the instrument's axis, 10–80 mm of travel);
+- then bends and rolls: a ``rolling`` joint (two cylinders of 1.5–4 mm radius rolling on each other) always
+  bends; a ``revolute`` joint bends, or rolls about the instrument's axis (a distal roll); links of 2–20 mm
+  between bends, bends to ±0.5–π/2 rad, rolls to ±1–π rad, a tool of 3–20 mm;
 - **straight at rest**: at ``q = 0`` every joint's origin and the tip lie on the base's z axis and the tool
   points along it; a bend's axis is perpendicular to the instrument's axis, a roll's along it. The tool
   points along the last joint's axis (a joint turns about its own z), so the last joint is a roll.
@@ -32,17 +32,22 @@ from service.core.structure import forward_on_axis, rest_axes, role
 JOINT_COUNTS = (3, 4, 5, 6, 7, 8)
 # The numbers drawn (uniform in each range), mm and rad; the shared model's family widens them by its spread
 # (service.core.family.StructureFamily). A link runs along x after a bend (a) or along a roll's own axis (d).
-BEND_LINK_MM = (3.0, 15.0)
+# Where they come from (docs/instruments.md, "What the shared model serves"): endoscopic snakes' segments of a few
+# mm (the i2Snake's Table I: 4.5-6 mm links, 2.5 mm rolling radii, +-0.87 rad bends, a 20 mm insertion) to the
+# wrists of 8 mm laparoscopic instruments (about 9-13 mm between their axes, jaws of 10-20 mm, a pitch and a yaw of
+# +-pi/2 each, a wrist roll of about +-pi); an insertion of a continuum or endoscopic instrument past its channel's
+# end of up to 80 mm.
+BEND_LINK_MM = (2.0, 20.0)
 ROLL_LINK_MM = (1.0, 5.0)
 RANGES = {"link_mm": (min(BEND_LINK_MM[0], ROLL_LINK_MM[0]), max(BEND_LINK_MM[1], ROLL_LINK_MM[1])),
-          "rolling_radius_mm": (2.0, 3.5), "rotational_limit_rad": (0.6, 1.1), "insertion_mm": (15.0, 25.0),
-          "tool_length_mm": (3.0, 10.0)}
+          "rolling_radius_mm": (1.5, 4.0), "bend_limit_rad": (0.5, math.pi / 2), "roll_limit_rad": (1.0, math.pi),
+          "insertion_mm": (10.0, 80.0), "tool_length_mm": (3.0, 20.0)}
 _RIGHT = (0.0, math.pi / 2, -math.pi / 2)
 
 
 def _options(rng: np.random.Generator, j: int, kind: str, after_bend: bool) -> list[dict[str, object]]:
     """Joint ``j`` of ``kind`` with random lengths and limits, once per choice of its right angles, shuffled."""
-    limit = float(rng.uniform(*RANGES["rotational_limit_rad"]))
+    limit = 1.0  # a rotational joint's limits are drawn once its role is known (_with_limits)
     base: dict[str, object] = {"name": f"j{j}_{kind}", "type": kind, "d": 0.0, "lower": -limit, "upper": limit,
                                "a": float(rng.uniform(*BEND_LINK_MM)) if after_bend else 0.0}
     if kind == "prismatic":
@@ -94,8 +99,21 @@ def random_structure(rng: np.random.Generator, n_joints: int, name: str | None =
             description = _chain(joints, tool, name or f"random-{n_joints}")
             axes = rest_axes(Instrument(description))
             if axes is not None and "bend" in axes and not _coaxial_rolls(axes):
-                return description
+                return _chain(_with_limits(rng, joints, axes), tool, description.name)
     raise ValueError(f"no straight {n_joints}-joint chain in {max_draws} draws")
+
+
+def _with_limits(rng: np.random.Generator, joints: list[dict[str, object]], axes: list[str]
+                 ) -> list[dict[str, object]]:
+    """``joints`` with each rotational joint's limits drawn from its role's range (a bend's or a roll's), ± the
+    same size (the straight search does not read them)."""
+    out = []
+    for joint, axis in zip(joints, axes, strict=True):
+        if axis != "insertion":
+            limit = float(rng.uniform(*RANGES[f"{axis}_limit_rad"]))
+            joint = {**joint, "lower": -limit, "upper": limit}
+        out.append(joint)
+    return out
 
 
 def _coaxial_rolls(axes: list[str]) -> bool:

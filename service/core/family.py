@@ -211,9 +211,10 @@ class StructureFamily(_Membership):
     (the run's own family, Table I's).
 
     :param joint_counts: the fewest and the most joints, ``(3, 8)``.
-    :param ranges: ``link_mm`` (every ``a`` and ``d``), ``rolling_radius_mm``, ``rotational_limit_rad`` (the
-        size of each rotational limit, either side), ``insertion_mm`` (a prismatic joint's upper limit, its lower
-        0), ``tool_length_mm``: ``(low, high)`` each.
+    :param ranges: ``link_mm`` (every ``a`` and ``d``), ``rolling_radius_mm``, ``bend_limit_rad`` and
+        ``roll_limit_rad`` (the size of each rotational limit, either side, of a joint that bends or rolls at rest;
+        a model made before the two were told apart has one ``rotational_limit_rad`` for both), ``insertion_mm`` (a
+        prismatic joint's upper limit, its lower 0), ``tool_length_mm``: ``(low, high)`` each.
     :param instrument: the family trained beside the structures; its nominal is the model's :attr:`nominal`.
     """
 
@@ -232,7 +233,7 @@ class StructureFamily(_Membership):
         ``spread`` around it (lengths and limits scaled by ``1 ± spread``), and ``instrument``."""
         widened = {}
         for name, (lo, hi) in ranges.items():
-            s = spread.limits if name == "rotational_limit_rad" else spread.lengths
+            s = spread.limits if name.endswith("_limit_rad") else spread.lengths
             widened[name] = (0.0 if lo == 0.0 else lo * (1 - s), hi * (1 + s))
         return cls((min(joint_counts), max(joint_counts)), widened, instrument)
 
@@ -259,7 +260,7 @@ class StructureFamily(_Membership):
                               "instrument's axis at q = 0, each axis a bend or a roll); this one is not")
         if any(a == b == "roll" for a, b in itertools.pairwise(axes)):
             raise FamilyError("structure", "structure: two rolls in a row (one degree of freedom twice)")
-        for i, j in enumerate(description.joints):
+        for i, (j, axis) in enumerate(zip(description.joints, axes, strict=True)):
             values = [(f"joints[{i}].a", "link_mm", j.a), (f"joints[{i}].d", "link_mm", j.d)]
             if j.type == "rolling":
                 values.append((f"joints[{i}].rolling_radius", "rolling_radius_mm", j.rolling_radius))
@@ -269,8 +270,8 @@ class StructureFamily(_Membership):
                     raise FamilyError(f"joints[{i}].lower", f"joints[{i}].lower = {j.lower:.6g} mm: the model serves "
                                       "insertions from 0")
             else:
-                values += [(f"joints[{i}].lower", "rotational_limit_rad", -j.lower),
-                           (f"joints[{i}].upper", "rotational_limit_rad", j.upper)]
+                limit = "rotational_limit_rad" if "rotational_limit_rad" in self.ranges else f"{axis}_limit_rad"
+                values += [(f"joints[{i}].lower", limit, -j.lower), (f"joints[{i}].upper", limit, j.upper)]
             for parameter, name, value in values:
                 self._within(parameter, name, float(value), allow_zero=name == "link_mm")
         self._within("tool_length", "tool_length_mm", float(description.tool_length), allow_zero=False)
@@ -280,7 +281,7 @@ class StructureFamily(_Membership):
         if not (_in_range(value, lo, hi) or (allow_zero and value == 0.0)):
             unit = name.rsplit("_", 1)[-1]
             what = (f"{parameter} = {-value:.6g} {unit}: its size {value:.6g} {unit}" if parameter.endswith(".lower")
-                    and name == "rotational_limit_rad" else f"{parameter} = {value:.6g} {unit}")
+                    and name.endswith("_limit_rad") else f"{parameter} = {value:.6g} {unit}")
             raise FamilyError(parameter, f"{what} is outside the model's range [{lo:.6g}, {hi:.6g}] {unit}")
 
     def to_json(self) -> str:
@@ -295,7 +296,8 @@ class StructureFamily(_Membership):
             raise ValueError(f"family: expected {FAMILY_VERSION!r} of kind {STRUCTURES_KIND!r}")
         lo, hi = (int(v) for v in raw["joint_counts"])
         ranges = {k: (float(v[0]), float(v[1])) for k, v in raw["ranges"].items()}
-        names = {"link_mm", "rolling_radius_mm", "rotational_limit_rad", "insertion_mm", "tool_length_mm"}
+        names = {"link_mm", "rolling_radius_mm", "insertion_mm", "tool_length_mm"}
+        names |= {"rotational_limit_rad"} if "rotational_limit_rad" in ranges else {"bend_limit_rad", "roll_limit_rad"}
         missing = names - set(ranges)
         if missing:
             raise ValueError(f"family: no range for {sorted(missing)}")

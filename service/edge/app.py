@@ -34,6 +34,7 @@ from service.edge.recorder import Recorder
 from service.edge.site import HOME_ENV, local_site
 from service.edge.wire import Workspace
 from service.edge.zenoh_config import endpoints, error_text, init_log
+from service.solvers.acceptance import Acceptance, accept
 from service.solvers.policy import PolicySolver
 from service.solvers.polish import BEST_EFFORTS, PolishConfig
 
@@ -47,7 +48,8 @@ def service_version() -> str:
         return "0+unknown"
 
 
-def _metadata(config: ServiceConfig, solvers: dict[str, PolicySolver]) -> dict[str, str]:
+def _metadata(config: ServiceConfig, solvers: dict[str, PolicySolver],
+              accepted: dict[str, Acceptance]) -> dict[str, str]:
     first = next(iter(solvers.values()))
     meta = {
         "service_version": service_version(),
@@ -58,6 +60,7 @@ def _metadata(config: ServiceConfig, solvers: dict[str, PolicySolver]) -> dict[s
     for name, solver in solvers.items():
         meta[f"instrument_description.{name}"] = solver.instrument.description.canonical_json()
         meta[f"model.{name}"] = solver.model_id
+        meta[f"acceptance.{name}"] = json.dumps(accepted[name].to_dict(), sort_keys=True)  # family, or the figure
         meta[f"formulation.{name}"] = solver.formulation.to_json()
         sha = getattr(solver.policy, "info", None)
         if sha is not None:
@@ -82,18 +85,23 @@ def load_instrument(settings: InstrumentSettings) -> tuple[Instrument, Instrumen
     return instrument, settings.resolved(instrument)
 
 
-def load_solver(settings: InstrumentSettings, instrument: Instrument) -> PolicySolver:
-    """The policy of one served instrument.
+def load_solver(settings: InstrumentSettings, instrument: Instrument) -> Acceptance:
+    """The policy of one served instrument and how it was accepted: the first model whose family covers the
+    description, else (unless ``family_only``) the first the measurement accepts (:func:`accept`).
 
     :raises SettingsError: for a model that cannot be served (no such file, not ONNX, made for another
-        instrument or formulation), naming the instrument.
+        formulation, no model's family covers it and none measured well), naming the instrument and every model's
+        reason.
     """
     try:
-        return PolicySolver.load(settings.model, instrument=instrument,
-                                 polish=PolishConfig() if settings.polish else BEST_EFFORTS,
-                                 goal_models=settings.goal_models)
+        accepted = accept(instrument, settings.model, strict=settings.family_only,
+                          polish=PolishConfig() if settings.polish else BEST_EFFORTS, goal_models=settings.goal_models)
     except (ValueError, OSError) as err:  # ModelMismatchError and UnreadableModel are ValueErrors
         raise SettingsError(f"instrument {settings.name!r}: {err}") from None
+    if accepted.measurement is not None:
+        log.info("%s: %s, outside every family, served by measurement: %s", settings.name,
+                 accepted.solver.model_id, accepted.measurement.figure())
+    return accepted
 
 
 def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
@@ -141,7 +149,8 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
-    solvers = {name: load_solver(settings, instrument) for name, (instrument, settings) in loaded.items()}
+    accepted = {name: load_solver(settings, instrument) for name, (instrument, settings) in loaded.items()}
+    solvers = {name: a.solver for name, a in accepted.items()}
     warm_s = time.perf_counter()
     for name, solver in solvers.items():  # compile (or load the compiled) kernels before anyone waits on them:
         instrument, settings = loaded[name]  # one request of each kind, every goal, through the handler as served
@@ -157,7 +166,7 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
         where = ", ".join([*(f"listen {e}" for e in listen), *(f"connect {e}" for e in connect)]) or "no endpoint"
         raise SettingsError(f"zenoh: cannot open the session ({where}): {error_text(err, connect)}") from None
     try:
-        recorder = Recorder(config.recorder, _metadata(config, solvers)).start()
+        recorder = Recorder(config.recorder, _metadata(config, solvers, accepted)).start()
     except OSError as err:
         session.close()
         raise SettingsError(f"recordings {config.recorder.folder}: {err}") from None
@@ -171,7 +180,7 @@ def serve(config: ServiceConfig, stop: threading.Event | None = None) -> int:
         sequence = _Sequence()
         for settings in config.instruments:
             nodes.append(InstrumentNode(settings, solvers[settings.name], session, config.prefix,
-                                        recorder, sequence, viz).start())
+                                        recorder, sequence, viz, accepted[settings.name].to_dict()).start())
         if config.runtime_file is not None:  # who answers health --self: this session, on these endpoints
             Identity(str(session.zid()), os.getpid(), config.prefix, tuple(i.name for i in config.instruments),
                      listen).write(config.runtime_file)

@@ -143,6 +143,9 @@ class InstrumentSettings:
         arrive together; encoder noise), s.
     :param deadline_us: the deadline of a request that names none, µs (``None``: none, the model's step budget
         alone); a solve it cuts short answers ``timed_out`` (see the guide's deadlines).
+    :param family_only: serve the description only where a model's family covers it (a strict site); else one
+        outside every family is measured at start and served if the measurement accepts it
+        (:mod:`service.solvers.acceptance`).
     """
 
     name: str
@@ -156,6 +159,7 @@ class InstrumentSettings:
     max_joint_speed: tuple[float, ...] = ()
     joint_state_margin_s: float = 0.02
     deadline_us: float | None = None
+    family_only: bool = False
 
     def __post_init__(self) -> None:
         _check_name(self.name, "instrument name")

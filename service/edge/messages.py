@@ -124,11 +124,14 @@ def dropped_record(superseded_by: int, dropped_total: int) -> Record:
 
 
 def status_body(instrument: str, model: str, counters: Mapping[str, Any],
-                recording: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The ``…/status`` map: the instrument, its model, its counters and the recording's health
-    (:meth:`~service.edge.recording_state.RecordingState.as_dict`: ``ok``, ``cause``, ``since_ns``, records lost
-    and pending)."""
-    body = {"instrument": instrument, "model": model, **counters}
+                recording: Mapping[str, Any] | None = None,
+                acceptance: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The ``…/status`` map: the instrument, its model, how the model was accepted for it
+    (:meth:`~service.solvers.acceptance.Acceptance.to_dict`: by its family, or by measurement and its figure), its
+    counters and the recording's health (:meth:`~service.edge.recording_state.RecordingState.as_dict`: ``ok``,
+    ``cause``, ``since_ns``, records lost and pending)."""
+    body = {"instrument": instrument, "model": model, **({"acceptance": dict(acceptance)} if acceptance else {}),
+            **counters}
     if recording is not None:
         body["recording"] = dict(recording)
     return body

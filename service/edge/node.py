@@ -21,6 +21,7 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -84,8 +85,10 @@ class InstrumentNode:
     def __init__(
         self, settings: InstrumentSettings, solver: PolicySolver, session: zenoh.Session, prefix: str,
         recorder: Recorder, sequence: _Sequence, viz: LiveViz | None = None,
+        acceptance: Mapping[str, Any] | None = None,
     ) -> None:
         self.settings, self.solver, self.session, self.recorder = settings, solver, session, recorder
+        self.acceptance = acceptance  # how its model was accepted (status)
         self.viz = viz
         self.name = settings.name
         self.instrument = solver.instrument
@@ -212,7 +215,8 @@ class InstrumentNode:
         cached = self._status_cache
         if cached is not None and cached[0] == key:
             return cached[1]
-        reply = _reply_in(fmt, status_body(self.name, self.solver.model_id, self._tally.as_dict(), recording.as_dict()))
+        reply = _reply_in(fmt, status_body(self.name, self.solver.model_id, self._tally.as_dict(), recording.as_dict(),
+                                            self.acceptance))
         self._status_cache = (key, reply)
         return reply
 

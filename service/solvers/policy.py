@@ -70,7 +70,7 @@ class PolicySolver:
     @classmethod
     def load(cls, path: str | Path | None = None, instrument: Instrument | None = None, fused: bool = True,
              polish: PolishConfig | None = BEST_EFFORTS, goal_models: Sequence[str | Path] | None = None,
-             restarts: int | None = None) -> PolicySolver:
+             restarts: int | None = None, check_family: bool = True) -> PolicySolver:
         """The ONNX policy at ``path`` (default: the shipped model) for ``instrument`` (default: Table I).
 
         :param fused: run the compiled loop (:mod:`service.solvers.fused`, the service's path); else the plain one.
@@ -81,11 +81,13 @@ class PolicySolver:
         :param goal_models: models for the goals the first lacks (:meth:`with_goal_models`); default the shipped
             ones whose family covers ``instrument`` (:func:`~service.solvers.onnx_policy.goal_models_for`).
         :param restarts: a best effort's restarts in place of the model's (``formulation.restarts``), for studies.
+        :param check_family: refuse an instrument outside the model's family; off only where the instrument is then
+            measured before it is served (:mod:`service.solvers.acceptance`) or for studies.
         """
         from service.solvers.onnx_policy import OnnxPolicy, goal_models_for
 
         instrument = instrument or Instrument.default()
-        model = OnnxPolicy.load(path, instrument)
+        model = OnnxPolicy.load(path, instrument, check_family)
         form = model.formulation if restarts is None else replace(model.formulation, restarts=restarts)
         loop = FusedLoop(instrument, form, model.session, model.data) if fused else None
         polisher = Polisher(instrument, polish) if polish is not None else None

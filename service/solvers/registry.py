@@ -37,10 +37,10 @@ def build_solvers(names: str, instrument: Instrument, model: Path | None = None)
 
             solvers.append(GaussNewtonSolver(instrument))
         elif name in ("policy", "policy+polish"):
-            from service.solvers.policy import PolicySolver
+            from service.solvers.acceptance import accept  # as serve chooses: a family, else a measurement
 
             polish = PolishConfig() if name == "policy+polish" else BEST_EFFORTS
-            solvers.append(PolicySolver.load(model, instrument=instrument, polish=polish))
+            solvers.append(accept(instrument, model, polish=polish).solver)
         else:  # lsq
             from service.solvers.least_squares import LeastSquaresSolver  # scipy: the eval extra
 

@@ -35,6 +35,7 @@ from service.core.goals import goal_met, orientation_parts_deg
 from service.core.kinematics import Instrument, orientation_error_deg, position_error_mm
 from service.edge.mcap_files import read_complete_records
 from service.edge.wire import JSON, MAX_PAYLOAD_BYTES, MSGPACK, WireError, Workspace, decode_target
+from service.solvers.acceptance import Acceptance, Measurement, accept, same_figure
 from service.solvers.policy import PolicySolver
 from service.solvers.result import Tolerance
 
@@ -376,17 +377,19 @@ def recorded_description(meta: dict[str, dict[str, str]], instrument: str) -> In
 class ReplaySolvers:
     """Which instrument and solver replay an instrument's requests: the description given, else the recorded
     one (else Table I); the model given for that instrument (or for all), else the shipped model whose family
-    covers the description; the goal models given (for the goals below a pose), else the shipped ones whose
-    family covers it. Each choice is said once per instrument (:attr:`notes`).
+    covers the description, else the first that the measurement accepts (:func:`accept`, as serve chooses); the
+    goal models given (for the goals below a pose), else the shipped ones whose family covers it. Each choice is
+    said once per instrument (:attr:`notes`); a recorded acceptance by measurement is measured again and compared
+    (:meth:`acceptance_problem`).
 
-    :raises ModelMismatchError: (from :meth:`solver`) when the model cannot serve the description.
+    :raises ModelMismatchError: (from :meth:`solver`) when no model can serve the description.
     """
 
     def __init__(self, instrument: Instrument | None = None, models: dict[str | None, Path] | None = None,
                  goal_models: list[Path] | None = None) -> None:
         self.given, self.models, self.goal_models = instrument, models or {}, goal_models
         self.notes: dict[str, str] = {}
-        self._solvers: dict[tuple[str, str | None], PolicySolver] = {}
+        self._accepted: dict[tuple[str, str | None], Acceptance] = {}
 
     def instrument(self, meta: dict[str, dict[str, str]], name: str) -> Instrument:
         if self.given is not None:
@@ -403,10 +406,40 @@ class ReplaySolvers:
     def solver(self, meta: dict[str, dict[str, str]], name: str) -> PolicySolver:
         instrument = self.instrument(meta, name)
         model = self.models.get(name, self.models.get(None))
+        return self._acceptance(instrument, model).solver
+
+    def _acceptance(self, instrument: Instrument, model: Path | None) -> Acceptance:
         key = (instrument.description.sha256, str(model) if model else None)
-        if key not in self._solvers:
-            self._solvers[key] = PolicySolver.load(model, instrument=instrument, goal_models=self.goal_models)
-        return self._solvers[key]
+        if key not in self._accepted:
+            self._accepted[key] = accept(instrument, model, goal_models=self.goal_models)
+        return self._accepted[key]
+
+    def acceptance_problem(self, meta: dict[str, dict[str, str]], name: str) -> str | None:
+        """What differs between the recording's acceptance of instrument ``name`` (``acceptance.<name>``: by its
+        family, or by measurement and the figure) and today's (the same model measured again from the same draw);
+        ``None`` when they agree or the recording says none. The result is said in :attr:`notes`."""
+        text = meta.get("endo_ik", {}).get(f"acceptance.{name}")
+        if not text:
+            return None
+        recorded = json.loads(text)
+        instrument = self.instrument(meta, name)
+        now = self._acceptance(instrument, self.models.get(name, self.models.get(None)))
+        model = meta.get("endo_ik", {}).get(f"model.{name}")
+        if model != now.solver.model_id:
+            self.notes[f"{name}.acceptance"] = (f"{name}: accepted with {model} when recorded, "
+                                                f"replayed with {now.solver.model_id}: acceptance not compared")
+            return None
+        if recorded.get("by") != now.by:
+            return f"acceptance of {name}: by {recorded.get('by')} when recorded, by {now.by} now"
+        if now.measurement is None:  # by its family, as recorded: nothing to say
+            return None
+        then = Measurement.from_dict(recorded["measurement"])
+        if not same_figure(then, now.measurement):
+            return (f"acceptance of {name}: measured {then.figure()} when recorded, {now.measurement.figure()} "
+                    "now")
+        self.notes[f"{name}.acceptance"] = (f"{name}: measured again, the recorded figure: "
+                                            f"{now.measurement.figure()}")
+        return None
 
 
 def replay(paths: Iterable[Path], solver: PolicySolver | ReplaySolvers | None, tolerance: ReplayTolerance,
@@ -445,6 +478,10 @@ def replay(paths: Iterable[Path], solver: PolicySolver | ReplaySolvers | None, t
                 if chosen is None:
                     active = None if check else (
                         solver if isinstance(solver, PolicySolver) else chooser.solver(rec.metadata, req.instrument))
+                    changed = None if check or isinstance(solver, PolicySolver) else chooser.acceptance_problem(
+                        rec.metadata, req.instrument)
+                    if changed is not None:
+                        problems.append({"file": rec.path.name, "sequence": None, "id": None, "problem": changed})
                     instrument = active.instrument if active is not None else chooser.instrument(rec.metadata,
                                                                                                  req.instrument)
                     sha = instrument.description.sha256
