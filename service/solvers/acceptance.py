@@ -16,6 +16,7 @@ a deterministic solve): two runs give one figure, and replay re-measures it from
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from collections.abc import Sequence
@@ -27,7 +28,7 @@ import numpy as np
 from scipy.stats import beta
 
 from service.core.kinematics import Instrument, orientation_error_deg, position_error_mm
-from service.solvers.onnx_policy import ModelMismatchError, model_info, shipped_model_path, shipped_models
+from service.solvers.onnx_policy import ModelInfo, ModelMismatchError, model_info, shipped_model_path, shipped_models
 from service.solvers.policy import PolicySolver
 from service.solvers.polish import BEST_EFFORTS, PolishConfig
 
@@ -261,14 +262,20 @@ def _candidates(model: Path | None) -> list[Path]:
     """The models to try: the one given, else the shipped pose models (Table I's first, the shared one last)."""
     if model is not None:
         return [Path(model)]
-    pose = [p for p in shipped_models() if "pose" in model_info(p).goals]
+    pose = [p for p in shipped_models() if "pose" in _info(p).goals]
     return sorted(pose, key=lambda p: (p != shipped_model_path(), _shared(p)))
+
+
+@functools.cache
+def _info(path: Path) -> ModelInfo:
+    """What a model says of itself, read once per process (each read opens an onnxruntime session)."""
+    return model_info(path)
 
 
 def _shared(path: Path) -> bool:
     from service.core.family import StructureFamily
 
-    return isinstance(model_info(path).family, StructureFamily)
+    return isinstance(_info(path).family, StructureFamily)
 
 
 def _same_structure(path: Path, instrument: Instrument) -> bool:
@@ -276,7 +283,7 @@ def _same_structure(path: Path, instrument: Instrument) -> bool:
     on a chain of its joint types."""
     from service.core.family import InstrumentFamily
 
-    family = model_info(path).family
+    family = _info(path).family
     return not isinstance(family, InstrumentFamily) or family.structure == tuple(instrument.joint_types)
 
 
@@ -299,7 +306,8 @@ def accept(instrument: Instrument, model: Path | None = None, strict: bool = Fal
         except ModelMismatchError as err:
             refused.append((path, err))
             continue
-        return Acceptance(solver, "family", (*(Candidate(p, str(e)) for p, e in refused), Candidate(path, None)))
+        return Acceptance(solver, "family", (*(Candidate(p, _family_reason(str(e))) for p, e in refused),
+                                             Candidate(path, None)))
     candidates: list[Candidate] = []
     # a model shared across structures first: made for chains it has not seen (and its restarts)
     order = sorted(refused, key=lambda r: not _shared(r[0]))
