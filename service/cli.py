@@ -401,7 +401,7 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     instrument = _instrument(args.description)
     try:
         accepted = accept(instrument, args.model, strict=args.family_only, targets=targets,
-                          seed=VALIDATION_SEED if args.seed is None else args.seed)
+                          seed=VALIDATION_SEED if args.seed is None else args.seed, restarts=args.restarts)
     except NoModelServes as err:
         if args.json:
             print(json.dumps({"description": instrument.description.name, "sha256": instrument.description.sha256,
@@ -728,6 +728,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="reachable targets the measurement solves (default 3000)")
     va.add_argument("--seed", type=int, default=None, help="the measurement's draw (default 0: what serve measures)")
     va.add_argument("--family-only", action="store_true", help="a family alone serves (a strict site's setting)")
+    va.add_argument("--restarts", type=int, default=None, metavar="N",
+                    help="a best effort's restarts in place of the model's (the instrument setting restarts)")
     va.add_argument("--measure", action="store_true",
                     help="measure the model that serves it even where its family covers it (the figure beside)")
     va.add_argument("--json", action="store_true", help="print JSON")

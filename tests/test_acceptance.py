@@ -15,6 +15,7 @@ from mcap.reader import make_reader
 from service.cli import main
 from service.core.description import load_description
 from service.core.kinematics import Instrument, orientation_error_deg, position_error_mm
+from service.edge.config import InstrumentSettings, SettingsError
 from service.edge.wire import pack, pose_fields
 from service.solvers.acceptance import (
     STOP_AFTER_MISSES,
@@ -39,6 +40,7 @@ LONG_TOOL = replace(TABLE_I, name="i2snake-tool-40", tool_length=40.0)
 FOLDING = replace(TABLE_I, name="i2snake-bends-3", joints=(
     TABLE_I.joints[0], *(replace(j, lower=-3.0, upper=3.0) for j in TABLE_I.joints[1:4]), TABLE_I.joints[4]))
 POSE_MODELS = [p for p in shipped_models() if "pose" in model_info(p).goals]
+HELD_OUT = Path("tests/data/held_out_6.json")  # six joints, inside the shared model's family
 
 
 @pytest.fixture(scope="module")
@@ -170,3 +172,37 @@ def test_serve_measures_at_start_says_so_in_status_and_recording_and_replay_meas
     _rewrite(recording, forged, lambda topic, body: None, meta={"acceptance.long": json.dumps(edited)})
     forged_report = replay([forged], ReplaySolvers(), ReplayTolerance(), check=False)
     assert forged_report.regression and "acceptance of long: measured" in forged_report.check_problems[0]["problem"]
+
+
+def test_the_restarts_setting_is_served_recorded_and_replayed_as_served(tmp_path):
+    """An instrument served with restarts 0 (the setting, in place of the shared model's 16): a target only a
+    restart reaches is answered unreachable, the recording's formulation says 0, and replay solves as served."""
+    inst = Instrument.from_file(HELD_OUT)
+    with pytest.raises(SettingsError, match="restarts: expected an integer in"):
+        InstrumentSettings("arm", restarts=-1)
+    as_shipped = PolicySolver.load(None, inst)
+    assert as_shipped.formulation.restarts == 16
+    one_start = PolicySolver.load(None, inst, restarts=0)
+    rng = np.random.default_rng(11)
+    targets, starts = inst.fk(inst.random_q(rng, 40)), inst.random_q(rng, 40)
+    needs_restart = [i for i in range(40) if one_start.solve(targets[i], starts[i]).status != "reached"
+                     and as_shipped.solve(targets[i], starts[i]).status == "reached"]
+    assert needs_restart
+    settings = tmp_path / "settings.json"
+    settings.write_text(json.dumps({"instruments": [{"name": "arm", "description": str(HELD_OUT.resolve()),
+                                                     "restarts": 0}]}))
+    svc = start_service(tmp_path, "--settings", str(settings), instrument="arm", timeout_s=240.0)
+    try:
+        with client(svc.port, instrument="arm") as (session, _, _):
+            for i in needs_restart[:3]:
+                ok, r = query(session, "endo/ik/arm/solve", pack({"id": f"arm-{i}", **pose_fields(targets[i]),
+                                                                  "seed": starts[i].tolist()}))
+                assert ok and r["status"] == "unreachable", r
+    finally:
+        stop_service(svc)
+    (recording,) = sorted(svc.recordings.glob("*.mcap"))
+    with recording.open("rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}["endo_ik"]
+    assert json.loads(meta["formulation.arm"])["restarts"] == 0
+    report = replay([recording], ReplaySolvers(), ReplayTolerance(), check=False)
+    assert report.counts()["identical"] == len(needs_restart[:3]) and not report.regression

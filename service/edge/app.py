@@ -95,7 +95,8 @@ def load_solver(settings: InstrumentSettings, instrument: Instrument) -> Accepta
     """
     try:
         accepted = accept(instrument, settings.model, strict=settings.family_only,
-                          polish=PolishConfig() if settings.polish else BEST_EFFORTS, goal_models=settings.goal_models)
+                          polish=PolishConfig() if settings.polish else BEST_EFFORTS, goal_models=settings.goal_models,
+                          restarts=settings.restarts)
     except (ValueError, OSError) as err:  # ModelMismatchError and UnreadableModel are ValueErrors
         raise SettingsError(f"instrument {settings.name!r}: {err}") from None
     if accepted.measurement is not None:

@@ -30,6 +30,7 @@ from service.edge.wire import MAX_DEADLINE_US
 from service.edge.zenoh_config import MODES, client_config, zenoh_config
 
 DEFAULT_PREFIX = "endo/ik"
+MAX_RESTARTS = 64  # a best effort runs up to restarts + 1 loops: past this, a deadline is the better tool
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_INSTRUMENT = "left"
 # The keys of an instrument, <prefix>/<instrument>/<kind>: what the node declares and the access rules name.
@@ -143,6 +144,9 @@ class InstrumentSettings:
         arrive together; encoder noise), s.
     :param deadline_us: the deadline of a request that names none, µs (``None``: none, the model's step budget
         alone); a solve it cuts short answers ``timed_out`` (see the guide's deadlines).
+    :param restarts: a best effort's restarts in place of the model's (``formulation.restarts``; ``None``: the
+        model's): more reach more targets of a chain with many joints at the price of a best effort's time (the shared
+        model's card); recorded in the formulation of the recording's metadata, which replay follows.
     :param family_only: serve the description only where a model's family covers it (a strict site); else one
         outside every family is measured at start and served if the measurement accepts it
         (:mod:`service.solvers.acceptance`).
@@ -160,6 +164,7 @@ class InstrumentSettings:
     joint_state_margin_s: float = 0.02
     deadline_us: float | None = None
     family_only: bool = False
+    restarts: int | None = None
 
     def __post_init__(self) -> None:
         _check_name(self.name, "instrument name")
@@ -177,6 +182,10 @@ class InstrumentSettings:
                                               or not 0 < self.deadline_us <= MAX_DEADLINE_US):
             raise SettingsError(f"instrument {self.name!r}: deadline_us: expected a number of microseconds in "
                                 f"(0, {MAX_DEADLINE_US:.0f}], or null, got {self.deadline_us!r}")
+        if self.restarts is not None and not (isinstance(self.restarts, int) and not isinstance(self.restarts, bool)
+                                              and 0 <= self.restarts <= MAX_RESTARTS):
+            raise SettingsError(f"instrument {self.name!r}: restarts: expected an integer in [0, {MAX_RESTARTS}], or "
+                                f"null (the model's), got {self.restarts!r}")
         if not (math.isfinite(self.joint_state_margin_s) and self.joint_state_margin_s >= 0):
             raise SettingsError(f"instrument {self.name!r}: joint_state_margin_s: expected a finite number >= 0, "
                                 f"got {self.joint_state_margin_s!r}")

@@ -289,10 +289,12 @@ def _same_structure(path: Path, instrument: Instrument) -> bool:
 
 def accept(instrument: Instrument, model: Path | None = None, strict: bool = False,
            polish: PolishConfig | None = BEST_EFFORTS, goal_models: Sequence[str | Path] | None = None,
-           targets: int = VALIDATION_TARGETS, seed: int = VALIDATION_SEED) -> Acceptance:
+           targets: int = VALIDATION_TARGETS, seed: int = VALIDATION_SEED, restarts: int | None = None
+           ) -> Acceptance:
     """The model to serve ``instrument`` with: the first candidate (``model``, else the shipped pose models) whose
     family covers it; else (unless ``strict``) the first that the measurement accepts, of those of its structure
-    (a shared model: any).
+    (a shared model: any). ``restarts``: a best effort's restarts in place of each model's (the instrument setting;
+    the measurement is of the model as it will be served).
 
     :raises NoModelServes: naming every candidate and why it did not serve (its family's reason, the
         measurement's figure and worst targets), in one message.
@@ -302,7 +304,7 @@ def accept(instrument: Instrument, model: Path | None = None, strict: bool = Fal
     refused: list[tuple[Path, ModelMismatchError]] = []
     for path in paths:
         try:
-            solver = PolicySolver.load(path, instrument, polish=polish, goal_models=goal_models)
+            solver = PolicySolver.load(path, instrument, polish=polish, goal_models=goal_models, restarts=restarts)
         except ModelMismatchError as err:
             refused.append((path, err))
             continue
@@ -323,7 +325,7 @@ def accept(instrument: Instrument, model: Path | None = None, strict: bool = Fal
         else:
             try:
                 solver = PolicySolver.load(path, instrument, polish=polish, goal_models=goal_models,
-                                           check_family=False)
+                                           check_family=False, restarts=restarts)
             except ModelMismatchError as load_err:
                 candidates.append(Candidate(path, reason, why_not_measured=_family_reason(str(load_err))))
                 continue

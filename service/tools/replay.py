@@ -367,6 +367,13 @@ def _formulation(meta: dict[str, dict[str, str]], instrument: str) -> Formulatio
     return Formulation.from_json(text) if text else None
 
 
+def _restarts(meta: dict[str, dict[str, str]], instrument: str) -> int | None:
+    """The best effort's restarts the recording served ``instrument`` with (its recorded formulation's; ``None``: it
+    does not say, the model's)."""
+    formulation = _formulation(meta, instrument)
+    return formulation.restarts if formulation is not None else None
+
+
 def recorded_description(meta: dict[str, dict[str, str]], instrument: str) -> InstrumentDescription | None:
     """The description the recording says instrument ``instrument`` was served with (``None``: it does not say)."""
     endo = meta.get("endo_ik", {})
@@ -389,7 +396,7 @@ class ReplaySolvers:
                  goal_models: list[Path] | None = None) -> None:
         self.given, self.models, self.goal_models = instrument, models or {}, goal_models
         self.notes: dict[str, str] = {}
-        self._accepted: dict[tuple[str, str | None], Acceptance] = {}
+        self._accepted: dict[tuple[str, str | None, int | None], Acceptance] = {}
 
     def instrument(self, meta: dict[str, dict[str, str]], name: str) -> Instrument:
         if self.given is not None:
@@ -406,12 +413,12 @@ class ReplaySolvers:
     def solver(self, meta: dict[str, dict[str, str]], name: str) -> PolicySolver:
         instrument = self.instrument(meta, name)
         model = self.models.get(name, self.models.get(None))
-        return self._acceptance(instrument, model).solver
+        return self._acceptance(instrument, model, _restarts(meta, name)).solver
 
-    def _acceptance(self, instrument: Instrument, model: Path | None) -> Acceptance:
-        key = (instrument.description.sha256, str(model) if model else None)
+    def _acceptance(self, instrument: Instrument, model: Path | None, restarts: int | None) -> Acceptance:
+        key = (instrument.description.sha256, str(model) if model else None, restarts)
         if key not in self._accepted:
-            self._accepted[key] = accept(instrument, model, goal_models=self.goal_models)
+            self._accepted[key] = accept(instrument, model, goal_models=self.goal_models, restarts=restarts)
         return self._accepted[key]
 
     def acceptance_problem(self, meta: dict[str, dict[str, str]], name: str) -> str | None:
@@ -423,7 +430,7 @@ class ReplaySolvers:
             return None
         recorded = json.loads(text)
         instrument = self.instrument(meta, name)
-        now = self._acceptance(instrument, self.models.get(name, self.models.get(None)))
+        now = self._acceptance(instrument, self.models.get(name, self.models.get(None)), _restarts(meta, name))
         model = meta.get("endo_ik", {}).get(f"model.{name}")
         if model != now.solver.model_id:
             self.notes[f"{name}.acceptance"] = (f"{name}: accepted with {model} when recorded, "
