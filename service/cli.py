@@ -396,12 +396,13 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     from service.solvers.acceptance import VALIDATION_SEED, VALIDATION_TARGETS, NoModelServes, accept, measure
 
     targets = VALIDATION_TARGETS if args.targets is None else args.targets
+    seed = VALIDATION_SEED if args.seed is None else args.seed
     if targets < 1:
         raise CommandError(f"--targets: expected at least 1, got {targets}")
     instrument = _instrument(args.description)
     try:
-        accepted = accept(instrument, args.model, strict=args.family_only, targets=targets,
-                          seed=VALIDATION_SEED if args.seed is None else args.seed, restarts=args.restarts)
+        accepted = accept(instrument, args.model, strict=args.family_only, targets=targets, seed=seed,
+                          restarts=args.restarts)
     except NoModelServes as err:
         if args.json:
             print(json.dumps({"description": instrument.description.name, "sha256": instrument.description.sha256,
@@ -410,8 +411,8 @@ def _cmd_validate(args: argparse.Namespace) -> int:
         raise CommandError(str(err), code=1) from None
     except (ValueError, OSError) as err:
         raise CommandError(str(err)) from None
-    extra = measure(accepted.solver, targets, VALIDATION_SEED if args.seed is None else args.seed) \
-        if args.measure and accepted.measurement is None else None  # a family's member, measured all the same
+    # a family's member, measured all the same
+    extra = measure(accepted.solver, targets, seed) if args.measure and accepted.measurement is None else None
     if args.json:
         print(json.dumps({"description": instrument.description.name, "sha256": instrument.description.sha256,
                           "served": True, "model": accepted.solver.model_id, **accepted.to_dict(),

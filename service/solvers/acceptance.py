@@ -20,7 +20,7 @@ import functools
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -94,7 +94,6 @@ class Measurement:
     worst: tuple[Miss, ...] = ()
     seconds: float = 0.0
     measured_at: str = ""
-    by: str = field(default="measurement", init=False)
 
     @property
     def accepted(self) -> bool:
@@ -129,7 +128,7 @@ class Measurement:
 
     @classmethod
     def from_dict(cls, raw: dict[str, Any]) -> Measurement:
-        raw = {k: v for k, v in raw.items() if k not in ("accepted", "by")}
+        raw = {k: v for k, v in raw.items() if k != "accepted"}
         worst = tuple(Miss(**{**m, "q_target": tuple(m["q_target"]), "q_start": tuple(m["q_start"])})
                       for m in raw.pop("worst", ()))
         return cls(**raw, worst=worst)
@@ -308,13 +307,13 @@ def accept(instrument: Instrument, model: Path | None = None, strict: bool = Fal
         except ModelMismatchError as err:
             refused.append((path, err))
             continue
-        return Acceptance(solver, "family", (*(Candidate(p, _family_reason(str(e))) for p, e in refused),
+        return Acceptance(solver, "family", (*(Candidate(p, _family_reason(e)) for p, e in refused),
                                              Candidate(path, None)))
     candidates: list[Candidate] = []
     # a model shared across structures first: made for chains it has not seen (and its restarts)
     order = sorted(refused, key=lambda r: not _shared(r[0]))
     for k, (path, refusal) in enumerate(order):
-        reason = _family_reason(str(refusal))
+        reason = _family_reason(refusal)
         if strict:
             candidates.append(Candidate(path, reason, why_not_measured="this instrument serves families only "
                                                                        "(family_only)"))
@@ -327,12 +326,12 @@ def accept(instrument: Instrument, model: Path | None = None, strict: bool = Fal
                 solver = PolicySolver.load(path, instrument, polish=polish, goal_models=goal_models,
                                            check_family=False, restarts=restarts)
             except ModelMismatchError as load_err:
-                candidates.append(Candidate(path, reason, why_not_measured=_family_reason(str(load_err))))
+                candidates.append(Candidate(path, reason, why_not_measured=_family_reason(load_err)))
                 continue
             m = measure(solver, targets, seed)
             candidates.append(Candidate(path, reason, m))
             if m.accepted:
-                rest = (Candidate(p, _family_reason(str(e)), why_not_measured="an earlier model was accepted")
+                rest = (Candidate(p, _family_reason(e), why_not_measured="an earlier model was accepted")
                         for p, e in order[k + 1:])
                 return Acceptance(solver, "measurement", (*candidates, *rest))
     lines = "\n".join(f"  - {c.text()}" for c in candidates)
@@ -342,8 +341,7 @@ def accept(instrument: Instrument, model: Path | None = None, strict: bool = Fal
                         f"(sha256 {instrument.description.sha256[:12]}…):\n{lines}\n  {hint}", tuple(candidates))
 
 
-def _family_reason(message: str) -> str:
-    """A loader's refusal without its file name and its advice (the candidate's line names the file)."""
-    _, marker, rest = message.partition("cannot serve ")
-    reason = rest.split(": ", 1)[-1] if marker else message.partition(": ")[2] or message
-    return reason.split("; the model serves the family")[0]
+def _family_reason(err: ModelMismatchError) -> str:
+    """A loader's refusal without its file name (the candidate's line names the file): the family's own words, else
+    the message after the file."""
+    return err.reason or str(err).partition(": ")[2] or str(err)

@@ -41,11 +41,13 @@ class ModelMismatchError(ValueError):
 
     :ivar parameter: the description's parameter outside the model's family (``joints[2].a``, ``structure``),
         or ``None`` when the mismatch is not the instrument's.
+    :ivar reason: why the family refuses it, without the model's name or the advice (the family's own words), or
+        ``None`` when the mismatch is not the family's.
     """
 
-    def __init__(self, message: str, parameter: str | None = None) -> None:
+    def __init__(self, message: str, parameter: str | None = None, reason: str | None = None) -> None:
         super().__init__(message)
-        self.parameter = parameter
+        self.parameter, self.reason = parameter, reason
 
 
 class UnreadableModel(ValueError):
@@ -157,7 +159,7 @@ def _check_serves(info: ModelInfo, instrument: Instrument, where: str) -> None:
             raise ModelMismatchError(
                 f"{where}: cannot serve {instrument.description.name!r}: {err}; the model serves the family "
                 f"around {family.nominal.name!r} (`endo-ik model-info {where}` lists it); for another "
-                "instrument, train a model: endo-ik train --instrument FILE", err.parameter) from None
+                "instrument, train a model: endo-ik train --instrument FILE", err.parameter, str(err)) from None
     elif metadata["endo_ik.instrument_sha256"] != instrument.description.sha256:
         raise ModelMismatchError(
             f"{where}: trained for instrument {metadata['endo_ik.instrument_sha256'][:12]}…, asked to serve "
