@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from service.core.description import resolve_description, shipped_descriptions
-from service.core.goals import GOALS
+from service.core.goals import GOALS, PREFERENCES
 from service.core.kinematics import Instrument
 from service.edge.config import (
     DEFAULT_INSTRUMENT,
@@ -79,6 +79,20 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         solvers = build_solvers(args.solvers, instrument, args.model)
     except (ValueError, OSError) as err:
         raise CommandError(str(err)) from None
+    if args.prefer is not None:
+        import json
+
+        from service.tools.prefer_eval import evaluate_prefer, prefer_table
+
+        summary = evaluate_prefer(solvers, args.prefer, args.targets, args.seed, args.reference)
+        print(prefer_table(summary), end="")
+        if args.out is not None:
+            args.out.mkdir(parents=True, exist_ok=True)
+            stem = args.out / f"eval_prefer_{args.prefer}"
+            stem.with_suffix(".md").write_text(prefer_table(summary))
+            stem.with_suffix(".json").write_text(json.dumps(summary, indent=2) + "\n")
+            print(f"wrote {stem.with_suffix('.md')}, {stem.with_suffix('.json')}")
+        return 0
     if args.goal != "pose":
         import json
 
@@ -224,6 +238,8 @@ def _cmd_client(args: argparse.Namespace) -> int:
         request["allow_approximate"] = True
     if args.deadline_us is not None:
         request["deadline_us"] = args.deadline_us
+    if args.prefer is not None:
+        request["prefer"] = args.prefer
     settings = _client_settings(args)
     init_log()
     try:
@@ -455,6 +471,17 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             (args.out / "bench_solvers.json").write_text(json.dumps(solver_results, indent=2) + "\n")
             (args.out / "bench_solvers.md").write_text(table)
             solvers_plot(solver_results, args.out / "bench_solvers.png")
+        if args.prefer:
+            from service.tools.bench import bench_prefer
+            from service.tools.prefer_eval import prefer_table
+
+            for summary in bench_prefer(_instrument(args.instrument), args.model, args.prefer, args.prefer_targets,
+                                        args.seed):
+                print(prefer_table(summary))
+                if args.out is not None:
+                    stem = args.out / f"bench_prefer_{summary['prefer']}"
+                    stem.with_suffix(".md").write_text(prefer_table(summary))
+                    stem.with_suffix(".json").write_text(json.dumps(summary, indent=2) + "\n")
     if args.what in ("service", "all"):
         from service.edge.zenoh_config import init_log
 
@@ -699,6 +726,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="command an unreachable (or timed-out) target's best effort")
     cl.add_argument("--deadline-us", type=float, default=None, metavar="US",
                     help="the solve's time budget, µs: cut short, it answers timed_out with its best so far")
+    cl.add_argument("--prefer", default=None, choices=PREFERENCES,
+                    help="which solution where the goal leaves freedom: nearest (least motion from the start), smooth "
+                         "(least bending) or any (default: the instrument's setting)")
     cl.add_argument("--query", action="store_true", help="use the solve queryable instead of a put on target")
     zenoh_client_options(cl)
     cl.set_defaults(func=_cmd_client)
@@ -749,6 +779,10 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--targets", type=int, default=2000, help="solvers: protocol targets (default 2000)")
     be.add_argument("--passes", type=int, default=3,
                     help="solvers: passes over the targets; a target's time is the fastest of its passes (default 3)")
+    be.add_argument("--prefer", action="append", default=[], choices=[p for p in PREFERENCES if p != "any"],
+                    help="solvers: also each preference's time and its answers against the optimum, policy and gn "
+                         "(repeatable; on a redundant --instrument: a pose on Table I leaves no freedom)")
+    be.add_argument("--prefer-targets", type=int, default=200, help="solvers --prefer: poses (default 200)")
     be.add_argument("--seed", type=int, default=1)
     be.add_argument("--connect", action="append", metavar="ENDPOINT",
                     help="a running service (default: start one on a free loopback port)")
@@ -789,6 +823,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="pose: the paper's protocol (default); position: random reachable positions, the joint "
                          "motion against the minimal-displacement optimum; position_priority: master poses 1-10° "
                          "off the instrument's set, the orientation against the bounded optimum at the position")
+    ev.add_argument("--prefer", default=None, choices=[p for p in PREFERENCES if p != "any"],
+                    help="which solution: reachable poses from starts near them, each solver with the preference and "
+                         "without, against the preference's optimum (SLSQP) on the first --reference targets")
+    ev.add_argument("--reference", type=int, default=100, help="--prefer: targets against the optimum (default 100)")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     ev.set_defaults(func=_cmd_eval)
 

@@ -36,9 +36,10 @@ from tests.zenoh_helpers import client, query, start_service, stop_service
 TABLE_I = load_description("i2snake-5dof")
 # a tool of 40 mm: outside Table I's family (±25 %) and the shared model's (at most 25 mm); the shared model solves it
 LONG_TOOL = replace(TABLE_I, name="i2snake-tool-40", tool_length=40.0)
-# bends of ±3 rad: outside every family (the shared model's bends reach 1.96 rad), and not solved
-FOLDING = replace(TABLE_I, name="i2snake-bends-3", joints=(
-    TABLE_I.joints[0], *(replace(j, lower=-3.0, upper=3.0) for j in TABLE_I.joints[1:4]), TABLE_I.joints[4]))
+# bends and roll of ±3.14 rad: outside every family (the shared model's bends reach 1.96 rad), and not solved (bends
+# of ±3 rad are: 3000 of 3000 with the shared model's 32 restarts)
+FOLDING = replace(TABLE_I, name="i2snake-bends-pi", joints=(
+    TABLE_I.joints[0], *(replace(j, lower=-3.14, upper=3.14) for j in TABLE_I.joints[1:5])))
 POSE_MODELS = [p for p in shipped_models() if "pose" in model_info(p).goals]
 HELD_OUT = Path("tests/data/held_out_6.json")  # six joints, inside the shared model's family
 
@@ -94,7 +95,7 @@ def test_an_instrument_no_model_solves_is_refused_with_its_figure_and_worst_targ
     with pytest.raises(NoModelServes) as err:
         accept(inst)
     text = str(err.value)
-    assert text.startswith("no model serves 'i2snake-bends-3'")
+    assert text.startswith("no model serves 'i2snake-bends-pi'")
     assert all(f"- {p.name}: " in text for p in POSE_MODELS), text  # every candidate and why, in one message
     measured = [c for c in err.value.candidates if c.measurement is not None]
     assert measured and all(not c.measurement.accepted for c in measured)
@@ -175,13 +176,13 @@ def test_serve_measures_at_start_says_so_in_status_and_recording_and_replay_meas
 
 
 def test_the_restarts_setting_is_served_recorded_and_replayed_as_served(tmp_path):
-    """An instrument served with restarts 0 (the setting, in place of the shared model's 16): a target only a
+    """An instrument served with restarts 0 (the setting, in place of the shared model's 32): a target only a
     restart reaches is answered unreachable, the recording's formulation says 0, and replay solves as served."""
     inst = Instrument.from_file(HELD_OUT)
     with pytest.raises(SettingsError, match="restarts: expected an integer in"):
         InstrumentSettings("arm", restarts=-1)
     as_shipped = PolicySolver.load(None, inst)
-    assert as_shipped.formulation.restarts == 16
+    assert as_shipped.formulation.restarts == 32
     one_start = PolicySolver.load(None, inst, restarts=0)
     rng = np.random.default_rng(11)
     targets, starts = inst.fk(inst.random_q(rng, 40)), inst.random_q(rng, 40)

@@ -70,6 +70,10 @@ def test_a_settings_file_sets_every_part_of_the_configuration_relative_to_its_fo
     # the JSON form is a settings file: the recordings keep it (metadata `configuration`), it reads back the same
     assert ServiceConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
     assert ServiceConfig.from_dict({}) == ServiceConfig()
+    assert left.prefer == "nearest"  # the default: a stream's least motion
+    smooth = ServiceConfig.from_dict({"instruments": [{"name": "left", "prefer": "smooth"}]}).instruments[0]
+    assert smooth.prefer == "smooth" and ServiceConfig.from_dict(
+        json.loads(json.dumps(ServiceConfig(instruments=(smooth,)).to_dict()))).instruments[0].prefer == "smooth"
 
 
 @pytest.mark.parametrize(("raw", "message"), [
@@ -86,6 +90,9 @@ def test_a_settings_file_sets_every_part_of_the_configuration_relative_to_its_fo
     ({"zenoh": {"mode": "brokered"}}, "zenoh.mode: expected one of peer, client, router"),
     ({"viz": "all"}, "viz: expected one of final, steps, off"),
     ({"prefix": "endo/*"}, "prefix: expected a key expression"),
+    ({"instruments": [{"name": "left", "prefer": "closest"}]},
+     "settings.instruments[0].prefer: expected one of nearest, smooth, any, got 'closest'"),
+    ({"instruments": [{"name": "left", "prefer": 1}]}, "settings.instruments[0].prefer: expected one of"),
     ([], "settings: expected an object"),
 ])
 def test_a_settings_file_is_refused_with_the_key_it_cannot_take(tmp_path, raw, message):

@@ -120,7 +120,7 @@ def test_a_seed_is_the_start_whatever_else_is_known(handler):
     assert start_record(out) == {
         "id": "s-1", "q_start": seed.tolist(), "start_source": "seed",
         "tolerance": {"position_mm": model.position_mm, "orientation_deg": model.orientation_deg},
-        "allow_approximate": False, "source": "solve", "received_ns": 7}
+        "allow_approximate": False, "source": "solve", "received_ns": 7, "prefer": "nearest"}
 
 
 def test_without_a_seed_the_measured_joint_state_beats_the_last_command(handler):
@@ -303,7 +303,7 @@ class CraftedSolver:
     goals: tuple[Goal, ...] = ("pose",)
 
     def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None,
-              goal: Goal = "pose") -> SolveResult:
+              goal: Goal = "pose", max_steps: int | None = None, prefer: str | None = None) -> SolveResult:
         return self.result
 
     def model_for(self, goal: Goal) -> str:

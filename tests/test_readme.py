@@ -69,6 +69,12 @@ SKIPPED = {
         "about two minutes of measurement (tests/test_goals.py measures the peers against the optimum)",
     "endo-ik serve --goal-model left=my_position.onnx":
         "a second service in the foreground, with a model of your own (tests/test_goals.py serves goal models)",
+    "endo-ik eval --prefer nearest --solvers policy,gn --instrument my-7-joint-snake.json --targets 300":
+        "a user's description, minutes of SLSQP optima (tests/test_prefer.py evaluates a held-out 7-joint chain)",
+    "endo-ik bench solvers --prefer nearest --prefer smooth --instrument my-7-joint-snake.json":
+        "a user's description, minutes of measurement (tests/test_bench.py runs the solver bench small)",
+    "python experiments/prefer_eval.py": "tens of minutes of SLSQP optima over four held-out chains "
+                                         "(tests/test_prefer.py runs the same evaluation on one)",
     "python scripts/teleop.py --targets 500 --out results/teleop":
         "minutes of measurement over Zenoh (tests/test_goals.py runs it on 30 master poses)",
     "endo-ik serve --instrument left=left-recalibrated.json":
@@ -111,6 +117,8 @@ EXPECTED: dict[str, tuple[int, tuple[str, ...]]] = {
     "0.016103584": (0, ('"status": "reached"', '"final": true', '"commanded": true')),
     "endo-ik client --query --position 0 0 56.5": (0, ('"status": "reached"', '"start_source": "last_command"')),
     "endo-ik client --query --position 0 0 56.5 --goal position": (0, ('"goal": "position"', '"status": "reached"')),
+    "endo-ik client --query --position 0 0 56.5 --prefer smooth":
+        (0, ('"prefer": "smooth"', '"prefer_applied": false', '"status": "reached"')),
     "endo-ik health": (0, ("healthy: ", '"instrument": "left"')),
     "endo-ik replay recordings/regression/session.mcap": (0, ("0 changed", "OK: everything matches")),
     "endo-ik replay recordings/regression/session.mcap --model experiments/models/policy_descent.onnx --json diff.json":
@@ -444,7 +452,8 @@ def test_the_figures_the_guide_quotes_are_those_of_docs_results():
     pose_median = float(teleop["position error mm, median"]["pose (default)"])
     quoted = [f"the orientation {ratio}× the optimum at that position",
               f"(median {pose_median:.2g} mm, {not_commanded:.1f} % of the answers unreachable and not commanded)",
-              f"a median joint motion {position['policy']['ratio']}× the least there is",
-              f"the orientation {priority['policy']['ratio']}× the best there is at that position"]
+              f"a median joint motion {position['policy']['ratio of medians']}× the least there is",
+              f"the orientation {priority['policy']['ratio of medians']}× the best there is at that position",
+              f"(per target: median {priority['policy']['per target median / p90'].replace(' / ', '×, p90 ')}×)"]
     missing = [q for q in quoted if q not in text]
     assert not missing, missing

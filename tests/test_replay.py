@@ -65,7 +65,8 @@ def test_a_loose_tolerance_turns_small_differences_into_within(capsys, tmp_path)
         "--tol-position-mm", "100", "--tol-orientation-deg", "1000", "--tol-steps", "1000")
     strict = json.loads((tmp_path / "strict.json").read_text())["summary"]
     loose = json.loads((tmp_path / "loose.json").read_text())["summary"]
-    assert strict.get("within", 0) == 0 and loose.get("within", 0) > 0
+    # (the strict replay's own "within" are the last bits another CPU's onnxruntime kernels round differently)
+    assert loose.get("within", 0) > strict.get("within", 0)
     # a changed status is never "within", however loose the numbers
     assert loose.get("changed", 0) < strict["changed"]
 

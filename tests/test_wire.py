@@ -255,7 +255,7 @@ def test_json_bytes_is_the_same_map_and_valid_json():
 def _same_request(a, b) -> bool:
     return (a.id == b.id and type(a.id) is type(b.id) and a.seed is None and b.seed is None and a.tolerance is None
             and b.tolerance is None and a.allow_approximate == b.allow_approximate and a.stamp_ns == b.stamp_ns
-            and a.goal == b.goal and a.deadline_us == b.deadline_us
+            and a.goal == b.goal and a.deadline_us == b.deadline_us and a.prefer == b.prefer
             and a.target2base.tobytes() == b.target2base.tobytes())
 
 
@@ -292,6 +292,8 @@ def test_the_common_decoder_takes_the_common_request_as_the_full_decoder_does(in
             message["priority"] = "position" if k % 2 else "pose"
         if k % 7 == 0:
             message["deadline_us"] = 500 if k % 2 else 250.5
+        if k % 4 == 0:
+            message["prefer"] = ("nearest", "smooth", "any")[k % 3]
         for payload in (pack(message), json.dumps(message).encode()):
             assert _agrees(decode_message(payload), instrument, workspace)
             taken += 1
@@ -327,6 +329,7 @@ _fields = st.fixed_dictionaries({}, optional={
     "stamp_ns": st.one_of(st.integers(-5, 2**65), st.floats(), st.booleans()),
     "priority": st.one_of(st.sampled_from(["pose", "position", "orientation", "Pose"]), st.integers(0, 1)),
     "seed": st.lists(st.floats(-1, 1), min_size=5, max_size=5),
+    "prefer": st.one_of(st.sampled_from(["nearest", "smooth", "any", "Nearest", ""]), st.integers(0, 1), st.none()),
     "deadline_us": st.one_of(st.floats(), st.integers(-5, 2 * 10**6), st.booleans(), st.just(1e6), st.just(0.0)),
     "matrix": st.just(np.eye(4).tolist()),
     "colour": st.text(max_size=3),

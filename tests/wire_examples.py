@@ -36,6 +36,8 @@ BAD = [
     ("orientation without position", pack({"id": 1, "orientation": [0, 0, 1, 0]}), "payload", ""),
     ("priority without an orientation", pack({"id": 1, "position": [0, 0, 50], "priority": "position"}), "payload", ""),
     ("unknown priority", pack(valid(priority="orientation")), "priority", "is not one of"),
+    ("unknown preference", pack(valid(prefer="closest")), "prefer", "is not one of"),
+    ("preference of the wrong type", pack(valid(prefer=1)), "prefer", "is not one of"),
     ("extra field", pack(valid(colour="red")), "payload", "Additional properties"),
     ("huge array", pack(valid(seed=[0.0] * 1000)), "payload", "msgpack"),
     ("huge string", pack(valid(id="x" * 5000)), "payload", "msgpack"),

@@ -40,6 +40,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     ex.add_argument("run", type=Path, help="run folder (holds config.json, summary.json, model.zip)")
     ex.add_argument("--checkpoint", type=Path, default=None, help="a checkpoint .zip instead of model.zip")
     ex.add_argument("--out", type=Path, default=Path("service/data/policy.onnx"), help="ONNX file to write")
+    ex.add_argument("--restarts", type=int, default=None, metavar="N",
+                    help="the model's best-effort restarts (formulation.restarts), a serving setting training does not "
+                         "read; with RUN an exported .onnx, rewrite that file's restarts alone (the weights untouched)")
     ex.set_defaults(func=_cmd_export)
 
 
@@ -88,19 +91,36 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _cmd_export(args: argparse.Namespace) -> int:
     run_dir = args.run
+    if run_dir.suffix == ".onnx":  # an exported model: its restarts rewritten
+        if args.restarts is None:
+            return _fail("export", f"{run_dir} is a model: give --restarts N to rewrite its restarts")
+        try:
+            from training.export import with_restarts
+        except ModuleNotFoundError as err:
+            return _missing_extra("export", err)
+        if not run_dir.exists():
+            return _fail("export", f"no {run_dir}")
+        try:
+            sha = with_restarts(run_dir, args.out, args.restarts)
+        except ValueError as err:
+            return _fail("export", str(err))
+        print(f"wrote {args.out} (sha256 {sha[:12]}…): {run_dir} with restarts {args.restarts}")
+        return 0
     model_zip = args.checkpoint or run_dir / "model.zip"
-    return _export("export", model_zip, args.out, run_dir)
+    return _export("export", model_zip, args.out, run_dir, args.restarts)
 
 
-def _export(command: str, model_zip: Path, out: Path, run_dir: Path | None) -> int:
+def _export(command: str, model_zip: Path, out: Path, run_dir: Path | None, restarts: int | None = None) -> int:
     try:
-        from training.export import export
+        from training.export import export, with_restarts
     except ModuleNotFoundError as err:
         return _missing_extra(command, err)
     for needed in (model_zip, *([run_dir / "config.json"] if run_dir is not None else [])):
         if not needed.exists():
             return _fail(command, f"no {needed}")
     meta = export(model_zip, out, run_dir)
+    if restarts is not None:
+        meta["sha256"] = with_restarts(out, out, restarts)
     print(f"exported {out} (sha256 {meta['sha256'][:12]}…, parity max |Δ| {meta['parity_max_abs_diff']:.2e} "
           f"on {meta['endo_ik.parity_observations']} observations)")
     return 0

@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,7 @@ import onnx
 import torch
 from stable_baselines3 import PPO
 
+from service.core.description import parse_description
 from service.core.family import Family
 from service.core.formulation import FORMULATION_VERSION, Formulation
 from service.core.kinematics import Instrument
@@ -166,3 +168,33 @@ def export(model_zip: Path, out: Path, run_dir: Path | None = None, parity_n: in
     out.write_bytes(data)
     OnnxPolicy.from_bytes(data, instrument)  # the loader accepts what we wrote
     return {**meta, "sha256": hashlib.sha256(data).hexdigest(), "parity_max_abs_diff": diff}
+
+
+def with_restarts(model: Path, out: Path, restarts: int) -> str:
+    """Write ``out``: the exported ``model`` with its best-effort restarts (``formulation.restarts``, in the
+    formulation and in the training config it records) set to ``restarts``, its graph and every other entry as they
+    were. Restarts are a serving setting training does not read: they are chosen after a held-out evaluation (the
+    model card says which). Returns the new file's sha256 (a new model id: the solve of a best effort differs).
+
+    :raises ValueError: for a negative count, or a file that is not an exported model.
+    """
+    if isinstance(restarts, bool) or not isinstance(restarts, int) or restarts < 0:
+        raise ValueError(f"restarts: expected an integer >= 0, got {restarts!r}")
+    graph = onnx.load(str(model))
+    meta = {p.key: p.value for p in graph.metadata_props}
+    if "endo_ik.formulation" not in meta:
+        raise ValueError(f"{model}: not an exported model (no endo_ik.formulation in its metadata)")
+    formulation = replace(Formulation.from_json(meta["endo_ik.formulation"]), restarts=restarts)
+    meta["endo_ik.formulation"] = formulation.to_json()
+    if "endo_ik.train_config" in meta:
+        config = json.loads(meta["endo_ik.train_config"])
+        config.setdefault("formulation", {})["restarts"] = restarts
+        meta["endo_ik.train_config"] = config_from_dict(config).to_json()
+    del graph.metadata_props[:]
+    onnx.helper.set_model_props(graph, meta)
+    onnx.checker.check_model(graph)
+    data = graph.SerializeToString()
+    OnnxPolicy.from_bytes(data, Instrument(parse_description(json.loads(meta["endo_ik.instrument"]))))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_bytes(data)
+    return hashlib.sha256(data).hexdigest()

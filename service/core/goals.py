@@ -16,6 +16,21 @@ The orientation error splits, in the tool frame, into the **pointing** error (th
 and the target's tool axes, z) and the **roll** about the tool axis that remains once the axes are aligned
 (the swing-twist decomposition): the distal roll turns the tool about its own axis, so a pose goal may be
 limited by one and not the other.
+
+Where a goal leaves the instrument freedom (:func:`freedom`: a pose on a chain of more than six joints, a
+position on one of more than three, position priority once its orientation is met on more than six), many
+configurations meet it; a request's **preference** says which one is the answer:
+
+=========== ============================================================================================
+``nearest`` the least motion from the start, each joint scaled by its range (a stream's and teleoperation's
+            default: no joint flips between neighbouring targets)
+``smooth``  the least bending, ``Σ qⱼ²`` over the joints that bend at rest (the paper's angle cost: rolls
+            and the insertion do not bend the instrument)
+``any``     whichever the solve reaches (no choice made: the fastest)
+=========== ============================================================================================
+
+Both are costs :func:`preference_cost` of one form, ``Σ (wⱼ·(qⱼ − refⱼ))²`` (:func:`preference_terms`), that the
+null-space finish (:func:`service.core.kernels.goals.prefer`) lowers with the goal held.
 """
 
 from __future__ import annotations
@@ -25,9 +40,11 @@ import math
 import numpy as np
 
 from service.core import libm
-from service.core.types import Array, Goal
+from service.core.types import Array, Goal, Prefer
 
 GOALS: tuple[Goal, ...] = ("pose", "position", "position_priority")
+PREFERENCES: tuple[Prefer, ...] = ("nearest", "smooth", "any")
+GOAL_ROWS: dict[Goal, int] = {"pose": 6, "position": 3, "position_priority": 6}  # constraints of a goal met
 DEGREES = 180.0 / math.pi  # degrees per radian (the pointing and roll parts, both twins)
 
 
@@ -81,3 +98,59 @@ def joint_motion(q: Array, q_start: Array, lower: Array, upper: Array) -> Array 
     over the last axis, the position goal's measure of motion (a float for one ``(J,)``, ``(N,)`` for rows)."""
     motion = np.linalg.norm((np.asarray(q) - q_start) / (upper - lower), axis=-1)
     return float(motion) if np.ndim(motion) == 0 else motion
+
+
+def freedom(goal: Goal, dof: int) -> int:
+    """The dimension of the configurations that meet ``goal`` on a chain of ``dof`` joints, away from singularities
+    (0: the answer is isolated, a preference has nothing to choose): ``dof`` less the goal's constraints (a pose
+    and a met position priority six, a position three)."""
+    return max(dof - GOAL_ROWS[goal], 0)
+
+
+def preference_terms(prefer: Prefer, q_start: Array, lower: Array, upper: Array, bends: Array) -> tuple[Array, Array]:
+    """``(ref, w)`` of a preference's cost ``Σ (wⱼ·(qⱼ − refⱼ))²`` (:func:`preference_cost`): ``nearest``, the
+    start and one over each joint's range (``upper − lower``); ``smooth``, straight (0) and 1 for each joint that
+    bends at rest (``bends``, 1.0 or 0.0 per joint), 0 for the others.
+
+    :raises ValueError: for ``any`` (no cost) or another name.
+    """
+    if prefer == "nearest":
+        return np.array(q_start, dtype=np.float64), 1.0 / (np.asarray(upper) - np.asarray(lower))
+    if prefer == "smooth":
+        return np.zeros(len(bends)), np.asarray(bends, dtype=np.float64).copy()
+    raise ValueError(f"prefer: {prefer!r} has no cost (expected nearest or smooth)")
+
+
+LIMIT_MARGIN = 0.25  # the share of each joint's range at either end that a preference keeps out of, softly
+MARGIN_WEIGHT = 3.0  # the margin's weight per range: 1 % of the range past a soft bound costs as 3 % of motion
+
+
+def limit_margin(q_start: Array, lower: Array, upper: Array) -> Array:
+    """``(3, J)``: the soft bounds a preference keeps the joints within, and their weights: the outer
+    :data:`LIMIT_MARGIN` of each joint's range at either end, or the start's own value where it is deeper there (a
+    ratchet: it never pulls a joint out, so a held target does not move the instrument; it only makes going deeper
+    cost); going past costs ``(MARGIN_WEIGHT · excess / range)²``. Without it the least motion slides a redundant
+    chain along its limits until the pose needs a far solution (a 1 kHz stream on a held-out 7-joint chain jumped
+    0.9 of a joint's range once in 10,000 samples, 2,372 times the path's own step); the margin and its weight were
+    chosen on the streams of ``experiments/prefer_eval.py``'s chains (seed 2000) and checked on others (seed 2001):
+    see its results for what they do and do not remove."""
+    lower, upper = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
+    span = upper - lower
+    q0 = np.asarray(q_start, dtype=np.float64)
+    return np.stack([np.minimum(lower + LIMIT_MARGIN * span, q0), np.maximum(upper - LIMIT_MARGIN * span, q0),
+                     MARGIN_WEIGHT / span])
+
+
+def margin_cost(q: Array, soft: Array) -> float:
+    """``Σ (sⱼ·eⱼ)²`` of ``q`` (J,) past the soft bounds of :func:`limit_margin` (``soft``): what the compiled
+    finish adds to the preference's cost (its twin)."""
+    q = np.asarray(q, dtype=np.float64)
+    past = np.maximum(soft[0] - q, 0.0) + np.maximum(q - soft[1], 0.0)
+    return float(np.sum((soft[2] * past) ** 2))
+
+
+def preference_cost(q: Array, ref: Array, w: Array) -> float:
+    """``Σ (wⱼ·(qⱼ − refⱼ))²`` of ``q`` (J,): what a preference asks (the compiled kernel lowers it with the
+    :func:`limit_margin` beside)."""
+    d = np.asarray(w) * (np.asarray(q) - ref)
+    return float(d @ d)

@@ -50,3 +50,13 @@ def forward_on_axis(origins: np.ndarray, tolerance: float = STRAIGHT_TOLERANCE) 
     scale = max(1.0, float(np.max(np.abs(origins))))
     return bool(np.max(np.abs(origins[:, :2])) <= tolerance * scale
                 and np.all(np.diff(origins[:, 2]) >= -tolerance * scale))
+
+
+def bending_joints(instrument: Instrument) -> np.ndarray:
+    """1.0 for each joint that bends the instrument, 0.0 for the others ``(J,)``: the bends of :func:`rest_axes`
+    (an insertion or a roll does not bend it); for a chain not straight at rest, every rotational joint (the
+    smooth preference's weights: :func:`service.core.goals.preference_terms`)."""
+    axes = rest_axes(instrument)
+    if axes is None:
+        return np.array([0.0 if kind == "prismatic" else 1.0 for kind in instrument.joint_types])
+    return np.array([1.0 if axis == "bend" else 0.0 for axis in axes])

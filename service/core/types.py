@@ -14,6 +14,7 @@ F32 = np.ndarray  # float32 buffers shared with onnxruntime (observations, actio
 Errors = tuple[float, float]  # a pose's position error (mm) and orientation error (deg)
 JointType = Literal["prismatic", "revolute", "rolling"]
 Goal = Literal["pose", "position", "position_priority"]  # what a request asks (service.core.goals)
+Prefer = Literal["nearest", "smooth", "any"]  # which solution a request prefers (service.core.goals)
 PolicyGoal = Literal["pose", "position"]  # what a policy is trained to meet (Formulation.goal)
 ObservationKind = Literal["paper", "descent", "newton", "joints"]  # service.core.formulation
 Status = Literal["reached", "unreachable", "timed_out", "failed"]  # a solver's verdict (service.solvers.result)

@@ -24,7 +24,9 @@ from typing import Any
 
 import zenoh
 
+from service.core.goals import PREFERENCES
 from service.core.kinematics import Instrument
+from service.core.types import Prefer
 from service.edge.identity import default_runtime_file
 from service.edge.wire import MAX_DEADLINE_US
 from service.edge.zenoh_config import MODES, client_config, zenoh_config
@@ -147,6 +149,8 @@ class InstrumentSettings:
     :param restarts: a best effort's restarts in place of the model's (``formulation.restarts``; ``None``: the
         model's): more reach more targets of a chain with many joints at the price of a best effort's time (the shared
         model's card); recorded in the formulation of the recording's metadata, which replay follows.
+    :param prefer: which solution a request that names none is answered with where its goal leaves the
+        instrument freedom (:mod:`service.core.goals`: ``nearest``, ``smooth`` or ``any``).
     :param family_only: serve the description only where a model's family covers it (a strict site); else one
         outside every family is measured at start and served if the measurement accepts it
         (:mod:`service.solvers.acceptance`).
@@ -165,6 +169,7 @@ class InstrumentSettings:
     deadline_us: float | None = None
     family_only: bool = False
     restarts: int | None = None
+    prefer: Prefer = "nearest"
 
     def __post_init__(self) -> None:
         _check_name(self.name, "instrument name")
@@ -186,6 +191,9 @@ class InstrumentSettings:
                                               and 0 <= self.restarts <= MAX_RESTARTS):
             raise SettingsError(f"instrument {self.name!r}: restarts: expected an integer in [0, {MAX_RESTARTS}], or "
                                 f"null (the model's), got {self.restarts!r}")
+        if self.prefer not in PREFERENCES:
+            raise SettingsError(f"instrument {self.name!r}: prefer: expected one of {', '.join(PREFERENCES)}, "
+                                f"got {self.prefer!r}")
         if not (math.isfinite(self.joint_state_margin_s) and self.joint_state_margin_s >= 0):
             raise SettingsError(f"instrument {self.name!r}: joint_state_margin_s: expected a finite number >= 0, "
                                 f"got {self.joint_state_margin_s!r}")
@@ -353,6 +361,10 @@ def _value(hint: Any, value: Any, where: str, base: Path | None) -> Any:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise SettingsError(f"{where}: expected a number, got {value!r}")
         return float(value)
+    if origin is typing.Literal:
+        if not isinstance(value, str) or value not in args:
+            raise SettingsError(f"{where}: expected one of {', '.join(map(str, args))}, got {value!r}")
+        return value
     if hint is str:
         if not isinstance(value, str):
             raise SettingsError(f"{where}: expected a string, got {value!r}")

@@ -16,11 +16,12 @@ from typing import Protocol
 
 import numpy as np
 
-from service.core.goals import Goal, limited_by
+from service.core.goals import PREFERENCES, Goal, limited_by
 from service.core.kernels.kinematics import orientation_parts_deg, rows_within_limits
 from service.core.kernels.layout import chain_array
 from service.core.kinematics import Array, Instrument
 from service.core.rotations import quaternion_from_matrix
+from service.core.types import Prefer
 from service.edge.config import InstrumentSettings
 from service.edge.counters import Count
 from service.edge.messages import (
@@ -63,7 +64,7 @@ class ServedSolver(Protocol):
     def goals(self) -> tuple[Goal, ...]: ...
 
     def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None,
-              goal: Goal = "pose", max_steps: int | None = None) -> SolveResult: ...
+              goal: Goal = "pose", max_steps: int | None = None, prefer: Prefer | None = None) -> SolveResult: ...
 
     def model_for(self, goal: Goal) -> str:
         """The id of the model that solves ``goal``."""
@@ -345,8 +346,11 @@ class RequestHandler:
             requests.append({"id": f"warm-seed-{i}", **pose, "seed": inst.clamp(home + 0.2).tolist()})
             if "position" in self.solver.goals:
                 requests.append({"id": f"warm-position-{i}", "position": pose["position"]})
+                requests.append({"id": f"warm-position-smooth-{i}", "position": pose["position"], "prefer": "smooth"})
             if "position_priority" in self.solver.goals:
                 requests.append({"id": f"warm-priority-{i}", **pose, "priority": "position"})
+            for prefer in PREFERENCES:  # each preference's finish compiled before the first request needs it
+                requests.append({"id": f"warm-{prefer}-{i}", **pose, "prefer": prefer})
         outcomes = []
         for n, request in enumerate(requests):
             payload = json_bytes(request) if n % 2 else pack(request)
@@ -359,12 +363,13 @@ class RequestHandler:
         tol = merged_tolerance(self.solver.tolerance, request.tolerance)
         deadline = request.deadline_us if request.deadline_us is not None else self.settings.deadline_us
         budget = step_budget(deadline, self.solver.step_cost_us(request.goal)) if deadline is not None else None
+        prefer = request.prefer or self.settings.prefer
         t0 = self.clock.perf_ns()
-        r = self.solver.solve(request.target2base, q_start, tolerance=tol, goal=request.goal) if budget is None else \
-            self.solver.solve(request.target2base, q_start, tolerance=tol, goal=request.goal, max_steps=budget)
+        r = self.solver.solve(request.target2base, q_start, tolerance=tol, goal=request.goal, max_steps=budget,
+                              prefer=prefer)
         solve_us = (self.clock.perf_ns() - t0) / 1e3
         start = start_record(request.id, floats(q_start), start_source, tol.position_mm, tol.orientation_deg,
-                             request.allow_approximate, source, received_ns, deadline, budget)
+                             request.allow_approximate, source, received_ns, deadline, budget, prefer)
         steps, alarm = self._steps(request, r)
         # Python floats, one conversion for the whole path
         commands = joint_commands(request.id, r.path.tolist(), steps, self.clock.wall_ns) if steps else ()
@@ -382,6 +387,7 @@ class RequestHandler:
             goal=request.goal, pointing_error_deg=pointing, roll_error_deg=roll,
             limited_by=limited_by(request.goal, r.position_error_mm, r.orientation_error_deg, tol.position_mm,
                                   tol.orientation_deg) if r.status in ("unreachable", "timed_out") else None,
+            prefer=prefer, prefer_applied="prefer_iterations" in r.info,
         )
         return Outcome(
             result, commands, (start,), Count(requests=1, verdict=r.status, commands=len(commands), solve_us=solve_us),

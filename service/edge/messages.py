@@ -67,16 +67,18 @@ def ik_result(
     who: Answerer, *, rid: str | int, status: str, q: list[float], q_start: list[float], start_source: str,
     position_error_mm: float, orientation_error_deg: float | None, steps: int, commanded: bool, solve_time_us: float,
     solver: str, message: str, stamp_ns: int, goal: str = "pose", pointing_error_deg: float | None = None,
-    roll_error_deg: float | None = None, limited_by: str | None = None,
+    roll_error_deg: float | None = None, limited_by: str | None = None, prefer: str = "any",
+    prefer_applied: bool = False,
 ) -> Message:
     """The IKResult of a solved request (``status`` reached, unreachable, timed_out or failed); q's in mm then rad;
     the orientation error split into pointing and roll (:func:`service.core.goals.orientation_parts_deg`), and for
-    an unreachable or timed-out answer the component that limited it."""
+    an unreachable or timed-out answer the component that limited it; the preference served and whether it chose
+    the answer (:mod:`service.core.goals`)."""
     return Message.of({
         "id": rid, "status": status, "q": q, "q_start": q_start, "start_source": start_source,
         "position_error_mm": position_error_mm, "orientation_error_deg": orientation_error_deg,
         "pointing_error_deg": pointing_error_deg, "roll_error_deg": roll_error_deg, "goal": goal,
-        "limited_by": limited_by, "steps": steps,
+        "limited_by": limited_by, "prefer": prefer, "prefer_applied": prefer_applied, "steps": steps,
         "commanded": commanded, "solve_time_us": solve_time_us, "solver": solver, "model": who.model,
         "instrument": who.instrument, "message": message, "stamp_ns": stamp_ns,
     })
@@ -86,7 +88,7 @@ def rejected_result(who: Answerer, rid: str | int | None, message: str, stamp_ns
     """The IKResult ``rejected``: nothing solved, nothing moved; ``message`` says why."""
     return Message.of({
         "id": rid, "status": "rejected", "q": None, "q_start": None, "start_source": None,
-        "position_error_mm": None, "orientation_error_deg": None, "steps": 0, "commanded": False,
+        "position_error_mm": None, "orientation_error_deg": None, "prefer": None, "steps": 0, "commanded": False,
         "solve_time_us": 0.0, "solver": who.solver, "model": who.model, "instrument": who.instrument,
         "message": message, "stamp_ns": stamp_ns,
     })
@@ -95,14 +97,14 @@ def rejected_result(who: Answerer, rid: str | int | None, message: str, stamp_ns
 def start_record(
     rid: str | int, q_start: list[float], start_source: str, position_mm: float, orientation_deg: float,
     allow_approximate: bool, source: str, received_ns: int, deadline_us: float | None = None,
-    max_steps: int | None = None,
+    max_steps: int | None = None, prefer: str = "any",
 ) -> Record:
-    """How a solve began (RecordStart): replay solves the request again from it, with this tolerance (mm, deg)
-    and, when it had a deadline, the step budget it was given (``max_steps``)."""
+    """How a solve began (RecordStart): replay solves the request again from it, with this tolerance (mm, deg),
+    the preference served, and, when it had a deadline, the step budget it was given (``max_steps``)."""
     body: dict[str, Any] = {
         "id": rid, "q_start": q_start, "start_source": start_source,
         "tolerance": {"position_mm": position_mm, "orientation_deg": orientation_deg},
-        "allow_approximate": allow_approximate, "source": source, "received_ns": received_ns,
+        "allow_approximate": allow_approximate, "source": source, "received_ns": received_ns, "prefer": prefer,
     }
     if deadline_us is not None:
         body |= {"deadline_us": deadline_us, "max_steps": max_steps}

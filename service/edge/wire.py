@@ -31,9 +31,10 @@ import msgpack
 import numpy as np
 from jsonschema import Draft202012Validator
 
-from service.core.goals import GOALS, Goal
+from service.core.goals import GOALS, PREFERENCES, Goal
 from service.core.kinematics import Array, FieldError, Instrument, check_finite_array, check_transform
 from service.core.rotations import quaternion_from_matrix, rotation_rows
+from service.core.types import Prefer
 
 ENCODING = "application/msgpack"
 JSON_ENCODING = "application/json"
@@ -269,6 +270,8 @@ class TargetRequest:
     :param goal: what the target asks (:mod:`service.core.goals`): ``pose``, ``position`` (its orientation
         is the identity and unused) or ``position_priority``.
     :param deadline_us: the solve's time budget, µs, or ``None`` (the instrument's).
+    :param prefer: which solution where the goal leaves freedom (:mod:`service.core.goals`), or ``None`` (the
+        instrument's).
     """
 
     id: str | int
@@ -279,6 +282,7 @@ class TargetRequest:
     stamp_ns: int | None
     goal: Goal = "pose"
     deadline_us: float | None = None
+    prefer: Prefer | None = None
 
 
 def request_id_of(message: Any) -> str | int | None:
@@ -306,7 +310,8 @@ def pose_matrix(position: list[float], quat: list[float], norm: float) -> Array:
     return np.array([[*r[0], position[0]], [*r[1], position[1]], [*r[2], position[2]], [0.0, 0.0, 0.0, 1.0]])
 
 
-_COMMON_KEYS = frozenset(("id", "position", "orientation", "allow_approximate", "stamp_ns", "priority", "deadline_us"))
+_COMMON_KEYS = frozenset(("id", "position", "orientation", "allow_approximate", "stamp_ns", "priority", "deadline_us",
+                         "prefer"))
 MAX_DEADLINE_US = float(schema("target_pose")["properties"]["deadline_us"]["maximum"])  # a deadline's bound, µs
 _EXACT = float(2**53)  # integers up to here are floats exactly, as numpy converts them
 
@@ -330,9 +335,9 @@ def _common_floats(values: Any, n: int) -> list[float] | None:
 
 def common_target(message: Any, workspace: Workspace, goals: tuple[str, ...] = GOALS) -> TargetRequest | None:
     """The :class:`TargetRequest` of the common request, a pose by position and quaternion (with at most an id,
-    ``allow_approximate``, ``stamp_ns``, ``priority``, ``deadline_us``) that every check accepts, built without the
-    schema validator or numpy's per-field calls; ``None`` for anything else, which :func:`decode_target` then
-    decodes in full (and refuses, when it must, with the full decoder's message).
+    ``allow_approximate``, ``stamp_ns``, ``priority``, ``deadline_us``, ``prefer``) that every check accepts, built
+    without the schema validator or numpy's per-field calls; ``None`` for anything else, which :func:`decode_target`
+    then decodes in full (and refuses, when it must, with the full decoder's message).
 
     It accepts only what the full decoder accepts, into the same request bit for bit (tests/test_wire.py checks
     both over the refusal catalogue and random requests): the same types as the schema (a number is a float or
@@ -368,6 +373,9 @@ def common_target(message: Any, workspace: Workspace, goals: tuple[str, ...] = G
         if value is None or not 0.0 < value[0] <= MAX_DEADLINE_US:
             return None
         deadline = value[0]
+    prefer = message.get("prefer")
+    if prefer is not None and (type(prefer) is not str or prefer not in PREFERENCES):
+        return None
     norm = quaternion_norm(quat)
     if goal not in goals or not abs(norm - 1.0) <= QUATERNION_NORM_TOL:
         return None
@@ -375,7 +383,8 @@ def common_target(message: Any, workspace: Workspace, goals: tuple[str, ...] = G
     if not (lo[0] <= position[0] <= hi[0] and lo[1] <= position[1] <= hi[1] and lo[2] <= position[2] <= hi[2]):
         return None
     return TargetRequest(id=rid, target2base=pose_matrix(position, quat, norm), seed=None, tolerance=None,
-                         allow_approximate=allow, stamp_ns=stamp, goal=goal, deadline_us=deadline)
+                         allow_approximate=allow, stamp_ns=stamp, goal=goal, deadline_us=deadline,
+                         prefer=prefer)
 
 
 def decode_target(payload: bytes, instrument: Instrument, workspace: Workspace,
@@ -467,6 +476,7 @@ def _target_request(message: dict[str, Any], instrument: Instrument, workspace: 
         id=message["id"], target2base=T, seed=seed, tolerance=tolerance,
         allow_approximate=bool(message.get("allow_approximate", False)), stamp_ns=stamp, goal=goal,
         deadline_us=float(message["deadline_us"]) if "deadline_us" in message else None,
+        prefer=message.get("prefer"),
     )
 
 

@@ -19,12 +19,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from service.core.formulation import Formulation, command_steps
 from service.core.goals import GOALS, Goal
 from service.core.kernels.goals import LEAST_MOTION_ITERATIONS, least_motion, position_goal, position_priority
 from service.core.kernels.kinematics import pose_errors
 from service.core.kernels.layout import chain_array
 from service.core.kernels.polish import polish
 from service.core.kinematics import Array, Instrument
+from service.core.types import Prefer
+from service.solvers.preference import Preferences
 from service.solvers.restarts import restart_starts
 from service.solvers.result import SolveResult, Tolerance, finish
 
@@ -62,6 +65,8 @@ class GaussNewtonSolver:
         self.instrument = instrument or Instrument.default()
         self.config = config or GaussNewtonConfig()
         self.chain = chain_array(self.instrument)
+        # its path is the start and the answer: a preference's move goes on in steps of the shipped formulation's
+        self.preferences = Preferences(self.instrument, command_steps(Formulation(), self.instrument))
 
     @property
     def tolerance(self) -> Tolerance:
@@ -85,13 +90,21 @@ class GaussNewtonSolver:
             yield inst.random_q(rng)
 
     def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None,
-              goal: Goal = "pose") -> SolveResult:
+              goal: Goal = "pose", prefer: Prefer | None = None) -> SolveResult:
         """Solve for ``target2base`` ``(4, 4)`` from ``q_start`` ``(J,)``; ``steps`` counts iterations.
 
         ``goal`` (:mod:`service.core.goals`): ``pose`` (DLS's weighting), ``position`` (the least joint motion,
         joints scaled by their range, that puts the position within the tolerance) or ``position_priority``
-        (that, then the orientation as close as it gets with the position held).
+        (that, then the orientation as close as it gets with the position held). ``prefer``: a reached answer
+        finished as the policy's are (:class:`~service.solvers.preference.Preferences`).
         """
+        r = self._solved(target2base, q_start, tolerance, goal)
+        if prefer is None or prefer == "any":
+            return r
+        return self.preferences.finish(r, target2base, r.path[0], tolerance or self.config.tolerance, prefer)
+
+    def _solved(self, target2base: Array, q_start: Array, tolerance: Tolerance | None, goal: Goal) -> SolveResult:
+        """:meth:`solve` before the preference."""
         c, tol = self.config, tolerance or self.config.tolerance
         target = np.ascontiguousarray(target2base, dtype=np.float64)
         start = self.instrument.clamp(np.asarray(q_start, dtype=np.float64))

@@ -19,9 +19,11 @@ from service.core.kernels.layout import chain_array
 from service.core.kernels.loop import commanded, interpolate_path
 from service.core.kinematics import Array, Instrument
 from service.core.policy_step import norm_k
+from service.core.types import Prefer
 from service.solvers.fused import FusedLoop
 from service.solvers.plain_loop import run_plain
 from service.solvers.polish import BEST_EFFORTS, PolishConfig, Polisher
+from service.solvers.preference import Preferences
 from service.solvers.restarts import restart_starts
 from service.solvers.result import SolveResult, Tolerance, finish
 
@@ -65,6 +67,7 @@ class PolicySolver:
         self._command_bounds = command_steps(formulation, self.instrument)  # what one command may move a joint
         self._bounds = path_bounds(formulation, self.instrument)  # a policy step needs the points between
         self._restart_starts = restart_starts(self.instrument, formulation.restarts)
+        self.preferences = Preferences(self.instrument, self._command_bounds)
         self._step_cost_us: float | None = None  # step_cost_us(), measured once
 
     @classmethod
@@ -140,7 +143,7 @@ class PolicySolver:
         return self.model_id if goal in self.own_goals else self.goal_models[goal].model_id
 
     def solve(self, target2base: Array, q_start: Array, tolerance: Tolerance | None = None,
-              goal: Goal = "pose", max_steps: int | None = None) -> SolveResult:
+              goal: Goal = "pose", max_steps: int | None = None, prefer: Prefer | None = None) -> SolveResult:
         """Solve ``goal`` (:mod:`service.core.goals`) for ``target2base`` ``(4, 4)`` from ``q_start`` ``(J,)``.
 
         A pose: the loop, then the polish (of a best effort by default). A position: the position model's loop
@@ -152,13 +155,25 @@ class PolicySolver:
         loop and its restarts together; an answer not reached when they run out is ``timed_out``, the best
         configuration so far, and is neither restarted nor finished.
 
+        ``prefer`` (:mod:`service.core.goals`; ``None`` or ``any``: none) finishes a reached answer whose goal leaves
+        freedom at the preferred configuration (:class:`~service.solvers.preference.Preferences`); a position goal's
+        least-motion finish is ``nearest`` already.
+
         :raises ValueError: for a goal neither its model nor one beside it solves (the decoder refuses those first).
         """
         if goal not in self.own_goals:
             if goal not in self.goal_models:
                 raise ValueError(f"goal {goal!r}: model {self.model_id} solves {', '.join(self.goals)} only")
-            return self.goal_models[goal].solve(target2base, q_start, tolerance, goal, max_steps)
+            return self.goal_models[goal].solve(target2base, q_start, tolerance, goal, max_steps, prefer)
         tolerance = tolerance or self.tolerance
+        result = self._solved(target2base, q_start, tolerance, goal, max_steps)
+        if prefer is None or prefer == "any":
+            return result
+        return self.preferences.finish(result, target2base, result.path[0], tolerance, prefer)
+
+    def _solved(self, target2base: Array, q_start: Array, tolerance: Tolerance, goal: Goal, max_steps: int | None
+                ) -> SolveResult:
+        """:meth:`solve` before the preference: the loop, its restarts, and the goal's finish or the polish."""
         budget = None if max_steps is None else max(1, int(max_steps))  # the steps of all attempts together
         cap = self.formulation.max_steps if budget is None else min(self.formulation.max_steps, budget)
         result = self._loop(target2base, q_start, tolerance, goal, cap)

@@ -327,6 +327,18 @@ def step_cost(solver: Any, target2base: np.ndarray, q_start: np.ndarray, n: int 
             "steps": r.steps, "onnxruntime_path": "C API" if loop.native is not None else "Python binding"}
 
 
+def bench_prefer(instrument: Instrument, model: Path | None, prefers: list[str], n: int, seed: int
+                 ) -> list[dict[str, Any]]:
+    """Each preference of ``prefers`` (``endo-ik bench solvers --prefer``): the policy and the Gauss-Newton peer on
+    ``n`` reachable poses from starts near them, each with the preference and without, their time and their answers
+    against the preference's optimum on every target (:func:`service.tools.prefer_eval.evaluate_prefer`)."""
+    from service.solvers.registry import build_solvers
+    from service.tools.prefer_eval import evaluate_prefer
+
+    solvers = build_solvers("policy,gn", instrument, model)
+    return [evaluate_prefer(solvers, prefer, n, seed, n) for prefer in prefers]  # type: ignore[arg-type]
+
+
 def bench_solvers(n: int = 2000, seed: int = 1, teleop_n: int = 1000, batch_n: int = 1000,
                   passes: int = 3, instrument: Instrument | None = None, model: Path | None = None) -> dict[str, Any]:
     """Every solver on the same seeded targets of the paper's protocol, one process, one request at a time.

@@ -10,7 +10,9 @@ the target's joint vector, the solver's answer) and kept as the lowest that meet
 about a random axis, the start close to the answer (the target's joint vector moved by 0.2 mm / 0.01 rad:
 teleoperation). Per solver: the share with the position within 0.01 mm, the orientation error against
 the **bounded optimum at that position** (the least orientation error with the tip on the target position
-inside the limits, SLSQP from the target's joint vector and the solver's answer).
+inside the limits, SLSQP from the target's joint vector and the solver's answer). Against it: the ratio of the
+medians, and the ratio per target (median, p90), an error within the tolerance (0.01°) counted as the tolerance: on
+a chain that reaches the turned pose, meeting it is the optimum.
 
 A solver that does not serve the goal (a policy whose model lacks it) is listed as such, not solved.
 """
@@ -162,9 +164,13 @@ def evaluate_goal(solvers: list[Any], goal: Goal, n: int, seed: int, reference_n
                 ratios.append((mine, opt))
         if ratios:
             mine_a, opt_a = np.array(ratios).T
+            floor = 1e-9 if goal == "position" else TOLERANCE.orientation_deg  # a met orientation is the optimum
+            per = np.maximum(mine_a, floor) / np.maximum(opt_a, floor)
             entry["reference"] = {"targets": len(ratios), "solver_median": float(np.median(mine_a)),  # its hits
                                   "optimum_median": float(np.median(opt_a)),
-                                  "median_ratio": float(np.median(mine_a) / max(np.median(opt_a), 1e-300))}
+                                  "median_ratio": float(np.median(mine_a) / max(np.median(opt_a), 1e-300)),
+                                  "ratio_per_target_median": float(np.median(per)),
+                                  "ratio_per_target_p90": float(np.percentile(per, 90))}
     return out
 
 
@@ -176,10 +182,11 @@ def goal_table(summary: dict[str, Any]) -> str:
     m = summary["reference_targets"]
     if goal == "position":
         lines += [f"| solver | within 0.01 mm | joint motion median (scaled) | first {m}: solver / optimum median | "
-                  "ratio | time µs p50 / p99 |", "|---|---|---|---|---|---|"]
+                  "ratio of medians | per target median / p90 | time µs p50 / p99 |", "|---|---|---|---|---|---|---|"]
     else:
         lines += [f"| solver | position within 0.01 mm | orientation error ° median / p95 | first {m}: solver / "
-                  "optimum median at that position | ratio | time µs p50 / p99 |", "|---|---|---|---|---|---|"]
+                  "optimum median at that position | ratio of medians | per target median / p90 | "
+                  "time µs p50 / p99 |", "|---|---|---|---|---|---|---|"]
     notes = []
     for name, e in summary["solvers"].items():
         if e.get("policy_alone"):
@@ -189,10 +196,11 @@ def goal_table(summary: dict[str, Any]) -> str:
             notes.append(f"{name}: the policy's own answer, before its finish: "
                          f"{100 * a['position_within_0.01mm']:.2f} % within 0.01 mm, {figure}.")
         if not e["served"]:
-            lines.append(f"| {name} | not served: it solves {', '.join(e['goals'])} goals only | | | | |")
+            lines.append(f"| {name} | not served: it solves {', '.join(e['goals'])} goals only | | | | | |")
             continue
         ref = e.get("reference", {})
-        ratio = f"{ref['median_ratio']:.3f}" if ref else "–"
+        ratio = f"{ref['median_ratio']:.3f} | {ref['ratio_per_target_median']:.3f} / " \
+            f"{ref['ratio_per_target_p90']:.3f}" if ref else "– | –"
         opt = f"{ref['solver_median']:.4g} / {ref['optimum_median']:.4g}" if ref else "–"
         times = f"{e['time_us_p50']:.0f} / {e['time_us_p99']:.0f}"
         if goal == "position":

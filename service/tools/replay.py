@@ -203,7 +203,8 @@ def replay_request(req: Request, solver: PolicySolver, workspace: Workspace, tol
     q_start = np.array(req.start["q_start"], dtype=np.float64)
     t = req.start["tolerance"]
     r = solver.solve(request.target2base, q_start, tolerance=Tolerance(t["position_mm"], t["orientation_deg"]),
-                     goal=request.goal, max_steps=req.start.get("max_steps"))  # a deadline's cut, as recorded
+                     goal=request.goal, max_steps=req.start.get("max_steps"),  # a deadline's cut, as recorded
+                     prefer=req.start.get("prefer", "any"))  # a recording from before preferences: none
     old_q = np.array(old["q"], dtype=np.float64)
     dq = float(np.max(np.abs(r.q - old_q)))
     dpos = abs(r.position_error_mm - _num(old["position_error_mm"]))
@@ -268,6 +269,8 @@ def check_request(req: Request, instrument: Instrument, workspace: Workspace,
         if max(abs(a - b) for a, b in zip(parts, said, strict=True)) > 1e-9:
             problems.append(f"reported pointing and roll {said[0]:.6g}°, {said[1]:.6g}° but q gives "
                             f"{parts[0]:.6g}°, {parts[1]:.6g}°")
+    if req.start is not None and res.get("prefer", "any") != req.start.get("prefer", "any"):
+        problems.append(f"the result says prefer {res.get('prefer')!r}, the start record {req.start.get('prefer')!r}")
     if res.get("goal", "pose") != request.goal:
         problems.append(f"the result says goal {res.get('goal')!r}, the request asks {request.goal!r}")
     if res["status"] == "reached" and req.start is not None:

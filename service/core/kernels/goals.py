@@ -190,3 +190,139 @@ def _prioritized(q: Array, target: Array, chain: Array, damping: float, max_iter
         q[:] = trial
         excess, cost = new_excess, new_cost
     return done
+
+
+PREFER_ITERATIONS = 40  # the preference's cap: each iteration a null-space step and its return to the goal
+_CORRECTIONS = 4  # Gauss-Newton steps that bring a trial back within the held tolerance
+
+
+@njit(cache=True, fastmath=False)
+def _goal_ratio(e: Array, rows: int, stop_mm: float, stop_rad: float) -> float:
+    """How far the goal's residual is, in tolerances: the position's (``rows`` 3), or the larger of the position's
+    and the orientation's (``rows`` 6, a pose)."""
+    ratio = math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2) / stop_mm
+    if rows == 6:
+        ratio = max(ratio, math.sqrt(e[3] ** 2 + e[4] ** 2 + e[5] ** 2) / stop_rad)
+    return ratio
+
+
+@njit(cache=True, fastmath=False)
+def _goal_rows(J: Array, e: Array, rows: int, scale: Array, stop_mm: float, stop_rad: float,
+               A: Array, r: Array) -> None:
+    """The goal's Jacobian in range-scaled joints into ``A`` (rows, J) and its residual into ``r``, the orientation's
+    rows weighed by ``stop_mm / stop_rad`` (a tolerance of each the same size)."""
+    for i in range(rows):
+        w = 1.0 if i < 3 else stop_mm / stop_rad
+        r[i] = e[i] * w
+        for j in range(scale.shape[0]):
+            A[i, j] = J[i, j] * scale[j] * w
+
+
+@njit(cache=True, fastmath=False)
+def _preference_cost(q: Array, q_ref: Array, weights: Array, soft: Array) -> float:
+    """``Σ (wⱼ·(qⱼ − refⱼ))²`` and the margin's ``Σ (sⱼ·eⱼ)²``: the cost :func:`prefer` lowers (``soft`` (3, J):
+    each joint's soft bounds and weight; ``eⱼ`` how far ``qⱼ`` is past them)."""
+    total = 0.0
+    for j in range(q.shape[0]):
+        total += (weights[j] * (q[j] - q_ref[j])) ** 2
+        past = max(soft[0, j] - q[j], 0.0) + max(q[j] - soft[1, j], 0.0)
+        total += (soft[2, j] * past) ** 2
+    return total
+
+
+@njit(cache=True, fastmath=False)
+def _cost_rows(q: Array, q_ref: Array, weights: Array, soft: Array, scale: Array, A2: Array, r2: Array) -> None:
+    """The cost's Gauss-Newton rows at ``q`` in range-scaled joints, one per joint: its preference's term and, past a
+    soft bound, the margin's, merged into one quadratic (weight ``√(w² + s²)``, their weighted reference)."""
+    for j in range(q.shape[0]):
+        w, ref = weights[j], q_ref[j]
+        bound = soft[0, j] if q[j] < soft[0, j] else soft[1, j] if q[j] > soft[1, j] else math.nan
+        if not math.isnan(bound):
+            s2 = soft[2, j] ** 2
+            ref = (w * w * ref + s2 * bound) / (w * w + s2)
+            w = math.sqrt(w * w + s2)
+        A2[j, j] = w * scale[j]
+        r2[j] = w * (ref - q[j])
+
+
+@njit(cache=True, fastmath=False)
+def _returned(trial: Array, target: Array, chain: Array, rows: int, scale: Array, stop_mm: float, stop_rad: float,
+              hold: float, damping: float, e: Array, tip: Array, frames: Array) -> bool:
+    """Bring ``trial`` back within ``hold`` tolerances of the goal, in place (a few damped Gauss-Newton steps, the
+    least scaled motion each, clamped to the limits); whether it got there."""
+    dof = trial.shape[0]
+    A = np.empty((rows, dof))
+    r = np.empty(rows)
+    pose_errors_into(trial, target, chain, e, tip, frames)
+    for _ in range(_CORRECTIONS):
+        if _goal_ratio(e, rows, stop_mm, stop_rad) <= hold:
+            return True
+        J = jacobian(trial, tip, frames, chain)
+        _goal_rows(J, e, rows, scale, stop_mm, stop_rad, A, r)
+        dq = _damped_pinv(A, damping) @ r
+        for j in range(dof):
+            trial[j] = min(max(trial[j] + dq[j] * scale[j], chain[C_LOWER, j]), chain[C_UPPER, j])
+        pose_errors_into(trial, target, chain, e, tip, frames)
+    return _goal_ratio(e, rows, stop_mm, stop_rad) <= hold
+
+
+@njit(cache=True, fastmath=False)
+def prefer(q: Array, q_ref: Array, weights: Array, soft: Array, target: Array, chain: Array, rows: int,
+           damping: float, max_iterations: int, stop_mm: float, stop_rad: float) -> int:
+    """Move a reached ``q`` (J,) in place to the configuration the preference asks for among those that meet the
+    goal: the least ``Σ (wⱼ·(qⱼ − refⱼ))²`` (:func:`_preference_cost`; nearest: ``ref`` the start, ``w`` one over
+    each joint's range; smooth: ``ref`` straight, ``w`` one per bend), plus the limit margin's ``Σ (sⱼ·eⱼ)²``
+    (``soft`` (3, J): rows of lower and upper soft bounds and weights, ``eⱼ`` how far past them;
+    :func:`service.core.goals.limit_margin`), with the goal held (``rows`` 3: the position within ``stop_mm``; 6:
+    the pose, the orientation within ``stop_rad`` too), the joints inside their limits.
+
+    Each iteration steps in the null space of the goal's Jacobian (the Gauss-Newton step of the cost there, a joint
+    at a limit that it would push out held), returns the trial to within half the tolerance (or as close as ``q``
+    began, when that is farther) with a few Gauss-Newton steps of the goal, and keeps it when the cost is lower,
+    halving the step otherwise; it stops when no step lowers the cost by a part in 10⁹, or after
+    ``max_iterations``. Returns the iterations kept (0: ``q`` unchanged)."""
+    dof = q.shape[0]
+    e, tip, frames, trial, scale = _work(q, chain)
+    pose_errors_into(q, target, chain, e, tip, frames)
+    hold = max(0.5, _goal_ratio(e, rows, stop_mm, stop_rad))
+    cost = _preference_cost(q, q_ref, weights, soft)
+    A = np.empty((rows, dof))
+    r = np.empty(rows)
+    A2 = np.zeros((dof, dof))
+    r2 = np.empty(dof)
+    done = 0
+    for _ in range(max_iterations):
+        if cost == 0.0:
+            break
+        pose_errors_into(q, target, chain, e, tip, frames)
+        J = jacobian(q, tip, frames, chain)
+        _goal_rows(J, e, rows, scale, stop_mm, stop_rad, A, r)
+        _cost_rows(q, q_ref, weights, soft, scale, A2, r2)
+        dq = np.zeros(dof)
+        for _pass in range(2):  # the second pass holds the joints the first would push past a limit
+            P = _damped_pinv(A, 1e-4)
+            N = np.eye(dof) - P @ A
+            dq = N @ (_damped_pinv(A2 @ N, damping) @ r2)
+            if _pass == 0:
+                _held(q, chain, dq, A)
+                _held(q, chain, dq, A2)
+        step = 1.0
+        kept = False
+        new_cost = cost
+        for _try in range(10):
+            for j in range(dof):
+                trial[j] = min(max(q[j] + step * dq[j] * scale[j], chain[C_LOWER, j]), chain[C_UPPER, j])
+            if _returned(trial, target, chain, rows, scale, stop_mm, stop_rad, hold, damping, e, tip, frames):
+                new_cost = _preference_cost(trial, q_ref, weights, soft)
+                if new_cost < cost:
+                    kept = True
+                    break
+            step *= 0.5
+        if not kept:
+            break
+        q[:] = trial
+        done += 1
+        if cost - new_cost <= 1e-6 * cost:
+            break
+        cost = new_cost
+    return done

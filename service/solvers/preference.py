@@ -1,0 +1,71 @@
+"""Which solution a solve answers where its goal leaves the instrument freedom (:mod:`service.core.goals`:
+``nearest``, ``smooth``, ``any``): a reached answer moved, with the goal held within the request's tolerance and
+every joint inside its limits, to the least of the preference's cost (the null-space finish,
+:func:`service.core.kernels.goals.prefer`). Every solver that serves a preference finishes with it (the policy, the
+Gauss-Newton peer), so that the two are compared on the same answers."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from service.core.goals import GOAL_ROWS, freedom, limit_margin, preference_terms
+from service.core.kernels.goals import PREFER_ITERATIONS
+from service.core.kernels.goals import prefer as prefer_kernel
+from service.core.kernels.layout import chain_array
+from service.core.kernels.loop import interpolate_path
+from service.core.kinematics import Instrument
+from service.core.structure import bending_joints
+from service.core.types import Array, Prefer
+from service.solvers.result import SolveResult, Tolerance, finish, pose_errors
+
+PREFER_DAMPING = 1e-3  # λ of the null-space step's damped inverse (range-scaled joints)
+
+
+class Preferences:
+    """A solver's finish by a preference on ``instrument``: its chain for the kernel, which joints bend (the
+    smooth cost's weights), and ``bounds``, the largest move per joint between two commanded points (the path goes
+    on from the solve's answer in such steps)."""
+
+    def __init__(self, instrument: Instrument, bounds: Array) -> None:
+        self.instrument, self.bounds = instrument, np.asarray(bounds, dtype=np.float64)
+        self.chain = chain_array(instrument)
+        self.bends = bending_joints(instrument)
+
+    def applies(self, r: SolveResult, prefer: Prefer | None, tolerance: Tolerance) -> bool:
+        """Whether the preference chooses among ``r``'s solutions: it names a cost, ``r`` is reached and its goal
+        leaves freedom (:func:`~service.core.goals.freedom`; position priority only where its orientation is
+        within the tolerance too: the pose met, else it is as close as the instrument allows and nothing is left)."""
+        if prefer in (None, "any") or r.status != "reached" or freedom(r.goal, self.instrument.dof) == 0:
+            return False
+        return r.goal != "position_priority" or r.orientation_error_deg <= tolerance.orientation_deg
+
+    def finish(self, r: SolveResult, target2base: Array, q_start: Array, tolerance: Tolerance,
+               prefer: Prefer | None) -> SolveResult:
+        """``r`` moved to the preferred configuration (the path gone on to it in bounded steps; ``info`` with
+        ``prefer_iterations``, 0 where the answer was already the least: its presence says the preference was
+        applied), or ``r`` itself where the preference does not apply (:meth:`applies`)."""
+        if not self.applies(r, prefer, tolerance):
+            return r
+        assert prefer is not None and prefer != "any"
+        if r.goal == "position" and prefer == "nearest":  # the position goal's least-motion finish is nearest
+            return replace(r, info={**r.info, "prefer_iterations": 0.0})
+        inst = self.instrument
+        ref, w = preference_terms(prefer, q_start, inst.lower, inst.upper, self.bends)
+        q = np.array(r.q, dtype=np.float64)
+        soft = limit_margin(q_start, inst.lower, inst.upper)
+        n = int(prefer_kernel(q, np.ascontiguousarray(ref), w, soft,
+                              np.ascontiguousarray(target2base, dtype=np.float64),
+                              self.chain, GOAL_ROWS[r.goal], PREFER_DAMPING, PREFER_ITERATIONS, tolerance.position_mm,
+                              math.radians(tolerance.orientation_deg)))
+        if n == 0:
+            return replace(r, info={**r.info, "prefer_iterations": 0.0})
+        segment = interpolate_path(np.stack([r.q, q]), self.bounds)[1:]
+        done = finish(inst, r.solver, np.vstack([r.path, segment]), target2base, tolerance, r.steps,
+                      (r.start_position_error_mm, r.start_orientation_error_deg), pose_errors(inst, q, target2base),
+                      r.goal)
+        if done.status != "reached":  # held within the tolerance by the kernel's twin: never seen, never kept
+            return r
+        return replace(done, info={**r.info, "prefer_iterations": float(n)})
