@@ -9,8 +9,13 @@ preference (``--targets`` reachable poses from starts near them; the optimum by 
 
 Then the stream: a smooth path of the instrument at 1 kHz (:func:`service.tools.stream.smooth_path`, ``--stream-s``
 seconds), each target solved from the last answer with ``nearest`` and without a preference (``any``); per sample,
-the largest range-scaled joint jump between two answers against the path's own largest step there. A
-redundant chain's answers may drift along the self-motion; ``nearest`` is what keeps them from flipping.
+the largest range-scaled joint jump between two answers against the path's own largest step there; also on the
+chains of each ``--stream-also`` seed (the stream alone). A redundant chain's answers drift along the self-motion:
+least motion alone slid one into its limits until it had to jump (0.9 of a range); the limit margin
+(:func:`service.core.goals.limit_margin`) was chosen on the streams of seed 2000's chains and is checked on seed
+2001's, where it does not remove every jump (the results say which).
+
+The results were made with the defaults (about 35 minutes on two cores).
 """
 
 from __future__ import annotations
@@ -90,7 +95,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", type=Path, default=SHARED)
     parser.add_argument("--targets", type=int, default=300)
-    parser.add_argument("--reference", type=int, default=60)
+    parser.add_argument("--reference", type=int, default=40)
     parser.add_argument("--stream-s", type=float, default=10.0)
     parser.add_argument("--seed", type=int, default=2000)
     parser.add_argument("--stream-also", type=int, nargs="*", default=[2001],
