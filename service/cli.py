@@ -71,6 +71,16 @@ def _instrument(given: str | None) -> Instrument:
         raise CommandError(f"--instrument: {err}") from None
 
 
+def _write_report(out: Path, stem: str, table: str, summary: dict) -> list[str]:
+    """``out/STEM.md`` (the table) and ``out/STEM.json`` (the summary), ``out`` made if missing; their paths."""
+    import json
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{stem}.md").write_text(table)
+    (out / f"{stem}.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return [str(out / f"{stem}.md"), str(out / f"{stem}.json")]
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from service.tools.evaluate import evaluate, markdown_table
 
@@ -80,31 +90,21 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as err:
         raise CommandError(str(err)) from None
     if args.prefer is not None:
-        import json
-
         from service.tools.prefer_eval import evaluate_prefer, prefer_table
 
         summary = evaluate_prefer(solvers, args.prefer, args.targets, args.seed, args.reference)
         print(prefer_table(summary), end="")
         if args.out is not None:
-            args.out.mkdir(parents=True, exist_ok=True)
-            stem = args.out / f"eval_prefer_{args.prefer}"
-            stem.with_suffix(".md").write_text(prefer_table(summary))
-            stem.with_suffix(".json").write_text(json.dumps(summary, indent=2) + "\n")
-            print(f"wrote {stem.with_suffix('.md')}, {stem.with_suffix('.json')}")
+            print("wrote " + ", ".join(_write_report(args.out, f"eval_prefer_{args.prefer}", prefer_table(summary),
+                                                     summary)))
         return 0
     if args.goal != "pose":
-        import json
-
         from service.tools.goals_eval import evaluate_goal, goal_table
 
         summary = evaluate_goal(solvers, args.goal, args.targets, args.seed)
         print(goal_table(summary), end="")
         if args.out is not None:
-            args.out.mkdir(parents=True, exist_ok=True)
-            (args.out / f"eval_{args.goal}.md").write_text(goal_table(summary))
-            (args.out / f"eval_{args.goal}.json").write_text(json.dumps(summary, indent=2) + "\n")
-            print(f"wrote {args.out / f'eval_{args.goal}.md'}, {args.out / f'eval_{args.goal}.json'}")
+            print("wrote " + ", ".join(_write_report(args.out, f"eval_{args.goal}", goal_table(summary), summary)))
         return 0
     summary = evaluate(solvers, args.targets, args.seed, args.out, progress=not args.no_progress)
     print(markdown_table(summary))
@@ -479,9 +479,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                                         args.seed):
                 print(prefer_table(summary))
                 if args.out is not None:
-                    stem = args.out / f"bench_prefer_{summary['prefer']}"
-                    stem.with_suffix(".md").write_text(prefer_table(summary))
-                    stem.with_suffix(".json").write_text(json.dumps(summary, indent=2) + "\n")
+                    _write_report(args.out, f"bench_prefer_{summary['prefer']}", prefer_table(summary), summary)
     if args.what in ("service", "all"):
         from service.edge.zenoh_config import init_log
 

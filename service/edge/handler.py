@@ -16,7 +16,7 @@ from typing import Protocol
 
 import numpy as np
 
-from service.core.goals import PREFERENCES, Goal, limited_by
+from service.core.goals import Goal, freedom, limited_by
 from service.core.kernels.kinematics import orientation_parts_deg, rows_within_limits
 from service.core.kernels.layout import chain_array
 from service.core.kinematics import Array, Instrument
@@ -349,8 +349,8 @@ class RequestHandler:
                 requests.append({"id": f"warm-position-smooth-{i}", "position": pose["position"], "prefer": "smooth"})
             if "position_priority" in self.solver.goals:
                 requests.append({"id": f"warm-priority-{i}", **pose, "priority": "position"})
-            for prefer in PREFERENCES:  # each preference's finish compiled before the first request needs it
-                requests.append({"id": f"warm-{prefer}-{i}", **pose, "prefer": prefer})
+            if freedom("pose", inst.dof):  # the preferences' finish (one kernel for both) compiled, where it runs
+                requests.append({"id": f"warm-smooth-{i}", **pose, "prefer": "smooth"})
         outcomes = []
         for n, request in enumerate(requests):
             payload = json_bytes(request) if n % 2 else pack(request)

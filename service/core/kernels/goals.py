@@ -248,21 +248,17 @@ def _cost_rows(q: Array, q_ref: Array, weights: Array, soft: Array, scale: Array
 @njit(cache=True, fastmath=False)
 def _returned(trial: Array, target: Array, chain: Array, rows: int, scale: Array, stop_mm: float, stop_rad: float,
               hold: float, damping: float, e: Array, tip: Array, frames: Array) -> bool:
-    """Bring ``trial`` back within ``hold`` tolerances of the goal, in place (a few damped Gauss-Newton steps, the
-    least scaled motion each, clamped to the limits); whether it got there."""
+    """Bring ``trial``, its pose error already in ``e``, back within ``hold`` tolerances of the goal, in place (a
+    few damped Gauss-Newton steps, the least scaled motion each, clamped to the limits); whether it got there."""
     dof = trial.shape[0]
     A = np.empty((rows, dof))
     r = np.empty(rows)
-    pose_errors_into(trial, target, chain, e, tip, frames)
     for _ in range(_CORRECTIONS):
         if _goal_ratio(e, rows, stop_mm, stop_rad) <= hold:
             return True
         J = jacobian(trial, tip, frames, chain)
         _goal_rows(J, e, rows, scale, stop_mm, stop_rad, A, r)
-        dq = _damped_pinv(A, damping) @ r
-        for j in range(dof):
-            trial[j] = min(max(trial[j] + dq[j] * scale[j], chain[C_LOWER, j]), chain[C_UPPER, j])
-        pose_errors_into(trial, target, chain, e, tip, frames)
+        _measure_trial(trial, _damped_pinv(A, damping) @ r, 1.0, scale, trial, target, chain, e, tip, frames)
     return _goal_ratio(e, rows, stop_mm, stop_rad) <= hold
 
 
@@ -310,8 +306,7 @@ def prefer(q: Array, q_ref: Array, weights: Array, soft: Array, target: Array, c
         kept = False
         new_cost = cost
         for _try in range(10):
-            for j in range(dof):
-                trial[j] = min(max(q[j] + step * dq[j] * scale[j], chain[C_LOWER, j]), chain[C_UPPER, j])
+            _measure_trial(q, dq, step, scale, trial, target, chain, e, tip, frames)
             if _returned(trial, target, chain, rows, scale, stop_mm, stop_rad, hold, damping, e, tip, frames):
                 new_cost = _preference_cost(trial, q_ref, weights, soft)
                 if new_cost < cost:
