@@ -532,7 +532,8 @@ def test_each_event_counts_once_for_the_totals_and_the_window(handler):
     status = msgpack.unpackb(status_reply("left", "m", tally.as_dict()))
     assert status == {"instrument": "left", "model": "m", "requests": 3, "reached": 1, "unreachable": 1,
                       "timed_out": 0, "failed": 0, "rejected": 1, "dropped": 2, "commands": tally.totals.commands,
-                      "solve_us_p50": 250.0, "solve_us_p99": 250.0}
+                      "solve_us_p50": 250.0, "solve_us_p99": 250.0, "busy_us_p50": 0.0, "busy_us_p99": 0.0,
+                      "busy_us_max": 0.0}
 
 
 def test_the_totals_keep_the_newest_solve_times_only():

@@ -248,7 +248,8 @@ def test_the_readmes_commands_run_as_printed(tmp_path):
 
 
 FIRST_CLIENT = next(c for c in EXPECTED if c.startswith("endo-ik client --position"))
-VOLATILE = ("id", "stamp_ns", "solve_time_us", "solve_us_p50", "solve_us_p99")  # differ from run to run
+VOLATILE = ("id", "stamp_ns", "solve_time_us", "solve_us_p50", "solve_us_p99", "busy_us_p50", "busy_us_p99",
+            "busy_us_max")  # differ from run to run
 
 
 def first_solve_sample(stdout: str) -> str:

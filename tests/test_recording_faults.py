@@ -121,6 +121,7 @@ def test_a_write_error_is_reported_held_within_its_bound_and_recovered_in_a_file
     assert state.file is None and state.failures == 1
     for s in range(80, 1000):  # ~900 KB: far past the bound
         write_request(rec, s)
+    rec.drain()  # what was handed over, written (here: held or dropped): the state then counts every record
     state = rec.state
     assert state.bytes_pending <= 64 * 1024 and state.records_pending > 0 and state.records_lost > 0
     assert state.records_lost + state.records_pending == 950 * 4  # every record since the last flush: one or other
@@ -170,6 +171,39 @@ def test_permission_lost_at_rotation_and_an_io_error_at_fsync_are_the_same_failu
     wait_until(lambda: rec.state.ok, 2.0, "recovery from the I/O error")
     rec.close()
     assert metadata(rec.files[-1])["endo_ik.gap"]["cause"].startswith("I/O error")
+
+
+def test_a_request_is_handed_over_while_the_writer_waits_on_the_disk(tmp_path, monkeypatch):
+    """The target worker never waits on the recording's I/O: while a flush sits in fsync (held here until the test
+    lets it go), a request's records are handed over at once; once the disk answers, both requests are in the file,
+    whole and in order."""
+    from service.edge import recorder as recorder_module
+
+    rec = Recorder(RecorderConfig(tmp_path, flush_seconds=60.0), {}).start()
+    in_fsync, disk_answers = threading.Event(), threading.Event()
+    real_fsync = os.fsync
+
+    def slow_fsync(fd):
+        in_fsync.set()
+        disk_answers.wait(10.0)
+        real_fsync(fd)
+
+    monkeypatch.setattr(recorder_module.os, "fsync", slow_fsync)
+    write_request(rec, 1)
+    flushing = threading.Thread(target=rec.flush)
+    flushing.start()
+    assert in_fsync.wait(5.0)
+    handed = threading.Event()
+    worker = threading.Thread(target=lambda: (write_request(rec, 2), handed.set()))
+    worker.start()
+    handed_while_in_fsync = handed.wait(5.0)
+    disk_answers.set()
+    flushing.join()
+    worker.join()
+    rec.close()
+    assert handed_while_in_fsync
+    whole = ["request", "start", "joints", "result"]
+    assert groups(rec.files) == {1: whole, 2: whole}
 
 
 def test_close_while_failing_neither_raises_nor_hangs(tmp_path):

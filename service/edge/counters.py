@@ -12,7 +12,7 @@ import numpy as np
 KEEP_SOLVE_TIMES = 10_000  # the totals keep about this many solve times (for p50/p99), the newest
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Count:
     """What one event adds to the counters: requests served, a verdict (``reached``, ``unreachable``,
     ``timed_out``, ``failed``), inputs rejected, targets dropped, joint commands sent, and a solve time (µs)."""
@@ -38,6 +38,7 @@ class Counters:
     dropped: int = 0
     commands: int = 0
     solve_us: list[float] = field(default_factory=list)
+    busy_us: list[float] = field(default_factory=list)  # a worker's time per request it served, µs (Tally.busy)
 
     def add(self, count: Count, keep_solves: int | None = None) -> None:
         """Add one event; with ``keep_solves``, the oldest half of the solve times goes once there are more."""
@@ -56,11 +57,14 @@ class Counters:
 
     def as_dict(self) -> dict[str, Any]:
         times = np.array(self.solve_us) if self.solve_us else np.zeros(1)
+        busy = np.array(self.busy_us) if self.busy_us else np.zeros(1)
         return {
             "requests": self.requests, "reached": self.reached, "unreachable": self.unreachable,
             "timed_out": self.timed_out, "failed": self.failed,
             "rejected": self.rejected, "dropped": self.dropped, "commands": self.commands,
             "solve_us_p50": float(np.percentile(times, 50)), "solve_us_p99": float(np.percentile(times, 99)),
+            "busy_us_p50": float(np.percentile(busy, 50)), "busy_us_p99": float(np.percentile(busy, 99)),
+            "busy_us_max": float(busy.max()),
         }
 
 
@@ -76,6 +80,15 @@ class Tally:
         with self._lock:
             self.totals.add(count, keep_solves=KEEP_SOLVE_TIMES)
             self._window.add(count)
+
+    def busy(self, us: float) -> None:
+        """A worker's time for one request it served, µs: from taking it (from Zenoh's channel, or the query queue)
+        to its answer sent and its records handed to the recorder (the newest :data:`KEEP_SOLVE_TIMES` kept)."""
+        with self._lock:
+            kept = self.totals.busy_us
+            kept.append(us)
+            if len(kept) > KEEP_SOLVE_TIMES:
+                del kept[: KEEP_SOLVE_TIMES // 2]
 
     def as_dict(self) -> dict[str, Any]:
         with self._lock:

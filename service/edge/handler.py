@@ -84,7 +84,7 @@ class Clock:
     perf_ns: Callable[[], int] = time.perf_counter_ns
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class InstrumentState:
     """What the next solve may start from. :param last_commanded: ``(J,)`` the last q commanded (at start: home),
     mm then rad. :param measured: ``(J,)`` the latest joint state the robot reported, or ``None``.
@@ -110,7 +110,7 @@ class InstrumentState:
 Sent = tuple[int, Array, int]  # a joint command sent: path index, q (J,), stamp_ns
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Outcome:
     """Everything one request leads to, in the order the node acts on it.
 

@@ -267,6 +267,7 @@ class InstrumentNode:
                 log.exception("%s: target handling failed", self.name)
 
     def _take_targets(self, channel: Any, first: zenoh.Sample) -> None:
+        taken_ns = time.perf_counter_ns()
         waiting = [first]
         try:
             while (more := channel.try_recv()) is not None:
@@ -289,6 +290,7 @@ class InstrumentNode:
         if len(items) == 1:  # the common case in a stream the worker keeps up with: nothing to conflate
             with self._busy:
                 self._serve(items[0])
+            self._busy_for(taken_ns)
             return
         by_sequence = {item.sequence: item for item in items}
         batch = conflate(list(by_sequence), self._tally.dropped())  # only this worker drops: no race on the total
@@ -298,6 +300,12 @@ class InstrumentNode:
         for sequence, record in batch.dropped:
             self._record_request(by_sequence[sequence])
             self.recorder.write(self.name, record.kind, record.data, sequence)
+        self._busy_for(taken_ns)
+
+    def _busy_for(self, taken_ns: int) -> None:
+        """The time since a worker took a request (``perf_counter_ns``), counted (``…/status``: ``busy_us_*``)."""
+        self._tally.busy((time.perf_counter_ns() - taken_ns) / 1e3)
+        self._status_version += 1
 
     def _run_queries(self) -> None:
         while True:
@@ -307,8 +315,10 @@ class InstrumentNode:
                 if self._stop:
                     return
                 item = self._queries[0]
+            taken_ns = time.perf_counter_ns()
             with self._busy:
                 self._serve(item)
+            self._busy_for(taken_ns)
             with self._cv:
                 self._queries.popleft()
                 self._cv.notify_all()

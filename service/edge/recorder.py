@@ -21,8 +21,12 @@ topic                               schema                       what
 A metadata record ``endo_ik`` opens each file: service version, model id and hash, instrument
 description and hash, formulation, configuration (JSON strings).
 
-Files are ``endo-ik_<UTC start>_<n>.mcap`` and rotate past ``max_bytes`` or ``max_seconds``. Every
-``flush_seconds`` the open chunk is closed and written, so a crash loses at most about that much;
+Files are ``endo-ik_<UTC start>_<n>.mcap`` and rotate past ``max_bytes`` or ``max_seconds``. The records are
+written by the recorder's own thread: a request's records are handed over (appended to a queue, no lock, no I/O)
+by whoever makes them, and the writer takes what was handed over every :data:`HANDOFF_SECONDS` (the records of a
+few requests at once: the writer's code stays in the cache for all of them), so the target worker never waits on
+a chunk's compression, a flush or an fsync. Every ``flush_seconds`` the open chunk is closed and written, so a crash
+loses at most about that much (plus one hand-off period);
 :func:`~service.edge.mcap_files.repair` rewrites such an unfinished file as a complete one on the next start
 (reading, copying and repairing MCAP files are :mod:`service.edge.mcap_files`', which replay and the Foxglove export
 read through without this writer).
@@ -41,6 +45,7 @@ import os
 import shutil
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -75,6 +80,8 @@ _MSGPACK, _JSON = "m", "j"
 MIN_FREE_BYTES = 64 * 1024  # below this, a recovery is not tried (a file made now would fail at once)
 SUMMARY_SECONDS = 30.0  # while recording fails, the log says so once, then this often
 RETENTION_SECONDS = 60.0  # the age bound is applied this often (and the size bound after each rotation)
+HANDOFF_SECONDS = 0.005  # the writer takes the records handed over this often (5 requests' at 1 kHz)
+MAX_HANDED = 4096  # requests handed over and not yet written past which the one handing over writes them itself
 
 # One record as written (held_records.Entry): (channel spec, data, log time ns, sequence). The spec is
 # (_MSGPACK, instrument, kind, source, message encoding) or (_JSON, topic, schema name, schema body).
@@ -101,6 +108,7 @@ class Recorder:
         self.config, self.metadata = config, metadata
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        self._wake = threading.Event()  # set by a hand-over the writer has not seen yet (and to stop)
         self._closed = False
         self._file: BinaryIO | None = None
         self._writer: Writer | None = None
@@ -112,6 +120,7 @@ class Recorder:
         self._count = 0
         self._file_messages = 0  # records in the open file (lost if the file is removed)
         self._unflushed: list[_Entry] = []  # added since the last fsync: held again if the file fails
+        self._handed: deque[Sequence[_Entry]] = deque()  # requests' records handed over, not yet written (in order)
         self._held = HeldRecords(config.pending_bytes)  # while failing: for the next file
         self._failed_file: str | None = None  # the file abandoned at the failure
         self._lost_before = 0  # records lost before the current failure
@@ -127,7 +136,7 @@ class Recorder:
                 repair(unfinished)
             except LiveRecording:  # another service on this folder is writing it: it is not ours to touch
                 log.info("%s is being written by another process: left to it", unfinished)
-        self._flusher = threading.Thread(target=self._flush_loop, name="mcap-flush", daemon=True)
+        self._flusher = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
 
     @property
     def state(self) -> RecordingState:
@@ -291,40 +300,64 @@ class Recorder:
     def write_request(self, instrument: str, records: Sequence[tuple[str, bytes, int, str | None, int | None, str]]
                       ) -> None:
         """Record one request's records at once, in order: each ``(kind, data, sequence, source, log_time_ns,
-        message_encoding)`` as :meth:`write` takes them (one lock and one rotation check for them all)."""
+        message_encoding)`` as :meth:`write` takes them. Handed over to the writer (:meth:`_hand_over`); the log
+        time of a record without one is now."""
         now = time.time_ns()
-        self._put_many([((_MSGPACK, instrument, kind, source or "", encoding), data,
+        self._hand_over([((_MSGPACK, instrument, kind, source or "", encoding), data,
                           now if log_time is None else log_time, sequence)
-                        for kind, data, sequence, source, log_time, encoding in records])
+                         for kind, data, sequence, source, log_time, encoding in records])
 
     def _put(self, entry: _Entry) -> None:
-        self._put_many((entry,))
+        self._hand_over((entry,))
+
+    def _hand_over(self, entries: Sequence[_Entry]) -> None:
+        """Queue one request's records for the writer (a deque's append: no lock, no I/O, in the order handed
+        over); past :data:`MAX_HANDED` requests waiting (the writer is behind) the caller writes them itself."""
+        if self._closed:
+            return  # the service is stopping
+        self._handed.append(entries)
+        if not self._wake.is_set():
+            self._wake.set()
+        if len(self._handed) > MAX_HANDED:
+            self.drain()
+
+    def drain(self) -> None:
+        """Write every record handed over so far (the writer does every :data:`HANDOFF_SECONDS`; :meth:`flush`
+        and :meth:`close` do first). Its effect on :attr:`state` is seen when this returns."""
+        with self._lock:
+            self._drain()
+
+    def _drain(self) -> None:
+        """:meth:`drain` with the lock held."""
+        handed = self._handed
+        while handed:
+            self._put_many(handed.popleft())
 
     def _put_many(self, entries: Sequence[_Entry]) -> None:
-        with self._lock:
-            if self._closed:
-                return  # the service is stopping
-            if not self._state.ok:
-                for entry in entries:
-                    self._hold(entry)
-                return
-            assert self._file is not None
-            added = 0
-            try:
-                for entry in entries:
-                    self._add(entry)
-                    self._unflushed.append(entry)
-                    added += 1
-                too_big = self._file.tell() > self.config.max_bytes
-                too_old = time.monotonic() - self._opened_at > self.config.max_seconds
-                if too_big or too_old:
-                    self._close()
-                    self._retention_due = True
-                    self._open()
-            except OSError as err:
-                self._fail(err)
-                for entry in entries[added:]:
-                    self._hold(entry)
+        """Write one request's records (the lock held): into the open file, or held while the recording fails."""
+        if self._closed:
+            return  # the service is stopping
+        if not self._state.ok:
+            for entry in entries:
+                self._hold(entry)
+            return
+        assert self._file is not None
+        added = 0
+        try:
+            for entry in entries:
+                self._add(entry)
+                self._unflushed.append(entry)
+                added += 1
+            too_big = self._file.tell() > self.config.max_bytes
+            too_old = time.monotonic() - self._opened_at > self.config.max_seconds
+            if too_big or too_old:
+                self._close()
+                self._retention_due = True
+                self._open()
+        except OSError as err:
+            self._fail(err)
+            for entry in entries[added:]:
+                self._hold(entry)
 
     def _hold(self, entry: _Entry) -> None:
         """Keep a record for the next file, within the bound (the oldest requests' records go first)."""
@@ -404,8 +437,10 @@ class Recorder:
                         state.cause, gap["records_lost"], len(held), self.path)
 
     def flush(self) -> None:
-        """Close the open chunk and write it to disk now (fsync); a failure turns :attr:`state` failing."""
+        """Write what was handed over, close the open chunk and write it to disk now (fsync); a failure turns
+        :attr:`state` failing."""
         with self._lock:
+            self._drain()
             if self._closed or self._writer is None or self._file is None:
                 return
             try:
@@ -428,10 +463,20 @@ class Recorder:
         self._retention_due = False
         retention.apply(self.config.folder, self.config.keep_bytes, self.config.keep_seconds, self.path)
 
-    def _flush_loop(self) -> None:
-        last_summary = last_retention = time.monotonic()
-        while not self._stop.wait(self.config.flush_seconds):
+    def _run(self) -> None:
+        """The writer: what was handed over, at most every :data:`HANDOFF_SECONDS` (woken by a hand-over: idle, it
+        sleeps); every ``flush_seconds`` the flush (or, while failing, a recovery) and the folder's bounds."""
+        last_flush = last_summary = last_retention = time.monotonic()
+        while not self._stop.is_set():
+            self._wake.wait(max(last_flush + self.config.flush_seconds - time.monotonic(), 0.0))
+            self._wake.clear()
             try:
+                if self._handed:
+                    self.drain()
+                if time.monotonic() - last_flush < self.config.flush_seconds:
+                    self._stop.wait(HANDOFF_SECONDS)  # the next records gather meanwhile: a few requests a pass
+                    continue
+                last_flush = time.monotonic()
                 if self._state.ok:
                     self.flush()
                     last_summary = time.monotonic()
@@ -451,9 +496,11 @@ class Recorder:
     def close(self) -> None:
         """Finish the current file (summary, footer); idempotent. Never raises for a failing recording."""
         self._stop.set()
+        self._wake.set()
         with self._lock:
             if self._closed:
                 return
+            self._drain()  # what was handed over: into the file, or held (and then lost, below)
             self._closed = True
             if self._state.ok:
                 try:

@@ -257,7 +257,7 @@ class RequestedTolerance:
     orientation_deg: float | None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class TargetRequest:
     """A validated TargetPose.
 

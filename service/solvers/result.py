@@ -39,7 +39,7 @@ class Tolerance:
                 raise ValueError(f"Tolerance.{name}: expected a positive finite number, got {value!r}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class SolveResult:
     """What a solver returns.
 

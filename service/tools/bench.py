@@ -199,6 +199,7 @@ def bench_stream(rate_hz: float = 1000.0, seconds: float = 60.0, connect: str | 
             after = _status(session, key)
             out["service"]["dropped_by_service"] = int(after.get("dropped", 0)) - int(before.get("dropped", 0))
             out["service"]["solve_us_p50"] = after.get("solve_us_p50")
+            out["service"]["busy_us"] = {q: after.get(f"busy_us_{q}") for q in ("p50", "p99", "max")}
     finally:
         if service is not None:
             records = _recorded_requests(service, key)
@@ -235,6 +236,7 @@ def _recorded_requests(service: harness.ServiceProcess, key: str) -> Any:
 def stream_table(r: dict[str, Any]) -> str:
     """The stream bench's table (µs), the service beside the bare echo, and the ratios."""
     e, s = r["echo"], r["service"]
+    busy = s.get("busy_us") or {}
     lines = [f"Target stream at {r['rate_hz']:g} Hz for {r['seconds']:g} s along smooth paths of the instrument, one "
              "client, in one run: the bare Python Zenoh echo, then `endo-ik serve` (recording).", "",
              "| | sent | answered | not answered | p50 µs | p99 µs | p99.9 µs | max µs | CPU µs/target: all | "
@@ -247,8 +249,10 @@ def stream_table(r: dict[str, Any]) -> str:
     lines += ["", f"service / echo: p50 {s['p50'] / e['p50']:.2f}×, p99 {s['p99'] / e['p99']:.2f}×, p99.9 "
                   f"{s['p99.9'] / e['p99.9']:.2f}×; dropped by the service (conflated) {s.get('dropped_by_service')}; "
                   f"requests recorded {s.get('requests_recorded', '–')} of {s['sent']}; solve p50 in the service "
-                  f"{s.get('solve_us_p50') or float('nan'):.0f} µs; puts behind schedule: echo {e['late_puts']}, "
-                  f"service {s['late_puts']}."]
+                  f"{s.get('solve_us_p50') or float('nan'):.0f} µs; the target worker busy per target (taken → "
+                  f"answered, records handed over) p50 {busy.get('p50') or float('nan'):.0f} µs, p99 "
+                  f"{busy.get('p99') or float('nan'):.0f}, max {busy.get('max') or float('nan'):.0f}; puts behind "
+                  f"schedule: echo {e['late_puts']}, service {s['late_puts']}."]
     return "\n".join(lines) + "\n"
 
 
