@@ -25,6 +25,13 @@ class Count:
     solve_us: float | None = None
 
 
+def keep_newest(values: list[float], value: float, keep: int | None) -> None:
+    """Append ``value``; with ``keep``, the oldest half goes once there are more than ``keep``."""
+    values.append(value)
+    if keep is not None and len(values) > keep:
+        del values[: keep // 2]
+
+
 @dataclass
 class Counters:
     """Counts over a span (the totals since start, or a summary window); :meth:`as_dict` is the status payload."""
@@ -51,9 +58,7 @@ class Counters:
         self.dropped += count.dropped
         self.commands += count.commands
         if count.solve_us is not None:
-            self.solve_us.append(count.solve_us)
-            if keep_solves is not None and len(self.solve_us) > keep_solves:
-                del self.solve_us[: keep_solves // 2]
+            keep_newest(self.solve_us, count.solve_us, keep_solves)
 
     def as_dict(self) -> dict[str, Any]:
         times = np.array(self.solve_us) if self.solve_us else np.zeros(1)
@@ -85,10 +90,7 @@ class Tally:
         """A worker's time for one request it served, µs: from taking it (from Zenoh's channel, or the query queue)
         to its answer sent and its records handed to the recorder (the newest :data:`KEEP_SOLVE_TIMES` kept)."""
         with self._lock:
-            kept = self.totals.busy_us
-            kept.append(us)
-            if len(kept) > KEEP_SOLVE_TIMES:
-                del kept[: KEEP_SOLVE_TIMES // 2]
+            keep_newest(self.totals.busy_us, us, KEEP_SOLVE_TIMES)
 
     def as_dict(self) -> dict[str, Any]:
         with self._lock:
