@@ -7,6 +7,7 @@ from __future__ import annotations
 import itertools
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,6 +27,10 @@ from tests.zenoh_helpers import client, query, start_service, stop_service
 from training.structures import random_structure
 
 TOL = Tolerance(0.01, 0.01)
+# nearest finishes from the start's own least-motion steps (continuous along a stream), not from the solver's
+# answer; its cost then stops within a part in a thousand of the answer's where the answer's was already the least
+FROM_START = 1.001
+HELD_OUT_8 = Path("tests/data/held_out_8.json")  # an 8-joint chain on which a stream finished from the answer jumped
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +67,7 @@ def test_each_solver_lowers_the_cost_within_the_tolerance_and_a_chain_without_fr
                 assert r.position_error_mm <= 0.01 and r.orientation_error_deg <= 0.01
                 assert seven.within_limits(r.path).all() and np.isfinite(r.path).all()
                 assert preference_cost(r.q, ref, w) + margin_cost(r.q, soft) <= \
-                    preference_cost(free.q, ref, w) + margin_cost(free.q, soft) + 1e-12  # what the finish lowers
+                    (preference_cost(free.q, ref, w) + margin_cost(free.q, soft)) * FROM_START + 1e-12
             assert "prefer_iterations" not in free.info
     table = Instrument.default()  # five joints: a pose leaves nothing to choose
     policy = PolicySolver.load(None, table)
@@ -72,6 +77,28 @@ def test_each_solver_lowers_the_cost_within_the_tolerance_and_a_chain_without_fr
                                                                                   prefer="smooth")
         np.testing.assert_array_equal(a.path, b.path)
         assert "prefer_iterations" not in b.info
+
+
+def test_a_stream_with_nearest_follows_the_path_and_a_held_target_does_not_move_it():
+    """A 1 kHz smooth path on a held-out 8-joint chain, each target solved from the last answer with ``nearest``:
+    every target reached inside the limits, no joint's move between two answers over 5× the path's own largest step
+    there (finished from the solver's answer instead, this stretch moved a joint 51× the step), each answer said to
+    come from the start; the same target again from its answer leaves the instrument where it is."""
+    inst = Instrument.from_file(HELD_OUT_8)
+    solver = PolicySolver.load(None, inst)
+    path = smooth_path(inst, 300, 1000.0, seed=2001)
+    targets, scale = inst.fk(path), inst.upper - inst.lower
+    q = path[0].copy()
+    for k in range(1, len(path)):
+        r = solver.solve(targets[k], q, TOL, prefer="nearest")
+        assert r.status == "reached" and r.info["prefer_from_start"] == 1.0, (k, r.status, r.info)
+        assert inst.within_limits(r.path).all()
+        jump, step = np.max(np.abs(r.q - q) / scale), np.max(np.abs(path[k] - path[k - 1]) / scale)
+        assert jump <= 5.0 * step, (k, jump / step)
+        q = np.array(r.q)
+    again = solver.solve(targets[-1], q, TOL, prefer="nearest")
+    assert again.status == "reached"
+    np.testing.assert_array_equal(again.q, q)
 
 
 def test_a_preference_is_served_named_in_the_result_recorded_and_replayed(seven, tmp_path):
@@ -105,7 +132,7 @@ def test_a_preference_is_served_named_in_the_result_recorded_and_replayed(seven,
                     soft = limit_margin(starts[i], seven.lower, seven.upper)
                     mine, chance = np.array(answers[asked]["q"]), np.array(answers["any"]["q"])
                     assert preference_cost(mine, ref, w) + margin_cost(mine, soft) <= \
-                        preference_cost(chance, ref, w) + margin_cost(chance, soft) + 1e-12
+                        (preference_cost(chance, ref, w) + margin_cost(chance, soft)) * FROM_START + 1e-12
             ok, r = query(session, "endo/ik/arm/solve", pack({"id": "bad", **pose_fields(targets[0]),
                                                               "prefer": "closest"}))
             assert not ok and r["status"] == "rejected" and r["message"].startswith("prefer:"), r

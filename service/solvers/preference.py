@@ -13,6 +13,7 @@ import numpy as np
 
 from service.core.goals import GOAL_ROWS, freedom, limit_margin, preference_terms
 from service.core.kernels.goals import PREFER_ITERATIONS
+from service.core.kernels.goals import approach as approach_kernel
 from service.core.kernels.goals import prefer as prefer_kernel
 from service.core.kernels.layout import chain_array
 from service.core.kernels.loop import interpolate_path
@@ -22,6 +23,8 @@ from service.core.types import Array, Prefer
 from service.solvers.result import SolveResult, Tolerance, finish, pose_errors
 
 PREFER_DAMPING = 1e-3  # λ of the null-space step's damped inverse (range-scaled joints)
+APPROACH_ITERATIONS = 12  # the start's least-motion steps to the goal (from a stream's last answer: 1 or 2)
+APPROACH_HOLD = 0.01  # ... until within this share of the tolerance (near exact: the next target starts from there)
 
 
 class Preferences:
@@ -46,7 +49,14 @@ class Preferences:
                prefer: Prefer | None) -> SolveResult:
         """``r`` moved to the preferred configuration (the path gone on to it in bounded steps; ``info`` with
         ``prefer_iterations``, 0 where the answer was already the least: its presence says the preference was
-        applied), or ``r`` itself where the preference does not apply (:meth:`applies`)."""
+        applied), or ``r`` itself where the preference does not apply (:meth:`applies`).
+
+        ``nearest`` goes from the start, not from the solver's answer, wherever the start's least-motion steps reach
+        the goal (:func:`~service.core.kernels.goals.approach`, to within :data:`APPROACH_HOLD` of the tolerance;
+        ``info["prefer_from_start"]`` 1): the least motion to first order, and continuous along a stream of
+        targets, where the solver's answer lies anywhere within the tolerance and on any branch of the self-motion
+        (a 1 kHz stream on held-out 8-joint chains moved a joint up to 185 times the path's own step that way:
+        ``experiments/prefer_eval.py``). The null-space finish then lowers the cost from there."""
         if not self.applies(r, prefer, tolerance):
             return r
         assert prefer is not None and prefer != "any"
@@ -54,18 +64,29 @@ class Preferences:
             return replace(r, info={**r.info, "prefer_iterations": 0.0})
         inst = self.instrument
         ref, w = preference_terms(prefer, q_start, inst.lower, inst.upper, self.bends)
-        q = np.array(r.q, dtype=np.float64)
         soft = limit_margin(q_start, inst.lower, inst.upper)
-        n = int(prefer_kernel(q, np.ascontiguousarray(ref), w, soft,
-                              np.ascontiguousarray(target2base, dtype=np.float64),
-                              self.chain, GOAL_ROWS[r.goal], PREFER_DAMPING, PREFER_ITERATIONS, tolerance.position_mm,
-                              math.radians(tolerance.orientation_deg)))
+        target = np.ascontiguousarray(target2base, dtype=np.float64)
+        rows, stop_rad = GOAL_ROWS[r.goal], math.radians(tolerance.orientation_deg)
+        ref = np.ascontiguousarray(ref)
+
+        def lowered(q: Array) -> int:  # q moved in place to the least cost near it; the iterations kept
+            return int(prefer_kernel(q, ref, w, soft, target, self.chain, rows, PREFER_DAMPING, PREFER_ITERATIONS,
+                                     tolerance.position_mm, stop_rad))
+
+        origin, q, kept = r.path, np.array(r.q, dtype=np.float64), 0
+        if prefer == "nearest":  # the start itself brought to the goal by the least motion, where that reaches
+            moved = np.array(q_start, dtype=np.float64)
+            if approach_kernel(moved, target, self.chain, rows, PREFER_DAMPING, APPROACH_ITERATIONS,
+                               tolerance.position_mm, stop_rad, APPROACH_HOLD):
+                origin, q, kept = np.asarray(q_start, dtype=np.float64)[None], moved, 1
+        n = kept + lowered(q)
         if n == 0:
             return replace(r, info={**r.info, "prefer_iterations": 0.0})
-        segment = interpolate_path(np.stack([r.q, q]), self.bounds)[1:]
-        done = finish(inst, r.solver, np.vstack([r.path, segment]), target2base, tolerance, r.steps,
+        segment = interpolate_path(np.stack([origin[-1], q]), self.bounds)[1:]
+        done = finish(inst, r.solver, np.vstack([origin, segment]), target2base, tolerance, r.steps,
                       (r.start_position_error_mm, r.start_orientation_error_deg), pose_errors(inst, q, target2base),
                       r.goal)
         if done.status != "reached":  # held within the tolerance by the kernel's twin: never seen, never kept
             return r
-        return replace(done, info={**r.info, "prefer_iterations": float(n)})
+        return replace(done, info={**r.info, "prefer_iterations": float(n),
+                                   "prefer_from_start": float(kept)})

@@ -74,11 +74,13 @@ class ServiceProcess:
 
 
 def start(recordings: Path, *extra: str, port: int | None = None, log_path: Path | None = None,
-          flush_seconds: float = 0.2, timeout_s: float = 30.0, prefix: str | None = None,
+          flush_seconds: float = 0.2, timeout_s: float = 120.0, prefix: str | None = None,
           instrument: str | None = None, probe_config: Path | None = None) -> ServiceProcess:
     """``endo-ik serve`` on ``127.0.0.1:port`` (a free one by default), ready when it returns: when the
     status of ``prefix``/``instrument`` answers (by default those of ``--prefix`` and the first
     ``--instrument`` among ``extra``, else the defaults; name them when a ``--settings`` file says).
+    ``timeout_s`` leaves room for the first start after an edit of a compiled kernel (the kernels compiled
+    again: 30-80 s on a 2-core machine; ``endo-ik warm-up`` does it beforehand).
 
     :param probe_config: the Zenoh client configuration the readiness probe opens its session with (a user's,
         where access control refuses an anonymous one); default a plain client of ``127.0.0.1:port``."""

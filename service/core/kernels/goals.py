@@ -63,40 +63,7 @@ def position_goal(q: Array, target: Array, chain: Array, damping: float, max_ite
                   stop_mm: float) -> int:
     """Move ``q`` (J,) in place until the tip position is within ``stop_mm`` of ``target``'s (4, 4), each step
     the least scaled joint motion that the linearized position error asks for; returns the iterations."""
-    dof = q.shape[0]
-    e, tip, frames, trial, scale = _work(q, chain)
-    pose_errors_into(q, target, chain, e, tip, frames)
-    pos = math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2)
-    done = 0
-    for _ in range(max_iterations):
-        if pos <= stop_mm:
-            break
-        J = jacobian(q, tip, frames, chain)
-        A = np.empty((3, dof))
-        for r in range(3):
-            for j in range(dof):
-                A[r, j] = J[r, j] * scale[j]
-        ep = e[:3].copy()
-        dq = _damped_pinv(A, damping) @ ep
-        _held(q, chain, dq, A)
-        dq = _damped_pinv(A, damping) @ ep
-        step = 1.0
-        improved = False
-        new_pos = pos
-        for _try in range(12):
-            _measure_trial(q, dq, step, scale, trial, target, chain, e, tip, frames)
-            new_pos = math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2)
-            if new_pos < pos:
-                improved = True
-                break
-            step *= 0.5
-        if not improved:
-            pose_errors_into(q, target, chain, e, tip, frames)
-            break
-        done += 1
-        q[:] = trial
-        pos = new_pos
-    return done
+    return _least_motion_steps(q, target, chain, 3, damping, max_iterations, stop_mm, 1.0, 1.0, 12)[0]
 
 
 LEAST_MOTION_ITERATIONS = 20  # the least-motion finish's cap: it converges linearly, and its last 0.1 % costs most
@@ -321,3 +288,53 @@ def prefer(q: Array, q_ref: Array, weights: Array, soft: Array, target: Array, c
             break
         cost = new_cost
     return done
+
+
+@njit(cache=True, fastmath=False)
+def approach(q: Array, target: Array, chain: Array, rows: int, damping: float, max_iterations: int, stop_mm: float,
+             stop_rad: float, hold: float) -> bool:
+    """Move ``q`` (J,) in place to within ``hold`` tolerances of the goal (``rows`` 6: the pose; 3: the position) by
+    the least motion's steps (:func:`_least_motion_steps`); whether it got there within ``max_iterations``. From a
+    start near the goal this is the least motion to it, to first order, and it moves with the goal: a stream's
+    answers follow the target without the jumps of a solver's answer anywhere within the tolerance."""
+    return _least_motion_steps(q, target, chain, rows, damping, max_iterations, stop_mm, stop_rad, hold, 8)[1]
+
+
+@njit(cache=True, fastmath=False)
+def _least_motion_steps(q: Array, target: Array, chain: Array, rows: int, damping: float, max_iterations: int,
+                        stop_mm: float, stop_rad: float, hold: float, halvings: int) -> tuple[int, bool]:
+    """Move ``q`` (J,) in place toward the goal until within ``hold`` tolerances (:func:`_goal_ratio`), each step
+    the least range-scaled motion the linearized residual asks for (damped Gauss-Newton, a joint at a limit that
+    the step would push further out held, the step halved up to ``halvings`` times until the residual falls);
+    returns the iterations kept and whether it got there."""
+    dof = q.shape[0]
+    e, tip, frames, trial, scale = _work(q, chain)
+    pose_errors_into(q, target, chain, e, tip, frames)
+    ratio = _goal_ratio(e, rows, stop_mm, stop_rad)
+    A = np.empty((rows, dof))
+    r = np.empty(rows)
+    done = 0
+    for _ in range(max_iterations):
+        if ratio <= hold:
+            break
+        J = jacobian(q, tip, frames, chain)
+        _goal_rows(J, e, rows, scale, stop_mm, stop_rad, A, r)
+        dq = _damped_pinv(A, damping) @ r
+        _held(q, chain, dq, A)
+        dq = _damped_pinv(A, damping) @ r
+        step = 1.0
+        kept = False
+        new = ratio
+        for _try in range(halvings):
+            _measure_trial(q, dq, step, scale, trial, target, chain, e, tip, frames)
+            new = _goal_ratio(e, rows, stop_mm, stop_rad)
+            if new < ratio:
+                kept = True
+                break
+            step *= 0.5
+        if not kept:
+            break
+        q[:] = trial
+        ratio = new
+        done += 1
+    return done, ratio <= hold
