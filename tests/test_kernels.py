@@ -111,6 +111,28 @@ def test_the_handlers_compiled_checks_are_the_numpy_ones(chain_instrument, rng):
     assert not kernels.rows_within_limits(np.zeros((2, inst.dof + 1)), chain)
 
 
+def test_the_compiled_pose_and_finiteness_are_the_python_ones(rng):
+    """The decoder's pose of a position and quaternion, number for number the rotation's formulas on Python floats
+    (no fused multiply-add), and the result's finiteness check, numpy's."""
+    from service.core.rotations import rotation_rows
+
+    for _ in range(3000):
+        quat = rng.normal(size=4)
+        quat = (quat / np.linalg.norm(quat) * (1 + 1e-7 * rng.normal())).tolist()
+        position = (100 * rng.normal(size=3)).tolist()
+        norm = float(np.sqrt(sum(v * v for v in quat)))
+        rows = rotation_rows(*(v / norm for v in quat))
+        expected = np.array([[*rows[0], position[0]], [*rows[1], position[1]], [*rows[2], position[2]],
+                             [0.0, 0.0, 0.0, 1.0]])
+        assert kernels.pose_of(*position, *quat, norm).tobytes() == expected.tobytes()
+    path = rng.normal(size=(7, 5))
+    assert kernels.all_finite(path) and kernels.all_finite(np.empty((0, 5)))
+    for value in (np.nan, np.inf, -np.inf):
+        bad = path.copy()
+        bad[4, 3] = value
+        assert not kernels.all_finite(bad) and not np.isfinite(bad).all()
+
+
 def test_the_descent_features_follow_the_numpy_jacobian_for_any_number_of_joints(chain_instrument, rng):
     """``descent_features`` ``(N, J + 1)`` against the formula written out over ``Instrument.jacobian``."""
     inst = chain_instrument

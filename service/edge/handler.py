@@ -368,7 +368,8 @@ class RequestHandler:
         r = self.solver.solve(request.target2base, q_start, tolerance=tol, goal=request.goal, max_steps=budget,
                               prefer=prefer)
         solve_us = (self.clock.perf_ns() - t0) / 1e3
-        start = start_record(request.id, floats(q_start), start_source, tol.position_mm, tol.orientation_deg,
+        listed = floats(q_start)  # one list for both maps
+        start = start_record(request.id, listed, start_source, tol.position_mm, tol.orientation_deg,
                              request.allow_approximate, source, received_ns, deadline, budget, prefer)
         steps, alarm = self._steps(request, r)
         # Python floats, one conversion for the whole path
@@ -379,7 +380,7 @@ class RequestHandler:
         pointing, roll = orientation_parts_deg(np.ascontiguousarray(r.q, dtype=np.float64), request.target2base,
                                                self._chain) if oriented and r.status != "failed" else (None, None)
         result = ik_result(
-            self._answerers[request.goal], rid=request.id, status=r.status, q=floats(r.q), q_start=floats(q_start),
+            self._answerers[request.goal], rid=request.id, status=r.status, q=floats(r.q), q_start=listed,
             start_source=start_source, position_error_mm=r.position_error_mm,
             orientation_error_deg=r.orientation_error_deg if oriented else None, steps=r.steps, commanded=commanded,
             solve_time_us=solve_us,

@@ -32,8 +32,9 @@ import numpy as np
 from jsonschema import Draft202012Validator
 
 from service.core.goals import GOALS, PREFERENCES, Goal
+from service.core.kernels.kinematics import pose_of
 from service.core.kinematics import Array, FieldError, Instrument, check_finite_array, check_transform
-from service.core.rotations import quaternion_from_matrix, rotation_rows
+from service.core.rotations import quaternion_from_matrix
 from service.core.types import Prefer
 
 ENCODING = "application/msgpack"
@@ -304,10 +305,9 @@ def quaternion_norm(quat: list[float]) -> float:
 
 def pose_matrix(position: list[float], quat: list[float], norm: float) -> Array:
     """``(4, 4)`` the pose of a position (mm) and a quaternion of norm ``norm`` (normalized here), from Python
-    floats: the decoder's one construction of a target, both paths."""
-    x, y, z, w = (v / norm for v in quat)
-    r = rotation_rows(x, y, z, w)
-    return np.array([[*r[0], position[0]], [*r[1], position[1]], [*r[2], position[2]], [0.0, 0.0, 0.0, 1.0]])
+    floats: the decoder's one construction of a target, both paths (compiled,
+    :func:`~service.core.kernels.kinematics.pose_of`: :func:`~service.core.rotations.rotation_rows`'s numbers)."""
+    return pose_of(position[0], position[1], position[2], quat[0], quat[1], quat[2], quat[3], norm)
 
 
 _COMMON_KEYS = frozenset(("id", "position", "orientation", "allow_approximate", "stamp_ns", "priority", "deadline_us",

@@ -17,6 +17,7 @@ from typing import Protocol
 import numpy as np
 
 from service.core.goals import Goal, goal_met
+from service.core.kernels.kinematics import all_finite
 from service.core.kinematics import Instrument, pose_error
 from service.core.types import Array, Status
 
@@ -100,7 +101,7 @@ def finish(
     a repeat. A path with a non-finite value fails: the result is its start, with the start's errors.
     """
     start_pos, start_ori = float(start_errors[0]), float(start_errors[1])
-    if not np.isfinite(path).all():  # the method: half np.all's time on a path of a few dozen rows
+    if not all_finite(path):
         start = path[:1].copy()
         return SolveResult("failed", start[0].copy(), start, steps, start_pos, start_ori, name, start_pos, start_ori,
                            goal=goal)

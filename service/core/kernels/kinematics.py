@@ -234,3 +234,28 @@ def rows_within_limits(rows: Array, chain: Array) -> bool:
             if not (v >= chain[C_LOWER, j] and v <= chain[C_UPPER, j]):  # False for NaN
                 return False
     return True
+
+
+@njit(cache=True, fastmath=False)
+def all_finite(rows: Array) -> bool:
+    """Whether every value of ``rows`` ``(n, J)`` is finite: ``np.isfinite(rows).all()`` in a tenth of its time (the
+    result's check of every solver's path, once per answer)."""
+    for r in range(rows.shape[0]):
+        for j in range(rows.shape[1]):
+            if not math.isfinite(rows[r, j]):
+                return False
+    return True
+
+
+@njit(cache=True, fastmath=False)
+def pose_of(px: float, py: float, pz: float, qx: float, qy: float, qz: float, qw: float, norm: float) -> Array:
+    """``(4, 4)`` the pose of a position (mm) and a quaternion ``[qx, qy, qz, qw]`` of norm ``norm`` (normalized
+    here), compiled: the formulas of :func:`service.core.rotations.rotation_rows` on the quaternion divided by its norm,
+    number for number (no fused multiply-add), a tenth of the time of building the array from Python's lists."""
+    x, y, z, w = qx / norm, qy / norm, qz / norm, qw / norm
+    T = np.empty((4, 4))
+    T[0, 0], T[0, 1], T[0, 2], T[0, 3] = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w), px
+    T[1, 0], T[1, 1], T[1, 2], T[1, 3] = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w), py
+    T[2, 0], T[2, 1], T[2, 2], T[2, 3] = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y), pz
+    T[3, 0], T[3, 1], T[3, 2], T[3, 3] = 0.0, 0.0, 0.0, 1.0
+    return T
