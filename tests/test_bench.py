@@ -56,6 +56,9 @@ def test_the_stream_bench_puts_targets_at_a_rate_beside_the_bare_echo_and_every_
     for side in (echo, service):
         assert 0 < side["p50"] <= side["p99"] <= side["p99.9"] <= side["max"]
         assert side["cpu_us_per_target"] > 0 and side["cpu_us_per_target_zenoh"] > 0
+    # the service's own threads are told apart by the names it gives them (the echo gives none)
+    assert 0 < service["cpu_us_per_target_targets"] <= service["cpu_us_per_target_service"]
+    assert echo["cpu_us_per_target_targets"] == echo["cpu_us_per_target_recorder"] == 0
     table = stream_table(r)
     assert "bare Python Zenoh echo" in table and "endo-ik serve, target → IKResult" in table
     assert "requests recorded 400 of 400" in table

@@ -25,6 +25,7 @@ import numpy as np
 
 from service.core.kinematics import Array, Instrument, orientation_error_deg, position_error_mm
 from service.core.rotations import quaternion_from_matrix
+from service.edge.thread_names import VIZ, named
 
 log = logging.getLogger("endo_ik.viz")
 MM_TO_M = 1e-3
@@ -129,7 +130,7 @@ class LiveViz:
         self.recorder, self.instruments, self.every_step = recorder, instruments, every_step
         self._queue: queue.Queue[VizJob | None] = queue.Queue(maxsize=maxsize)
         self.skipped = 0
-        self._thread = threading.Thread(target=self._run, name="viz", daemon=True)
+        self._thread = threading.Thread(target=named(VIZ, self._run), name="viz", daemon=True)
 
     def start(self) -> LiveViz:
         self._thread.start()

@@ -33,6 +33,7 @@ from service.edge.foxglove import LiveViz, VizJob
 from service.edge.handler import InstrumentState, Outcome, RequestHandler, conflate
 from service.edge.messages import status_body
 from service.edge.recorder import MESSAGE_ENCODING, Recorder
+from service.edge.thread_names import QUERIES, TARGETS, named
 from service.edge.wire import (
     ENCODING,
     ENCODINGS,
@@ -107,8 +108,10 @@ class InstrumentNode:
         self._state = InstrumentState.home(self.handler.settings, self.handler.clock.perf_ns())
         self._tally = Tally()
         self._entities: list[Any] = []
-        self._workers = [threading.Thread(target=self._run_targets, name=f"targets-{self.name}", daemon=True),
-                         threading.Thread(target=self._run_queries, name=f"queries-{self.name}", daemon=True)]
+        self._workers = [threading.Thread(target=named(TARGETS, self._run_targets), name=f"targets-{self.name}",
+                                          daemon=True),
+                         threading.Thread(target=named(QUERIES, self._run_queries), name=f"queries-{self.name}",
+                                          daemon=True)]
 
     @property
     def counters(self) -> Counters:

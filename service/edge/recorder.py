@@ -61,6 +61,7 @@ from service.edge.mcap_fast import MessageAdder
 from service.edge.mcap_files import find_unfinished, repair
 from service.edge.private_files import create_private
 from service.edge.recording_state import RecordingState, cause_of
+from service.edge.thread_names import RECORDER, named
 from service.edge.wire import schema
 
 log = logging.getLogger("endo_ik.recorder")
@@ -136,7 +137,7 @@ class Recorder:
                 repair(unfinished)
             except LiveRecording:  # another service on this folder is writing it: it is not ours to touch
                 log.info("%s is being written by another process: left to it", unfinished)
-        self._flusher = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._flusher = threading.Thread(target=named(RECORDER, self._run), name="mcap-writer", daemon=True)
 
     @property
     def state(self) -> RecordingState:

@@ -240,12 +240,15 @@ def stream_table(r: dict[str, Any]) -> str:
     lines = [f"Target stream at {r['rate_hz']:g} Hz for {r['seconds']:g} s along smooth paths of the instrument, one "
              "client, in one run: the bare Python Zenoh echo, then `endo-ik serve` (recording).", "",
              "| | sent | answered | not answered | p50 µs | p99 µs | p99.9 µs | max µs | CPU µs/target: all | "
-             "Zenoh threads | the rest |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "Zenoh threads | the rest | of it: the target worker | the recorder |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, x in (("bare Python Zenoh echo", e), ("endo-ik serve, target → IKResult", s)):
+        parts = " | ".join(f"{x.get(f'cpu_us_per_target_{part}', float('nan')):.0f}" if x is s else "–"
+                           for part in ("targets", "recorder"))
         lines.append(f"| {name} | {x['sent']} | {x['answered']} | {x['unanswered']} ({x['unanswered_pct']:.2f} %) | "
                      f"{x['p50']:.0f} | {x['p99']:.0f} | {x['p99.9']:.0f} | {x['max']:.0f} | "
                      f"{x['cpu_us_per_target']:.0f} | {x.get('cpu_us_per_target_zenoh', float('nan')):.0f} | "
-                     f"{x.get('cpu_us_per_target_service', float('nan')):.0f} |")
+                     f"{x.get('cpu_us_per_target_service', float('nan')):.0f} | {parts} |")
     lines += ["", f"service / echo: p50 {s['p50'] / e['p50']:.2f}×, p99 {s['p99'] / e['p99']:.2f}×, p99.9 "
                   f"{s['p99.9'] / e['p99.9']:.2f}×; dropped by the service (conflated) {s.get('dropped_by_service')}; "
                   f"requests recorded {s.get('requests_recorded', '–')} of {s['sent']}; solve p50 in the service "

@@ -30,12 +30,14 @@ import numpy as np
 import zenoh
 
 from service.core.kinematics import Array, Instrument
+from service.edge import thread_names
 from service.edge.wire import ENCODING, pack, pose_fields
 from service.edge.zenoh_config import client_config, zenoh_config
 
 ECHO_IN, ECHO_OUT = "endo_ik_echo/in", "endo_ik_echo/out"
 _TICKS = os.sysconf("SC_CLK_TCK")
 _ZENOH_THREAD = re.compile(r"(acc|tx|rx|net|app)-\d+$")
+_SERVICE_THREADS = {thread_names.TARGETS: "targets", thread_names.RECORDER: "recorder"}
 
 
 def smooth_path(inst: Instrument, n: int, rate_hz: float, seed: int = 0) -> Array:
@@ -66,20 +68,25 @@ def _stat(path: Path) -> tuple[str, float]:
 
 
 def thread_cpu_s(pid: int) -> dict[str, float]:
-    """User plus system CPU seconds of process ``pid`` so far in two parts: ``zenoh`` (the Zenoh runtime's own
-    threads, named ``acc-N``, ``tx-N``, ``rx-N``, ``net-N``, ``app-N``: links, routing, I/O) and ``service`` (every
-    other thread: those that run Python, the workers, callbacks and the recorder); ``/proc/PID/task``."""
-    out = {"zenoh": 0.0, "service": 0.0}
+    """User plus system CPU seconds of process ``pid`` so far: ``zenoh`` (the Zenoh runtime's own threads, named
+    ``acc-N``, ``tx-N``, ``rx-N``, ``net-N``, ``app-N``: links, routing, I/O) and ``service`` (every other thread:
+    those that run Python, the workers, callbacks and the recorder), and of ``service`` the part of the target
+    workers (``targets``) and of the recorder's writer (``recorder``), by the names the service gives its threads
+    (:mod:`service.edge.thread_names`; 0 for a process that gives none); ``/proc/PID/task``."""
+    out = {"zenoh": 0.0, "service": 0.0, "targets": 0.0, "recorder": 0.0}
     try:
         tasks = list(Path(f"/proc/{pid}/task").iterdir())
     except OSError:
-        return {"zenoh": float("nan"), "service": float("nan")}
+        return dict.fromkeys(out, float("nan"))
     for task in tasks:
         try:
             name, seconds = _stat(task / "stat")
         except OSError:  # ended meanwhile
             continue
         out["zenoh" if _ZENOH_THREAD.match(name) else "service"] += seconds
+        part = _SERVICE_THREADS.get(name)
+        if part is not None:
+            out[part] += seconds
     return out
 
 
@@ -99,7 +106,8 @@ class StreamRun:
     process's CPU from the first put to the last answer (NaN when not measured). :param seconds: the stream's wall
     time.
     :param late: puts more than one period behind their schedule (the client's own lag).
-    :param cpu_parts_s: that CPU in the parts of :func:`thread_cpu_s` (``zenoh``, ``service``)."""
+    :param cpu_parts_s: that CPU in the parts of :func:`thread_cpu_s` (``zenoh``, ``service``, ``targets``,
+        ``recorder``)."""
 
     sent_ns: np.ndarray
     received_ns: np.ndarray
