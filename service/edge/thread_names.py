@@ -8,7 +8,7 @@ import ctypes
 import ctypes.util
 import sys
 from collections.abc import Callable
-from functools import wraps
+from functools import cache, wraps
 
 TARGETS = "ik-targets"  # each instrument's target worker
 QUERIES = "ik-queries"  # each instrument's solve-query worker
@@ -18,15 +18,27 @@ _PR_SET_NAME = 15  # linux/prctl.h
 _MAX_BYTES = 15  # the kernel keeps 16 bytes, the last a NUL
 
 
+@cache
+def _libc() -> ctypes.CDLL | None:
+    """The C library, found and loaded once (``find_library`` may run ``ldconfig``); ``None`` off Linux or where it
+    does not load."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    except OSError:
+        return None
+
+
 def name_os_thread(name: str) -> bool:
     """Name the calling thread ``name`` for the operating system (Linux: ``prctl(PR_SET_NAME)``, cut to 15 bytes);
     whether it was named (elsewhere, or where the C library refuses, it is not, and nothing else changes)."""
-    if not sys.platform.startswith("linux"):
+    libc = _libc()
+    if libc is None:
         return False
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
         return int(libc.prctl(_PR_SET_NAME, name.encode()[:_MAX_BYTES], 0, 0, 0)) == 0
-    except (OSError, AttributeError):
+    except AttributeError:  # a C library without prctl
         return False
 
 
