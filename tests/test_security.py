@@ -324,10 +324,11 @@ def test_a_peer_learns_no_other_peers_locator_through_the_service(site, tmp_path
 # -- 5. bounded per client -------------------------------------------------------------------------------
 
 
-@pytest.mark.slow  # 3 GiB sent over loopback (about a minute)
+@pytest.mark.slow  # 1 GiB sent over loopback (about 20 s)
 @pytest.mark.timeout(300)
 def test_huge_solves_leave_the_services_memory_where_it_was(tmp_path):
-    """Before: 30 `solve` queries of 100 MiB took the service from 565 MiB to 4.76 GiB."""
+    """Before: 30 `solve` queries of 100 MiB took the service from 565 MiB to 4.76 GiB (on average 140 MiB kept per
+    query: ten of them would keep fourteen times the bar)."""
     svc = start_service(tmp_path)
     try:
         with zenoh.open(local_client(svc.port, "console")) as console:
@@ -336,7 +337,7 @@ def test_huge_solves_leave_the_services_memory_where_it_was(tmp_path):
             before = svc.rss_mib()
             huge = b"\x00" * (100 * 2**20)
             peak = before
-            for _ in range(30):
+            for _ in range(10):
                 list(console.get("endo/ik/left/solve", payload=huge, timeout=2.0))
                 peak = max(peak, svc.rss_mib())
         with zenoh.open(local_client(svc.port, "console")) as console:  # the service serves the next client

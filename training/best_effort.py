@@ -14,7 +14,9 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from service.core.formulation import Formulation, error_scales
-from service.core.kinematics import Array, Instrument, pose_error
+from service.core.kernels import kinematics as kin
+from service.core.kernels.layout import chain_array
+from service.core.kinematics import Array, Instrument
 
 _TINY = 1e-12  # keeps the residual's scale factor finite at a zero error
 
@@ -36,8 +38,14 @@ def best_effort_optimum(
     scale = np.array([1 / float(s_p)] * 3 + [orientation] * 3)
     half_power = (formulation.best_effort_norm - 2.0) / 2.0
 
+    # the compiled pose error (pose_error's numbers, a tenth of numpy's cost per configuration: least_squares
+    # differentiates it numerically, some 30 calls per start)
+    chain, target = chain_array(instrument), np.ascontiguousarray(target2base, dtype=np.float64)
+    e, tip, frames = np.empty(6), np.empty((4, 4)), np.empty((instrument.dof, 4, 4))
+
     def residual(q: Array) -> Array:
-        u = pose_error(instrument.fk_batch(q[None]), target2base)[0] * scale
+        kin.pose_errors_into(np.array(q, dtype=np.float64), target, chain, e, tip, frames)
+        u = e * scale
         if half_power == 0.0:
             return u
         x, y = np.linalg.norm(u[:3]) + _TINY, np.linalg.norm(u[3:]) + _TINY

@@ -27,6 +27,8 @@ import numpy as np
 from scipy.optimize import minimize
 
 from service.core.goals import Goal, joint_motion
+from service.core.kernels import kinematics as kin
+from service.core.kernels.layout import chain_array
 from service.core.kinematics import Array, Instrument, orientation_error_deg
 from service.core.rotations import matrix_from_rotvec
 from service.solvers.result import Tolerance
@@ -70,12 +72,29 @@ def _scaled_motion(instrument: Instrument, q: Array, q0: Array) -> float:
     return float(joint_motion(q, q0, instrument.lower, instrument.upper))
 
 
+def _on_position(instrument: Instrument, target: Array) -> dict[str, Any]:
+    """SLSQP's equality constraint: the tip on ``target``'s position, with its analytic Jacobian (the geometric
+    Jacobian's linear rows), both by the compiled kinematics (:mod:`service.core.kernels.kinematics`: the same
+    numbers as :class:`Instrument`'s, a tenth of numpy's cost per configuration; SLSQP calls them ~10⁵ times)."""
+    chain = chain_array(instrument)
+    position = np.ascontiguousarray(target[:3, 3], dtype=np.float64)
+    tip, frames = np.empty((4, 4)), np.empty((instrument.dof, 4, 4))
+
+    def jac(q: Array) -> Array:
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        kin.fk_frames(q.copy(), chain, tip, frames)
+        return kin.jacobian(q, tip, frames, chain)[:3]
+
+    return {"type": "eq", "fun": lambda q: kin.tip_pose(np.ascontiguousarray(q, dtype=np.float64), chain)[:3, 3]
+            - position, "jac": jac}
+
+
 def minimal_motion(instrument: Instrument, target: Array, q0: Array, starts: list[Array]) -> float | None:
     """The least scaled joint motion from ``q0`` that puts the tip on ``target``'s position (``None``: none
     found within 1e-4 mm)."""
     scale = instrument.upper - instrument.lower
     best = None
-    constraint = {"type": "eq", "fun": lambda q: instrument.fk(q)[:3, 3] - target[:3, 3]}
+    constraint = _on_position(instrument, target)
     for x0 in starts:
         res = minimize(lambda q: float(np.sum(((q - q0) / scale) ** 2)), x0, jac=lambda q: 2 * (q - q0) / scale ** 2,
                        constraints=[constraint], bounds=list(zip(instrument.lower, instrument.upper, strict=True)),
@@ -90,10 +109,12 @@ def minimal_motion(instrument: Instrument, target: Array, q0: Array, starts: lis
 def best_orientation_at_position(instrument: Instrument, target: Array, starts: list[Array]) -> float | None:
     """The least orientation error (degrees) with the tip on ``target``'s position, inside the limits."""
     best = None
-    constraint = {"type": "eq", "fun": lambda q: instrument.fk(q)[:3, 3] - target[:3, 3]}
+    constraint = _on_position(instrument, target)
 
-    def cost(q: Array) -> float:
-        return float(orientation_error_deg(instrument.fk(q), target)) ** 2
+    chain, goal = chain_array(instrument), np.ascontiguousarray(target, dtype=np.float64)
+
+    def cost(q: Array) -> float:  # the compiled orientation error (the numbers of orientation_error_deg)
+        return kin.pose_errors(np.ascontiguousarray(q, dtype=np.float64), goal, chain)[1] ** 2
 
     for x0 in starts:
         res = minimize(cost, x0, constraints=[constraint], bounds=list(zip(instrument.lower, instrument.upper,

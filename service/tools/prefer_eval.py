@@ -23,7 +23,9 @@ import numpy as np
 from scipy.optimize import minimize
 
 from service.core.goals import freedom, preference_cost, preference_terms
-from service.core.kinematics import Array, Instrument, orientation_error_deg, pose_error
+from service.core.kernels import kinematics as kin
+from service.core.kernels.layout import chain_array
+from service.core.kinematics import Array, Instrument, orientation_error_deg
 from service.core.structure import bending_joints
 from service.core.types import Prefer
 from service.solvers.result import Tolerance
@@ -45,9 +47,14 @@ def make_targets(instrument: Instrument, n: int, seed: int) -> tuple[Array, Arra
 def optimum(instrument: Instrument, target: Array, ref: Array, w: Array, starts: list[Array]) -> float | None:
     """The least ``Σ (wⱼ·(qⱼ − refⱼ))²`` over the configurations inside the limits whose tip meets ``target``
     (within :data:`FEASIBLE_MM` and :data:`FEASIBLE_DEG`), SLSQP from each of ``starts``; ``None``: none met it."""
-    def residual(q: Array) -> Array:
-        e = pose_error(instrument.fk(q), target)
-        return np.concatenate([e[:3], e[3:] * 100.0])  # a hundredth of a radian weighs as a millimetre
+    chain, goal = chain_array(instrument), np.ascontiguousarray(target, dtype=np.float64)
+    tip, frames = np.empty((4, 4)), np.empty((instrument.dof, 4, 4))
+
+    def residual(q: Array) -> Array:  # the compiled pose error (pose_error's numbers, a tenth of numpy's cost)
+        e = np.empty(6)
+        kin.pose_errors_into(np.array(q, dtype=np.float64), goal, chain, e, tip, frames)
+        e[3:] *= 100.0  # a hundredth of a radian weighs as a millimetre
+        return e
 
     constraint = {"type": "eq", "fun": residual}
     bounds = list(zip(instrument.lower, instrument.upper, strict=True))
