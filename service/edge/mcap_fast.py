@@ -1,4 +1,4 @@
-"""mcap's ``Writer.add_message``, the same bytes in a tenth of the time: the recorder's hot path.
+"""mcap's ``Writer.add_message`` and its chunks' message indexes, the same bytes in a tenth of the time.
 
 The mcap package's writer is plain Python: ``add_message`` builds a ``Message`` and writes it field by field,
 through a method call and a ``struct.pack`` per field, about 12 µs a message here, and the service records four
@@ -7,6 +7,12 @@ third of the service's own time per target. :class:`MessageAdder` does what ``ad
 writer's state (the statistics, the open chunk's message index, times and count, then the chunk's size check)
 with one ``struct.pack`` per message, so the file is the same byte for byte (``tests/test_recorder.py`` writes a
 recording both ways and compares the files).
+
+A chunk's message indexes (a timestamp and an offset per message) are written by mcap's ``MessageIndex.write``
+with two ``struct.pack`` calls per message, about 3 ms of Python for a 512-KiB chunk of the service's records,
+all of it holding the GIL on the recorder's thread: the target worker, woken meanwhile, waited for it (the
+stream's late answers and conflated targets at 1 kHz: experiments/recorder_gc.py). :class:`PackedIndex`
+keeps them packed as they come and writes them at once: the same bytes.
 
 It reaches into the writer's private state, so it is used only with the mcap release it was written against
 (:data:`WRITTEN_FOR`, the one ``requirements/service.txt`` pins) and a chunked writer; with any other it calls
@@ -26,6 +32,27 @@ from mcap.writer import Writer
 WRITTEN_FOR = "1.6.0"
 _MESSAGE = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 _FIELDS = 2 + 4 + 8 + 8  # a Message record's bytes before its data
+_PAIR = struct.Struct("<QQ")  # a MessageIndex entry: log time, offset in the chunk
+_INDEX_HEAD = struct.Struct("<HI")  # a MessageIndex record's channel id and its entries' length in bytes
+
+
+class PackedIndex(MessageIndex):
+    """A chunk's message index for one channel, kept packed: each message's timestamp and offset appended as the
+    16 bytes the index record holds (:meth:`add`), written at once (:meth:`write`, mcap's bytes). ``records`` stays
+    empty: a tuple per message would stay tracked by the garbage collector until the chunk is written."""
+
+    def __init__(self, channel_id: int) -> None:
+        super().__init__(channel_id=channel_id, records=[])
+        self.packed = bytearray()
+
+    def add(self, log_time: int, offset: int) -> None:
+        self.packed += _PAIR.pack(log_time, offset)
+
+    def write(self, stream: Any) -> None:
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write(_INDEX_HEAD.pack(self.channel_id, len(self.packed)))
+        stream.write(self.packed)
+        stream.finish_record()
 
 
 class MessageAdder:
@@ -64,9 +91,9 @@ class MessageAdder:
             chunk.message_end_time = log_time
         index = chunk.message_indices.get(channel_id)
         if index is None:
-            index = chunk.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+            index = chunk.message_indices[channel_id] = PackedIndex(channel_id)
         buffer = chunk.record_writer._buffer  # replaced whenever a chunk is finished: read each time
-        index.records.append((log_time, buffer.tell()))
+        index.add(log_time, buffer.tell())
         chunk.num_messages += 1
         buffer.write(_MESSAGE.pack(Opcode.MESSAGE, _FIELDS + len(data), channel_id, sequence, log_time, publish_time))
         buffer.write(data)

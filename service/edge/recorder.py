@@ -48,6 +48,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import replace
+from functools import cache
 from pathlib import Path
 from typing import BinaryIO
 
@@ -87,6 +88,17 @@ MAX_HANDED = 4096  # requests handed over and not yet written past which the one
 # One record as written (held_records.Entry): (channel spec, data, log time ns, sequence). The spec is
 # (_MSGPACK, instrument, kind, source, message encoding) or (_JSON, topic, schema name, schema body).
 _Entry = Entry
+
+
+@cache
+def _msgpack_spec(instrument: str, kind: str, source: str, encoding: str) -> tuple[str, str, str, str, str]:
+    """The one spec tuple of a msgpack channel, made once. The records of a request wait up to ``flush_seconds`` in
+    the recorder (kept until their chunk is on disk): with a spec of their own each, 8 tuples per target stayed
+    tracked by the garbage collector, and its collections in a 1 kHz stream (run on whichever thread allocates,
+    the target worker's most often) walked thousands of them, 0.15-1.5 ms each. An entry whose parts are a shared
+    spec, bytes and integers is untracked by the first collection that meets it
+    (experiments/recorder_gc.py measures it)."""
+    return (_MSGPACK, instrument, kind, source, encoding)
 
 
 class Recorder:
@@ -304,7 +316,7 @@ class Recorder:
         message_encoding)`` as :meth:`write` takes them. Handed over to the writer (:meth:`_hand_over`); the log
         time of a record without one is now."""
         now = time.time_ns()
-        self._hand_over([((_MSGPACK, instrument, kind, source or "", encoding), data,
+        self._hand_over([(_msgpack_spec(instrument, kind, source or "", encoding), data,
                           now if log_time is None else log_time, sequence)
                          for kind, data, sequence, source, log_time, encoding in records])
 
