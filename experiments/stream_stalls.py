@@ -1,6 +1,6 @@
 """Where a 1 kHz stream's conflated targets come from: the target worker's wakes logged against the client's sends.
 
-    .venv/bin/python experiments/stream_stalls.py [--seconds 20] [--schedstat]
+    .venv/bin/python experiments/stream_stalls.py [--seconds 20] [--schedstat] [--compression zstd|lz4|none]
 
 Starts ``endo-ik serve`` (recording) in a child process with the target worker's ``_take_targets`` wrapped: per wake
 its start and end (``perf_counter_ns``, the same clock as the client's across processes), the thread's CPU time, the
@@ -17,7 +17,9 @@ first and last target taken (their ids); beside it every collection of the garba
   collection over 300 µs.
 
 Then the collections in the stream per generation and the chunk finalizations (count, p50, max), and how many of the
-conflating wakes fell within a millisecond of a finalization.
+conflating wakes fell within a millisecond of a finalization. ``--compression``: the recorder's chunks compressed
+otherwise than as shipped (zstd), for this experiment only: how much of the conflation the compression's core
+accounts for.
 """
 
 from __future__ import annotations
@@ -40,11 +42,21 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def serve_logged(out: str, argv: list[str], schedstat: bool) -> int:
+def serve_logged(out: str, argv: list[str], schedstat: bool, compression: str) -> int:
     """``endo-ik serve argv`` with the worker's wakes, the collections and the finalizations logged to ``out``*.npy."""
     import mcap.writer as mcap_writer
 
     import service.edge.node as node
+    import service.edge.recorder as recorder
+
+    if compression != "zstd":
+        writer = recorder.Writer
+        kind = mcap_writer.CompressionType[compression.upper()]
+
+        def other_writer(*args: Any, **kwargs: Any) -> Any:
+            return writer(*args, **{**kwargs, "compression": kind})
+
+        recorder.Writer = other_writer  # type: ignore[misc]
 
     wakes: list[tuple[int, ...]] = []
     collections: list[tuple[int, int, int]] = []
@@ -156,10 +168,12 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--schedstat", action="store_true", help="read the worker's run-queue wait at each wake")
+    parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
+                        help="the recorder's chunks (default zstd, as shipped)")
     parser.add_argument("--serve-logged", help=argparse.SUPPRESS)  # the child: where to log
     args, rest = parser.parse_known_args()
     if args.serve_logged:
-        return serve_logged(args.serve_logged, rest, args.schedstat)
+        return serve_logged(args.serve_logged, rest, args.schedstat, args.compression)
     import zenoh
 
     from service.core.kinematics import Instrument
@@ -171,6 +185,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         out, port = str(Path(tmp) / "run"), spawn.free_port()
         command = [sys.executable, __file__, "--serve-logged", out, *(["--schedstat"] if args.schedstat else []),
+                   "--compression", args.compression,
                    "serve", "--listen", spawn.loopback(port), "--recordings", str(Path(tmp) / "recordings"),
                    "--log-level", "warning"]
         proc = subprocess.Popen(command, env={**os.environ, "PYTHONPATH": str(ROOT)})

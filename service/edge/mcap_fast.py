@@ -8,11 +8,11 @@ writer's state (the statistics, the open chunk's message index, times and count,
 with one ``struct.pack`` per message, so the file is the same byte for byte (``tests/test_recorder.py`` writes a
 recording both ways and compares the files).
 
-A chunk's message indexes (a timestamp and an offset per message) are written by mcap's ``MessageIndex.write``
-with two ``struct.pack`` calls per message, about 3 ms of Python for a 512-KiB chunk of the service's records,
-all of it holding the GIL on the recorder's thread: the target worker, woken meanwhile, waited for it (the
-stream's late answers and conflated targets at 1 kHz: experiments/recorder_gc.py). :class:`PackedIndex`
-keeps them packed as they come and writes them at once: the same bytes.
+A chunk's message indexes (a timestamp and an offset per message) are kept by mcap as a ``(time, offset)`` tuple
+per message, which the garbage collector walks until the chunk is written, and written by ``MessageIndex.write``
+with two ``struct.pack`` calls per message, holding the GIL: a 512-KiB chunk of the service's records finalized in
+2.7 ms alone. :class:`PackedIndex` keeps them packed as they come and writes them at once, the same bytes: 0.6 ms
+(experiments/recorder_gc.py).
 
 It reaches into the writer's private state, so it is used only with the mcap release it was written against
 (:data:`WRITTEN_FOR`, the one ``requirements/service.txt`` pins) and a chunked writer; with any other it calls
