@@ -173,3 +173,36 @@ def test_the_fast_message_path_writes_the_files_mcaps_writer_writes_byte_for_byt
     assert files[0] == files[1]
     read = list(make_reader(io.BytesIO(files[1])).iter_messages(log_time_order=False))
     assert [(m.log_time, m.data, m.sequence) for _, _, m in read] == [(t, d, s) for _, t, d, s in messages]
+
+
+def test_the_fast_path_and_mcaps_own_add_message_mixed_on_one_writer_write_mcaps_bytes():
+    """A chunk indexed by both (mcap's add_message called on a writer the fast path also adds to): the packed index
+    holds both, in the chunk's order, as mcap's writer alone would have written it."""
+    import io
+    import random
+
+    from mcap.writer import CompressionType, Writer
+
+    from service.edge.mcap_fast import MessageAdder
+
+    rng = random.Random(6)
+    messages = [(rng.randrange(2), 1_797_000_000_000_000_000 + k, rng.randbytes(rng.randrange(200)), k)
+                for k in range(2000)]
+    files = []
+    for mixed in (False, True):
+        buffer = io.BytesIO()
+        writer = Writer(buffer, compression=CompressionType.ZSTD, chunk_size=32 * 1024)
+        writer.start(profile="", library="endo-ik")
+        schema = writer.register_schema(name="s", encoding="jsonschema", data=b"{}")
+        channels = [writer.register_channel(topic=f"/t{k}", message_encoding="msgpack", schema_id=schema)
+                    for k in range(2)]
+        adder = MessageAdder(writer)
+        for k, (channel, log_time, data, sequence) in enumerate(messages):
+            if mixed and k % 3:
+                adder.add(channels[channel], log_time, data, log_time, sequence)
+            else:
+                writer.add_message(channels[channel], log_time=log_time, data=data, publish_time=log_time,
+                                   sequence=sequence)
+        writer.finish()
+        files.append(buffer.getvalue())
+    assert files[0] == files[1]

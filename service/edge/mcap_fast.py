@@ -49,9 +49,13 @@ class PackedIndex(MessageIndex):
         self.packed += _PAIR.pack(log_time, offset)
 
     def write(self, stream: Any) -> None:
+        packed = self.packed
+        if self.records:  # mcap's own add_message indexed into this chunk too: both, in the chunk's order
+            pairs = sorted([*_PAIR.iter_unpack(packed), *self.records], key=lambda pair: pair[1])
+            packed = bytearray(b"".join(_PAIR.pack(*pair) for pair in pairs))
         stream.start_record(Opcode.MESSAGE_INDEX)
-        stream.write(_INDEX_HEAD.pack(self.channel_id, len(self.packed)))
-        stream.write(self.packed)
+        stream.write(_INDEX_HEAD.pack(self.channel_id, len(packed)))
+        stream.write(packed)
         stream.finish_record()
 
 
@@ -93,7 +97,10 @@ class MessageAdder:
         if index is None:
             index = chunk.message_indices[channel_id] = PackedIndex(channel_id)
         buffer = chunk.record_writer._buffer  # replaced whenever a chunk is finished: read each time
-        index.add(log_time, buffer.tell())
+        if type(index) is PackedIndex:
+            index.add(log_time, buffer.tell())
+        else:  # made by mcap's own add_message in this chunk: its kind of entry
+            index.records.append((log_time, buffer.tell()))
         chunk.num_messages += 1
         buffer.write(_MESSAGE.pack(Opcode.MESSAGE, _FIELDS + len(data), channel_id, sequence, log_time, publish_time))
         buffer.write(data)
