@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 from mcap.reader import make_reader
 
@@ -139,70 +140,57 @@ def test_the_state_names_the_open_file_through_rotations_and_a_normal_run_loses_
     assert rec.state.ok and rec.state.records_lost == 0 and _count(rec.files) == 300
 
 
+def _mcap_bytes(messages: list[tuple[int, int, bytes, int]], n_channels: int, chunk_size: int,
+                fast: Callable[[int], bool]) -> bytes:
+    """A recording of ``messages`` ``(channel, log time, data, sequence)`` on ``n_channels`` channels: message ``k``
+    through service/edge/mcap_fast.py where ``fast(k)``, else through mcap's own ``Writer.add_message``."""
+    import io
+
+    from mcap.writer import CompressionType, Writer
+
+    from service.edge.mcap_fast import MessageAdder
+
+    buffer = io.BytesIO()
+    writer = Writer(buffer, compression=CompressionType.ZSTD, chunk_size=chunk_size)
+    writer.start(profile="", library="endo-ik")
+    schema = writer.register_schema(name="s", encoding="jsonschema", data=b"{}")
+    channels = [writer.register_channel(topic=f"/t{k}", message_encoding="msgpack", schema_id=schema)
+                for k in range(n_channels)]
+    adder = MessageAdder(writer)
+    assert adder.fast
+    for k, (channel, log_time, data, sequence) in enumerate(messages):
+        if fast(k):
+            adder.add(channels[channel], log_time, data, log_time, sequence)
+        else:
+            writer.add_message(channels[channel], log_time=log_time, data=data, publish_time=log_time,
+                               sequence=sequence)
+    writer.finish()
+    return buffer.getvalue()
+
+
 def test_the_fast_message_path_writes_the_files_mcaps_writer_writes_byte_for_byte(tmp_path):
     """service/edge/mcap_fast.py against mcap's own Writer.add_message: the same records, chunks, indexes and
     summary, on several channels, across chunk boundaries, with times out of order."""
     import io
     import random
 
-    from mcap.writer import CompressionType, Writer
-
-    from service.edge.mcap_fast import MessageAdder
-
     rng = random.Random(5)
     messages = [(rng.randrange(3), 1_797_000_000_000_000_000 + rng.randrange(10**9), rng.randbytes(rng.randrange(400)),
                  rng.randrange(2**32)) for _ in range(3000)]
-    files = []
-    for fast in (False, True):
-        buffer = io.BytesIO()
-        writer = Writer(buffer, compression=CompressionType.ZSTD, chunk_size=64 * 1024)
-        writer.start(profile="", library="endo-ik")
-        schema = writer.register_schema(name="s", encoding="jsonschema", data=b"{}")
-        channels = [writer.register_channel(topic=f"/t{k}", message_encoding="msgpack", schema_id=schema)
-                    for k in range(3)]
-        adder = MessageAdder(writer)
-        assert adder.fast
-        for channel, log_time, data, sequence in messages:
-            if fast:
-                adder.add(channels[channel], log_time, data, log_time, sequence)
-            else:
-                writer.add_message(channels[channel], log_time=log_time, data=data, publish_time=log_time,
-                                   sequence=sequence)
-        writer.finish()
-        files.append(buffer.getvalue())
-    assert files[0] == files[1]
-    read = list(make_reader(io.BytesIO(files[1])).iter_messages(log_time_order=False))
+    mcaps = _mcap_bytes(messages, 3, 64 * 1024, lambda k: False)
+    fast = _mcap_bytes(messages, 3, 64 * 1024, lambda k: True)
+    assert mcaps == fast
+    read = list(make_reader(io.BytesIO(fast)).iter_messages(log_time_order=False))
     assert [(m.log_time, m.data, m.sequence) for _, _, m in read] == [(t, d, s) for _, t, d, s in messages]
 
 
 def test_the_fast_path_and_mcaps_own_add_message_mixed_on_one_writer_write_mcaps_bytes():
     """A chunk indexed by both (mcap's add_message called on a writer the fast path also adds to): the packed index
     holds both, in the chunk's order, as mcap's writer alone would have written it."""
-    import io
     import random
-
-    from mcap.writer import CompressionType, Writer
-
-    from service.edge.mcap_fast import MessageAdder
 
     rng = random.Random(6)
     messages = [(rng.randrange(2), 1_797_000_000_000_000_000 + k, rng.randbytes(rng.randrange(200)), k)
                 for k in range(2000)]
-    files = []
-    for mixed in (False, True):
-        buffer = io.BytesIO()
-        writer = Writer(buffer, compression=CompressionType.ZSTD, chunk_size=32 * 1024)
-        writer.start(profile="", library="endo-ik")
-        schema = writer.register_schema(name="s", encoding="jsonschema", data=b"{}")
-        channels = [writer.register_channel(topic=f"/t{k}", message_encoding="msgpack", schema_id=schema)
-                    for k in range(2)]
-        adder = MessageAdder(writer)
-        for k, (channel, log_time, data, sequence) in enumerate(messages):
-            if mixed and k % 3:
-                adder.add(channels[channel], log_time, data, log_time, sequence)
-            else:
-                writer.add_message(channels[channel], log_time=log_time, data=data, publish_time=log_time,
-                                   sequence=sequence)
-        writer.finish()
-        files.append(buffer.getvalue())
-    assert files[0] == files[1]
+    mcaps = _mcap_bytes(messages, 2, 32 * 1024, lambda k: False)
+    assert _mcap_bytes(messages, 2, 32 * 1024, lambda k: k % 3 != 0) == mcaps

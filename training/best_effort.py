@@ -38,14 +38,11 @@ def best_effort_optimum(
     scale = np.array([1 / float(s_p)] * 3 + [orientation] * 3)
     half_power = (formulation.best_effort_norm - 2.0) / 2.0
 
-    # the compiled pose error (pose_error's numbers, a tenth of numpy's cost per configuration: least_squares
-    # differentiates it numerically, some 30 calls per start)
-    chain, target = chain_array(instrument), np.ascontiguousarray(target2base, dtype=np.float64)
-    e, tip, frames = np.empty(6), np.empty((4, 4)), np.empty((instrument.dof, 4, 4))
+    # the compiled pose error (least_squares differentiates it numerically, some 30 calls per start)
+    error = kin.pose_error_at(chain_array(instrument), target2base)
 
     def residual(q: Array) -> Array:
-        kin.pose_errors_into(np.array(q, dtype=np.float64), target, chain, e, tip, frames)
-        u = e * scale
+        u = error(q) * scale
         if half_power == 0.0:
             return u
         x, y = np.linalg.norm(u[:3]) + _TINY, np.linalg.norm(u[3:]) + _TINY

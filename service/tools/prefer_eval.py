@@ -47,12 +47,10 @@ def make_targets(instrument: Instrument, n: int, seed: int) -> tuple[Array, Arra
 def optimum(instrument: Instrument, target: Array, ref: Array, w: Array, starts: list[Array]) -> float | None:
     """The least ``Σ (wⱼ·(qⱼ − refⱼ))²`` over the configurations inside the limits whose tip meets ``target``
     (within :data:`FEASIBLE_MM` and :data:`FEASIBLE_DEG`), SLSQP from each of ``starts``; ``None``: none met it."""
-    chain, goal = chain_array(instrument), np.ascontiguousarray(target, dtype=np.float64)
-    tip, frames = np.empty((4, 4)), np.empty((instrument.dof, 4, 4))
+    error = kin.pose_error_at(chain_array(instrument), target)
 
-    def residual(q: Array) -> Array:  # the compiled pose error (pose_error's numbers, a tenth of numpy's cost)
-        e = np.empty(6)
-        kin.pose_errors_into(np.array(q, dtype=np.float64), goal, chain, e, tip, frames)
+    def residual(q: Array) -> Array:
+        e = error(q)
         e[3:] *= 100.0  # a hundredth of a radian weighs as a millimetre
         return e
 

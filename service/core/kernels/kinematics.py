@@ -17,6 +17,7 @@ bit (``tests/test_policy_solver.py``).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -259,3 +260,18 @@ def pose_of(px: float, py: float, pz: float, qx: float, qy: float, qz: float, qw
     T[2, 0], T[2, 1], T[2, 2], T[2, 3] = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y), pz
     T[3, 0], T[3, 1], T[3, 2], T[3, 3] = 0.0, 0.0, 0.0, 1.0
     return T
+
+
+def pose_error_at(chain: Array, target: Array) -> Callable[[Array], Array]:
+    """``q`` ``(J,)`` → its pose error ``(6,)`` against ``target`` ``(4, 4)`` (mm, then a rotation vector in rad), a
+    new array per call: :func:`pose_errors_into` for scipy's residuals (the numbers of
+    :func:`service.core.kinematics.pose_error`, a tenth of numpy's cost per configuration)."""
+    goal = np.ascontiguousarray(target, dtype=np.float64)
+    tip, frames = np.empty((4, 4)), np.empty((chain.shape[1], 4, 4))
+
+    def error(q: Array) -> Array:
+        e = np.empty(6)
+        pose_errors_into(np.array(q, dtype=np.float64), goal, chain, e, tip, frames)
+        return e
+
+    return error
