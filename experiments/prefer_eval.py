@@ -12,10 +12,10 @@ seconds), each target solved from the last answer with ``nearest`` and without a
 the largest range-scaled joint jump between two answers against the path's own largest step there; also on the
 chains of each ``--stream-also`` seed (the stream alone). A redundant chain's answers drift along the self-motion:
 least motion alone slid one into its limits until it had to jump (0.9 of a range); the limit margin
-(:func:`service.core.goals.limit_margin`) was chosen on the streams of seed 2000's chains and is checked on seed
-2001's, where it does not remove every jump (the results say which).
+(:func:`service.core.goals.limit_margin`) was chosen on the streams of seed 2000's chains and is checked on those of
+seeds 2001-2003, where it does not remove every jump (the results say which).
 
-The results were made with the defaults (about 35 minutes on two cores).
+The results were made with the defaults (about 7 minutes on two cores).
 """
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ def main() -> None:
     parser.add_argument("--reference", type=int, default=40)
     parser.add_argument("--stream-s", type=float, default=10.0)
     parser.add_argument("--seed", type=int, default=2000)
-    parser.add_argument("--stream-also", type=int, nargs="*", default=[2001],
+    parser.add_argument("--stream-also", type=int, nargs="*", default=[2001, 2002, 2003],
                         help="more seeds of held-out chains, the stream alone on each (a check of the stream's "
                              "figures on chains the margin was not chosen on)")
     parser.add_argument("--out", type=Path, default=Path("experiments/results/prefer"))

@@ -101,6 +101,44 @@ def test_a_stream_with_nearest_follows_the_path_and_a_held_target_does_not_move_
     np.testing.assert_array_equal(again.q, q)
 
 
+# On HELD_OUT_8 near a singularity (its Jacobian's least singular value a 1/17,000 of its largest): a stream's answer
+# there (experiments/prefer_eval.py, seed 2001, sample 1,318) and the path's next two points. A finish by the cost's
+# Gauss-Newton steps alone crept 0.2 % of the cost per iteration and stopped at its cap wherever it had got to,
+# spending the tolerance's slack; the next answer moved a joint 7.4 times the path's own step.
+NEAR_SINGULAR_START = [31.949992014255397, 0.4873023629074335, -0.21317130161669834, 0.0005110108252975646,
+                       -0.452331671612268, -0.8047789564017863, 0.36691715808872644, 0.20021899955139888]
+NEAR_SINGULAR_TARGET_Q = [21.045271376615826, -0.2997305097358217, -0.012735035403407424, 0.0011042615776386544,
+                          0.4423075153516578, -0.3183558392139999, -0.4294237114558952, 0.20004003497792397]
+
+
+def test_nearest_near_a_singularity_stops_at_the_least_motion_on_the_goal_itself():
+    """The finish's Newton steps (the goal's curvature in its Hessian) reach the least cost (motion and limit margin)
+    among the configurations that meet the pose itself, as SLSQP finds it (the pose within 1e-6 mm and 1e-6 rad),
+    in a few iterations, far below the cap; not a point anywhere in the tolerance where the iterations ran out."""
+    from scipy.optimize import minimize
+
+    from service.core.kernels import kinematics as kin
+    from service.core.kernels.goals import PREFER_ITERATIONS
+    from service.core.kernels.layout import chain_array
+
+    inst = Instrument.from_file(HELD_OUT_8)
+    start, target = np.array(NEAR_SINGULAR_START), inst.fk(np.array(NEAR_SINGULAR_TARGET_Q))
+    r = PolicySolver.load(None, inst).solve(target, start, TOL, prefer="nearest")
+    assert r.status == "reached" and r.info["prefer_from_start"] == 1.0, r.info
+    assert r.info["prefer_iterations"] <= 10 < PREFER_ITERATIONS, r.info
+    ref, w = preference_terms("nearest", start, inst.lower, inst.upper, bending_joints(inst))
+    soft = limit_margin(start, inst.lower, inst.upper)
+
+    def cost(q: np.ndarray) -> float:
+        return preference_cost(q, ref, w) + margin_cost(q, soft)
+
+    error = kin.pose_error_at(chain_array(inst), target)
+    best = minimize(cost, r.q, constraints=[{"type": "eq", "fun": error}], method="SLSQP",
+                    bounds=list(zip(inst.lower, inst.upper, strict=True)), options={"maxiter": 500, "ftol": 1e-16})
+    assert np.max(np.abs(error(best.x))) <= 1e-6, best
+    assert np.sqrt(cost(r.q) / cost(best.x)) == pytest.approx(1.0, abs=0.01), (cost(r.q), cost(best.x))
+
+
 def test_a_preference_is_served_named_in_the_result_recorded_and_replayed(seven, tmp_path):
     """Over Zenoh, one service, the 7-joint chain and Table I: ``prefer`` applied where the goal leaves freedom and
     said so, the instrument's default (``nearest``) when a request names none, ``any`` as chance gives; Table I's

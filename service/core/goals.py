@@ -132,8 +132,8 @@ def limit_margin(q_start: Array, lower: Array, upper: Array) -> Array:
     cost); going past costs ``(MARGIN_WEIGHT · excess / range)²``. Without it the least motion slides a redundant
     chain along its limits until the pose needs a far solution (a 1 kHz stream on a held-out 7-joint chain jumped
     0.9 of a joint's range once in 10,000 samples, 2,372 times the path's own step); the margin and its weight were
-    chosen on the streams of ``experiments/prefer_eval.py``'s chains (seed 2000) and checked on others (seed 2001):
-    see its results for what they do and do not remove."""
+    chosen on the streams of ``experiments/prefer_eval.py``'s chains (seed 2000) and checked on others (seeds
+    2001-2003): see its results for what they do and do not remove (a chain slid to its limits all the same)."""
     lower, upper = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
     span = upper - lower
     q0 = np.asarray(q_start, dtype=np.float64)

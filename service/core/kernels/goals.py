@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 from numba import njit
+from numpy.typing import NDArray
 
 from service.core.kernels.kinematics import jacobian, pose_errors_into
 from service.core.kernels.layout import C_LOWER, C_UPPER
@@ -159,7 +160,9 @@ def _prioritized(q: Array, target: Array, chain: Array, damping: float, max_iter
     return done
 
 
-PREFER_ITERATIONS = 40  # the preference's cap: each iteration a null-space step and its return to the goal
+PREFER_ITERATIONS = 40  # the preference's cap: each iteration a Newton step on the goal's manifold and its return
+NEWTON_STEP_MAX = 0.1  # the largest move of one Newton step, a share of a joint's range (the line search halves it)
+NEWTON_STEP_CONVERGED = 1e-9  # a Newton step below this (a share of the range): the least cost on the goal reached
 _CORRECTIONS = 4  # Gauss-Newton steps that bring a trial back within the held tolerance
 
 
@@ -230,6 +233,108 @@ def _returned(trial: Array, target: Array, chain: Array, rows: int, scale: Array
 
 
 @njit(cache=True, fastmath=False)
+def _fixed_at_limits(q: Array, chain: Array, dx: Array, fixed: NDArray[np.bool_]) -> bool:
+    """Mark in ``fixed`` the joints at a limit that ``dx`` would push further out; whether any was newly marked."""
+    more = False
+    for j in range(q.shape[0]):
+        out = (q[j] <= chain[C_LOWER, j] and dx[j] < 0.0) or (q[j] >= chain[C_UPPER, j] and dx[j] > 0.0)
+        if out and not fixed[j]:
+            fixed[j] = True
+            more = True
+    return more
+
+
+@njit(cache=True, fastmath=False)
+def _newton_step(q: Array, target: Array, chain: Array, rows: int, scale: Array, stop_mm: float, stop_rad: float,
+                 A: Array, r: Array, A2: Array, r2: Array, fixed: NDArray[np.bool_], e: Array, tip: Array,
+                 frames: Array) -> Array:
+    """The Newton step (range-scaled joints) of the preference's cost on the goal's manifold: the least-norm step
+    back to the goal (``A⁺r``) plus the reduced Newton step of the Lagrangian in the goal's null space, whose
+    Hessian is the cost's (``A2ᵀA2``) and the goal's curvature weighed by its multipliers (``A``'s change along
+    each joint, by differences). ``A``, ``r``: the goal's rows at ``q`` (:func:`_goal_rows`); ``A2``, ``r2``: the
+    cost's (:func:`_cost_rows`); the joints ``fixed`` do not move. Near a singularity the multipliers are large and
+    that curvature is what sets the least cost: without it each step of the cost's Gauss-Newton reaches little, and
+    a finish that stops at its cap answers wherever it got to (on a 1 kHz stream, a joint moved 7.4 times the
+    path's own step). Overwrites ``e``, ``tip``, ``frames``; zeros where the step cannot be made."""
+    dof = q.shape[0]
+    Af = A.copy()
+    for j in range(dof):
+        if fixed[j]:
+            for i in range(rows):
+                Af[i, j] = 0.0
+    gf = np.zeros(dof)  # the cost's gradient, ½‖A2·x − r2‖² at x = 0
+    H = np.zeros((dof, dof))
+    for j in range(dof):
+        if not fixed[j]:
+            gf[j] = -A2[j, j] * r2[j]
+            H[j, j] = A2[j, j] * A2[j, j]
+    G = Af @ Af.T
+    for i in range(rows):
+        G[i, i] += 1e-12
+    nu = np.linalg.solve(G, Af @ gf)  # the goal's multipliers: Afᵀ·ν ≈ ∇cost
+    base = Af.T @ nu
+    qp = q.copy()
+    Ap = np.empty((rows, dof))
+    rp = np.empty(rows)
+    eps = 1e-6
+    for j in range(dof):
+        if fixed[j]:
+            continue
+        qp[j] = q[j] + eps * scale[j]
+        pose_errors_into(qp, target, chain, e, tip, frames)
+        _goal_rows(jacobian(qp, tip, frames, chain), e, rows, scale, stop_mm, stop_rad, Ap, rp)
+        qp[j] = q[j]
+        for k in range(dof):
+            if fixed[k]:
+                continue
+            moved = 0.0
+            for i in range(rows):
+                moved += Ap[i, k] * nu[i]
+            H[k, j] -= (moved - base[k]) / eps
+    H = 0.5 * (H + H.T)
+    for j in range(dof):
+        if fixed[j]:
+            H[j, j] = 1.0
+    _, _, vt = np.linalg.svd(Af)
+    Z = np.ascontiguousarray(vt[rows:, :].T)
+    restore = _damped_pinv(Af, 1e-4) @ r
+    Hr = Z.T @ H @ Z
+    ev = np.linalg.eigvalsh(Hr)
+    floor = 1e-4 * max(1.0, ev[-1])
+    if ev[0] < floor:
+        for i in range(Hr.shape[0]):
+            Hr[i, i] += floor - ev[0]
+    dx = restore - Z @ np.linalg.solve(Hr, Z.T @ (gf + H @ restore))
+    largest = 0.0
+    for j in range(dof):
+        if fixed[j]:
+            dx[j] = 0.0
+        largest = max(largest, abs(dx[j]))
+    if not math.isfinite(largest):
+        return np.zeros(dof)
+    if largest > NEWTON_STEP_MAX:
+        dx *= NEWTON_STEP_MAX / largest
+    return dx
+
+
+@njit(cache=True, fastmath=False)
+def _kept_trial(q: Array, dq: Array, cost: float, q_ref: Array, weights: Array, soft: Array, target: Array,
+                chain: Array, rows: int, scale: Array, stop_mm: float, stop_rad: float, hold: float, damping: float,
+                trial: Array, e: Array, tip: Array, frames: Array) -> float:
+    """``q + step·dq``, the step halved up to ten times until the trial returned to within ``hold`` tolerances of
+    the goal (:func:`_returned`) costs less than ``cost``: that cost, the trial in ``trial``; else ``-1``."""
+    step = 1.0
+    for _try in range(10):
+        _measure_trial(q, dq, step, scale, trial, target, chain, e, tip, frames)
+        if _returned(trial, target, chain, rows, scale, stop_mm, stop_rad, hold, damping, e, tip, frames):
+            new_cost = _preference_cost(trial, q_ref, weights, soft)
+            if new_cost < cost:
+                return new_cost
+        step *= 0.5
+    return -1.0
+
+
+@njit(cache=True, fastmath=False)
 def prefer(q: Array, q_ref: Array, weights: Array, soft: Array, target: Array, chain: Array, rows: int,
            damping: float, max_iterations: int, stop_mm: float, stop_rad: float) -> int:
     """Move a reached ``q`` (J,) in place to the configuration the preference asks for among those that meet the
@@ -239,11 +344,13 @@ def prefer(q: Array, q_ref: Array, weights: Array, soft: Array, target: Array, c
     :func:`service.core.goals.limit_margin`), with the goal held (``rows`` 3: the position within ``stop_mm``; 6:
     the pose, the orientation within ``stop_rad`` too), the joints inside their limits.
 
-    Each iteration steps in the null space of the goal's Jacobian (the Gauss-Newton step of the cost there, a joint
-    at a limit that it would push out held), returns the trial to within half the tolerance (or as close as ``q``
-    began, when that is farther) with a few Gauss-Newton steps of the goal, and keeps it when the cost is lower,
-    halving the step otherwise; it stops when no step lowers the cost by a part in 10⁹, or after
-    ``max_iterations``. Returns the iterations kept (0: ``q`` unchanged)."""
+    Each iteration takes the Newton step of the cost on the goal's manifold (:func:`_newton_step`: the goal's
+    curvature included, a joint at a limit that it would push out held), returns the trial to within half the
+    tolerance (or as close as ``q`` began, when that is farther) with a few Gauss-Newton steps of the goal, and
+    keeps it when the cost is lower, halving the step otherwise. It stops when the Newton step is below
+    :data:`NEWTON_STEP_CONVERGED` (the least cost on the goal itself reached: the tolerance's slack is not spent
+    on lowering it, so that answers of a stream stay on one manifold), when no step lowers the cost by a part in
+    10⁶, or after ``max_iterations``. Returns the iterations kept (0: ``q`` unchanged)."""
     dof = q.shape[0]
     e, tip, frames, trial, scale = _work(q, chain)
     pose_errors_into(q, target, chain, e, tip, frames)
@@ -253,6 +360,7 @@ def prefer(q: Array, q_ref: Array, weights: Array, soft: Array, target: Array, c
     r = np.empty(rows)
     A2 = np.zeros((dof, dof))
     r2 = np.empty(dof)
+    fixed = np.zeros(dof, dtype=np.bool_)
     done = 0
     for _ in range(max_iterations):
         if cost == 0.0:
@@ -261,26 +369,18 @@ def prefer(q: Array, q_ref: Array, weights: Array, soft: Array, target: Array, c
         J = jacobian(q, tip, frames, chain)
         _goal_rows(J, e, rows, scale, stop_mm, stop_rad, A, r)
         _cost_rows(q, q_ref, weights, soft, scale, A2, r2)
-        dq = np.zeros(dof)
-        for _pass in range(2):  # the second pass holds the joints the first would push past a limit
-            P = _damped_pinv(A, 1e-4)
-            N = np.eye(dof) - P @ A
-            dq = N @ (_damped_pinv(A2 @ N, damping) @ r2)
-            if _pass == 0:
-                _held(q, chain, dq, A)
-                _held(q, chain, dq, A2)
-        step = 1.0
-        kept = False
-        new_cost = cost
-        for _try in range(10):
-            _measure_trial(q, dq, step, scale, trial, target, chain, e, tip, frames)
-            if _returned(trial, target, chain, rows, scale, stop_mm, stop_rad, hold, damping, e, tip, frames):
-                new_cost = _preference_cost(trial, q_ref, weights, soft)
-                if new_cost < cost:
-                    kept = True
-                    break
-            step *= 0.5
-        if not kept:
+        fixed[:] = False
+        dq = _newton_step(q, target, chain, rows, scale, stop_mm, stop_rad, A, r, A2, r2, fixed, e, tip, frames)
+        if _fixed_at_limits(q, chain, dq, fixed):
+            dq = _newton_step(q, target, chain, rows, scale, stop_mm, stop_rad, A, r, A2, r2, fixed, e, tip, frames)
+        largest = 0.0
+        for j in range(dof):
+            largest = max(largest, abs(dq[j]))
+        if largest < NEWTON_STEP_CONVERGED:
+            break
+        new_cost = _kept_trial(q, dq, cost, q_ref, weights, soft, target, chain, rows, scale, stop_mm, stop_rad,
+                               hold, damping, trial, e, tip, frames)
+        if new_cost < 0.0:
             break
         q[:] = trial
         done += 1
