@@ -15,12 +15,13 @@ from service.core.goals import GOAL_ROWS, freedom, limit_margin, preference_term
 from service.core.kernels.goals import PREFER_ITERATIONS
 from service.core.kernels.goals import approach as approach_kernel
 from service.core.kernels.goals import prefer as prefer_kernel
+from service.core.kernels.kinematics import pose_errors as compiled_pose_errors
 from service.core.kernels.layout import chain_array
 from service.core.kernels.loop import interpolate_path
 from service.core.kinematics import Instrument
 from service.core.structure import bending_joints
 from service.core.types import Array, Prefer
-from service.solvers.result import SolveResult, Tolerance, finish, pose_errors
+from service.solvers.result import SolveResult, Tolerance, finish
 
 PREFER_DAMPING = 1e-3  # λ of the null-space step's damped inverse (range-scaled joints)
 APPROACH_ITERATIONS = 12  # the start's least-motion steps to the goal (from a stream's last answer: 1 or 2)
@@ -84,7 +85,8 @@ class Preferences:
             return replace(r, info={**r.info, "prefer_iterations": 0.0})
         segment = interpolate_path(np.stack([origin[-1], q]), self.bounds)[1:]
         done = finish(inst, r.solver, np.vstack([origin, segment]), target2base, tolerance, r.steps,
-                      (r.start_position_error_mm, r.start_orientation_error_deg), pose_errors(inst, q, target2base),
+                      (r.start_position_error_mm, r.start_orientation_error_deg),
+                      compiled_pose_errors(q, target, self.chain),
                       r.goal)
         if done.status != "reached":  # held within the tolerance by the kernel's twin: never seen, never kept
             return r
