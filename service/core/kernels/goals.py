@@ -32,10 +32,16 @@ def _damped_pinv(A: Array, damping: float) -> Array:
 
 
 @njit(cache=True, fastmath=False)
+def _pushed_out(q: Array, chain: Array, direction: Array, j: int) -> bool:
+    """Whether joint ``j`` is at a limit that ``direction`` would push further out."""
+    return (q[j] <= chain[C_LOWER, j] and direction[j] < 0.0) or (q[j] >= chain[C_UPPER, j] and direction[j] > 0.0)
+
+
+@njit(cache=True, fastmath=False)
 def _held(q: Array, chain: Array, direction: Array, columns: Array) -> None:
     """Zero the columns of joints at a limit that ``direction`` would push further out."""
     for j in range(q.shape[0]):
-        if (q[j] <= chain[C_LOWER, j] and direction[j] < 0.0) or (q[j] >= chain[C_UPPER, j] and direction[j] > 0.0):
+        if _pushed_out(q, chain, direction, j):
             for r in range(columns.shape[0]):
                 columns[r, j] = 0.0
 
@@ -237,8 +243,7 @@ def _fixed_at_limits(q: Array, chain: Array, dx: Array, fixed: NDArray[np.bool_]
     """Mark in ``fixed`` the joints at a limit that ``dx`` would push further out; whether any was newly marked."""
     more = False
     for j in range(q.shape[0]):
-        out = (q[j] <= chain[C_LOWER, j] and dx[j] < 0.0) or (q[j] >= chain[C_UPPER, j] and dx[j] > 0.0)
-        if out and not fixed[j]:
+        if not fixed[j] and _pushed_out(q, chain, dx, j):
             fixed[j] = True
             more = True
     return more
