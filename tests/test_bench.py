@@ -59,6 +59,34 @@ def test_the_stream_bench_puts_targets_at_a_rate_beside_the_bare_echo_and_every_
     # the service's own threads are told apart by the names it gives them (the echo gives none)
     assert 0 < service["cpu_us_per_target_targets"] <= service["cpu_us_per_target_service"]
     assert echo["cpu_us_per_target_targets"] == echo["cpu_us_per_target_recorder"] == 0
+    # the echo that conflates as the service does answers or drops each target
+    conflating = r["echo_conflating"]
+    assert conflating["sent"] == 400 and 0 < conflating["answered"] <= 400
     table = stream_table(r)
     assert "bare Python Zenoh echo" in table and "endo-ik serve, target → IKResult" in table
+    assert "the echo, conflating" in table and f"no work per target: {conflating['unanswered']} of 400" in table
     assert "requests recorded 400 of 400" in table
+
+
+def test_the_conflating_echo_answers_the_newest_of_a_burst_and_nothing_twice():
+    from pathlib import Path
+
+    import zenoh
+
+    from service.core.kinematics import Instrument
+    from service.edge import thread_names
+    from service.edge.zenoh_config import client_config
+    from service.tools import spawn, stream
+
+    inst = Instrument.default()
+    payloads = stream.target_payloads(inst, stream.smooth_path(inst, 300, 1000.0))
+    echo = stream.start_echo(spawn.free_port(), conflate=True)
+    try:
+        with zenoh.open(client_config(echo.endpoint)) as session:  # 300 puts back to back: a burst
+            run = stream.stream(session, stream.ECHO_IN, stream.ECHO_OUT, payloads, 1e7, pid=echo.proc.pid)
+        names = {(task / "comm").read_text().strip() for task in Path(f"/proc/{echo.proc.pid}/task").iterdir()}
+    finally:
+        echo.stop()
+    assert run.received_ns[-1] > 0  # the newest is always answered
+    assert 0 < run.answered <= 300  # each at most once (an id answered twice is counted once by the client)
+    assert thread_names.TARGETS in names  # one worker, named as the service's (its CPU is told apart by the name)

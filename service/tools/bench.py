@@ -161,7 +161,8 @@ def bench_stream(rate_hz: float = 1000.0, seconds: float = 60.0, connect: str | 
                  serve_args: tuple[str, ...] = (), instrument: Instrument | None = None,
                  echo_seconds: float | None = None, recordings: Path | None = None) -> dict[str, Any]:
     """``endo-ik bench service --rate``: targets along smooth paths of the instrument at ``rate_hz`` for ``seconds``
-    (:mod:`service.tools.stream`), first through the bare Python Zenoh echo, then to the service (started here,
+    (:mod:`service.tools.stream`), first through the bare Python Zenoh echo, then through the echo that conflates as
+    the service does (what conflation alone drops on this machine), then to the service (started here,
     recording to ``recordings`` or a temporary folder, unless ``connect`` names one: then its CPU is not measured),
     from the same client in the same run.
 
@@ -174,13 +175,14 @@ def bench_stream(rate_hz: float = 1000.0, seconds: float = 60.0, connect: str | 
     payloads = stream.target_payloads(inst, path)
     echo_payloads = payloads[:max(1, round(rate_hz * (seconds if echo_seconds is None else echo_seconds)))]
     out: dict[str, Any] = {"rate_hz": rate_hz, "seconds": seconds, "instrument": instrument_name}
-    echo = stream.start_echo(harness.free_port())
-    try:
-        with zenoh.open(client_config(echo.endpoint)) as session:
-            out["echo"] = stream.stream(session, stream.ECHO_IN, stream.ECHO_OUT, echo_payloads, rate_hz,
-                                        pid=echo.proc.pid).summary()
-    finally:
-        echo.stop()
+    for side, conflate in (("echo", False), ("echo_conflating", True)):
+        echo = stream.start_echo(harness.free_port(), conflate=conflate)
+        try:
+            with zenoh.open(client_config(echo.endpoint)) as session:
+                out[side] = stream.stream(session, stream.ECHO_IN, stream.ECHO_OUT, echo_payloads, rate_hz,
+                                          pid=echo.proc.pid).summary()
+        finally:
+            echo.stop()
     service = None
     tmp = tempfile.TemporaryDirectory()
     if connect is None:
@@ -236,21 +238,29 @@ def _recorded_requests(service: harness.ServiceProcess, key: str) -> Any:
 def stream_table(r: dict[str, Any]) -> str:
     """The stream bench's table (µs), the service beside the bare echo, and the ratios."""
     e, s = r["echo"], r["service"]
+    c = r.get("echo_conflating")
+    by_echo = f" (the conflating echo, no work per target: {c['unanswered']} of {c['sent']})" if c else ""
     busy = s.get("busy_us") or {}
     lines = [f"Target stream at {r['rate_hz']:g} Hz for {r['seconds']:g} s along smooth paths of the instrument, one "
-             "client, in one run: the bare Python Zenoh echo, then `endo-ik serve` (recording).", "",
+             "client, in one run: the bare Python Zenoh echo, the echo that conflates as the service does (Zenoh's "
+             "FIFO channel, one worker that republishes only the newest waiting payload: what conflation alone drops), "
+             "then "
+             "`endo-ik serve` (recording).", "",
              "| | sent | answered | not answered | p50 µs | p99 µs | p99.9 µs | max µs | CPU µs/target: all | "
              "Zenoh threads | the rest | of it: the target worker | the recorder |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for name, x in (("bare Python Zenoh echo", e), ("endo-ik serve, target → IKResult", s)):
-        parts = " | ".join(f"{x.get(f'cpu_us_per_target_{part}', float('nan')):.0f}" if x is s else "–"
+    sides = [("bare Python Zenoh echo", e), *((("the echo, conflating", c),) if c else ()),
+             ("endo-ik serve, target → IKResult", s)]
+    for name, x in sides:
+        parts = " | ".join(f"{x.get(f'cpu_us_per_target_{part}', float('nan')):.0f}" if x is not e else "–"
                            for part in ("targets", "recorder"))
         lines.append(f"| {name} | {x['sent']} | {x['answered']} | {x['unanswered']} ({x['unanswered_pct']:.2f} %) | "
                      f"{x['p50']:.0f} | {x['p99']:.0f} | {x['p99.9']:.0f} | {x['max']:.0f} | "
                      f"{x['cpu_us_per_target']:.0f} | {x.get('cpu_us_per_target_zenoh', float('nan')):.0f} | "
                      f"{x.get('cpu_us_per_target_service', float('nan')):.0f} | {parts} |")
     lines += ["", f"service / echo: p50 {s['p50'] / e['p50']:.2f}×, p99 {s['p99'] / e['p99']:.2f}×, p99.9 "
-                  f"{s['p99.9'] / e['p99.9']:.2f}×; dropped by the service (conflated) {s.get('dropped_by_service')}; "
+                  f"{s['p99.9'] / e['p99.9']:.2f}×; dropped by the service (conflated) {s.get('dropped_by_service')}"
+                  f"{by_echo}; "
                   f"requests recorded {s.get('requests_recorded', '–')} of {s['sent']}; solve p50 in the service "
                   f"{s.get('solve_us_p50') or float('nan'):.0f} µs; the target worker busy per target (taken → "
                   f"answered, records handed over) p50 {busy.get('p50') or float('nan'):.0f} µs, p99 "

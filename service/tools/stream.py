@@ -31,6 +31,7 @@ import zenoh
 
 from service.core.kinematics import Array, Instrument
 from service.edge import thread_names
+from service.edge.node import TARGET_CHANNEL
 from service.edge.wire import ENCODING, pack, pose_fields
 from service.edge.zenoh_config import client_config, zenoh_config
 
@@ -212,10 +213,12 @@ class EchoProcess:
             self.proc.wait()
 
 
-def start_echo(port: int, timeout_s: float = 30.0) -> EchoProcess:
-    """:func:`echo` as its own process on ``tcp/127.0.0.1:port``, ready (it answered) when this returns."""
+def start_echo(port: int, timeout_s: float = 30.0, conflate: bool = False) -> EchoProcess:
+    """:func:`echo` as its own process on ``tcp/127.0.0.1:port`` (``conflate``: as :func:`echo` says), ready (it
+    answered) when this returns."""
     endpoint = f"tcp/127.0.0.1:{port}"
-    proc = subprocess.Popen([sys.executable, "-m", "service.tools.stream", "echo", endpoint],
+    proc = subprocess.Popen([sys.executable, "-m", "service.tools.stream", "echo", endpoint,
+                             *(("--conflate",) if conflate else ())],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     echo = EchoProcess(proc, endpoint)
     deadline = time.monotonic() + timeout_s
@@ -234,27 +237,54 @@ def start_echo(port: int, timeout_s: float = 30.0) -> EchoProcess:
     raise RuntimeError(f"the echo did not answer on {endpoint} within {timeout_s} s")
 
 
-def echo(endpoint: str) -> None:
+def echo(endpoint: str, conflate: bool = False) -> None:
     """A bare Zenoh echo: a peer listening on ``endpoint`` whose subscriber on :data:`ECHO_IN` republishes each
-    payload on :data:`ECHO_OUT`, until terminated."""
+    payload on :data:`ECHO_OUT`, until terminated.
+
+    ``conflate``: the service's hand-over instead of a callback, and nothing else: the payloads wait in Zenoh's FIFO
+    channel (the service's size), one worker thread (named as the service's target worker) takes all that wait at
+    each wake and republishes only the newest, as the service solves only the newest waiting target. What it leaves
+    unanswered is what conflation alone drops on the machine, with no work per target."""
     import signal
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     with zenoh.open(zenoh_config("peer", listen=(endpoint,))) as session:
         pub = session.declare_publisher(ECHO_OUT, encoding=ENCODING, congestion_control=zenoh.CongestionControl.BLOCK)
-        session.declare_subscriber(ECHO_IN, lambda sample: pub.put(sample.payload.to_bytes()))
+        if conflate:
+            sub = session.declare_subscriber(ECHO_IN, zenoh.handlers.FifoChannel(TARGET_CHANNEL))
+            newest = thread_names.named(thread_names.TARGETS, lambda: _newest(sub.handler, pub))
+            worker = threading.Thread(target=newest, daemon=True)
+            worker.start()
+        else:
+            session.declare_subscriber(ECHO_IN, lambda sample: pub.put(sample.payload.to_bytes()))
         session.declare_queryable(f"{ECHO_IN}/ready", lambda query: query.reply(query.key_expr, b"ready"))
         while not stop.wait(0.2):
             pass
+        if conflate:
+            sub.undeclare()  # ends the worker's wait
+            worker.join(timeout=5)
+
+
+def _newest(channel: Any, pub: zenoh.Publisher) -> None:
+    """Until the channel closes: take every payload that waits in ``channel`` and put only the newest on ``pub``."""
+    while True:
+        try:
+            sample = channel.recv()
+            while (more := channel.try_recv()) is not None:
+                sample = more
+        except zenoh.ZError:  # the subscriber is undeclared: closing
+            return
+        pub.put(sample.payload.to_bytes())
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="the bare Zenoh echo of endo-ik bench service --rate")
     parser.add_argument("role", choices=("echo",))
     parser.add_argument("endpoint")
+    parser.add_argument("--conflate", action="store_true", help="republish only the newest of the payloads that wait")
     args = parser.parse_args(argv)
-    echo(args.endpoint)
+    echo(args.endpoint, args.conflate)
     return 0
 
 
