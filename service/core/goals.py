@@ -107,15 +107,18 @@ def freedom(goal: Goal, dof: int) -> int:
     return max(dof - GOAL_ROWS[goal], 0)
 
 
-def preference_terms(prefer: Prefer, q_start: Array, lower: Array, upper: Array, bends: Array) -> tuple[Array, Array]:
+def preference_terms(prefer: Prefer, q_start: Array, lower: Array, upper: Array, bends: Array,
+                     inverse_range: Array | None = None) -> tuple[Array, Array]:
     """``(ref, w)`` of a preference's cost ``Σ (wⱼ·(qⱼ − refⱼ))²`` (:func:`preference_cost`): ``nearest``, the
-    start and one over each joint's range (``upper − lower``); ``smooth``, straight (0) and 1 for each joint that
-    bends at rest (``bends``, 1.0 or 0.0 per joint), 0 for the others.
+    start and one over each joint's range (``upper − lower``; ``inverse_range``, when given, is that, made once by a
+    caller that asks for many); ``smooth``, straight (0) and 1 for each joint that bends at rest (``bends``, 1.0 or
+    0.0 per joint), 0 for the others.
 
     :raises ValueError: for ``any`` (no cost) or another name.
     """
     if prefer == "nearest":
-        return np.array(q_start, dtype=np.float64), 1.0 / (np.asarray(upper) - np.asarray(lower))
+        w = 1.0 / (np.asarray(upper) - np.asarray(lower)) if inverse_range is None else inverse_range.copy()
+        return np.array(q_start, dtype=np.float64), w
     if prefer == "smooth":
         return np.zeros(len(bends)), np.asarray(bends, dtype=np.float64).copy()
     raise ValueError(f"prefer: {prefer!r} has no cost (expected nearest or smooth)")
@@ -125,7 +128,15 @@ LIMIT_MARGIN = 0.25  # the share of each joint's range at either end that a pref
 MARGIN_WEIGHT = 3.0  # the margin's weight per range: 1 % of the range past a soft bound costs as 3 % of motion
 
 
-def limit_margin(q_start: Array, lower: Array, upper: Array) -> Array:
+def margin_bounds(lower: Array, upper: Array) -> Array:
+    """``(3, J)``: :func:`limit_margin` of a start inside every joint's margin (its ratchet not engaged), made once
+    per instrument by a caller that asks for many."""
+    lower, upper = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
+    span = upper - lower
+    return np.stack([lower + LIMIT_MARGIN * span, upper - LIMIT_MARGIN * span, MARGIN_WEIGHT / span])
+
+
+def limit_margin(q_start: Array, lower: Array, upper: Array, bounds: Array | None = None) -> Array:
     """``(3, J)``: the soft bounds a preference keeps the joints within, and their weights: the outer
     :data:`LIMIT_MARGIN` of each joint's range at either end, or the start's own value where it is deeper there (a
     ratchet: it never pulls a joint out, so a held target does not move the instrument; it only makes going deeper
@@ -133,12 +144,13 @@ def limit_margin(q_start: Array, lower: Array, upper: Array) -> Array:
     chain along its limits until the pose needs a far solution (a 1 kHz stream on a held-out 7-joint chain jumped
     0.9 of a joint's range once in 10,000 samples, 2,372 times the path's own step); the margin and its weight were
     chosen on the streams of ``experiments/prefer_eval.py``'s chains (seed 2000) and checked on others (seeds
-    2001-2003): see its results for what they do and do not remove (a chain slid to its limits all the same)."""
-    lower, upper = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
-    span = upper - lower
+    2001-2003): see its results for what they do and do not remove (a chain slid to its limits all the same).
+    ``bounds``: :func:`margin_bounds` of ``lower`` and ``upper``, when the caller made them."""
+    soft = margin_bounds(lower, upper) if bounds is None else bounds.copy()
     q0 = np.asarray(q_start, dtype=np.float64)
-    return np.stack([np.minimum(lower + LIMIT_MARGIN * span, q0), np.maximum(upper - LIMIT_MARGIN * span, q0),
-                     MARGIN_WEIGHT / span])
+    np.minimum(soft[0], q0, out=soft[0])
+    np.maximum(soft[1], q0, out=soft[1])
+    return soft
 
 
 def margin_cost(q: Array, soft: Array) -> float:

@@ -11,7 +11,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from service.core.goals import GOAL_ROWS, freedom, limit_margin, preference_terms
+from service.core.goals import GOAL_ROWS, freedom, limit_margin, margin_bounds, preference_terms
 from service.core.kernels.goals import PREFER_ITERATIONS
 from service.core.kernels.goals import approach as approach_kernel
 from service.core.kernels.goals import prefer as prefer_kernel
@@ -37,6 +37,8 @@ class Preferences:
         self.instrument, self.bounds = instrument, np.asarray(bounds, dtype=np.float64)
         self.chain = chain_array(instrument)
         self.bends = bending_joints(instrument)
+        self._margin = margin_bounds(instrument.lower, instrument.upper)  # the parts of each solve's terms made once
+        self._inverse_range = 1.0 / (instrument.upper - instrument.lower)
 
     def applies(self, r: SolveResult, prefer: Prefer | None, tolerance: Tolerance) -> bool:
         """Whether the preference chooses among ``r``'s solutions: it names a cost, ``r`` is reached and its goal
@@ -64,8 +66,8 @@ class Preferences:
         if r.goal == "position" and prefer == "nearest":  # the position goal's least-motion finish is nearest
             return replace(r, info={**r.info, "prefer_iterations": 0.0})
         inst = self.instrument
-        ref, w = preference_terms(prefer, q_start, inst.lower, inst.upper, self.bends)
-        soft = limit_margin(q_start, inst.lower, inst.upper)
+        ref, w = preference_terms(prefer, q_start, inst.lower, inst.upper, self.bends, self._inverse_range)
+        soft = limit_margin(q_start, inst.lower, inst.upper, self._margin)
         target = np.ascontiguousarray(target2base, dtype=np.float64)
         rows, stop_rad = GOAL_ROWS[r.goal], math.radians(tolerance.orientation_deg)
         ref = np.ascontiguousarray(ref)
@@ -83,8 +85,10 @@ class Preferences:
         n = kept + lowered(q)
         if n == 0:
             return replace(r, info={**r.info, "prefer_iterations": 0.0})
-        segment = interpolate_path(np.stack([origin[-1], q]), self.bounds)[1:]
-        done = finish(inst, r.solver, np.vstack([origin, segment]), target2base, tolerance, r.steps,
+        ends = np.empty((2, q.shape[0]))  # the move from where the path was to the preferred answer
+        ends[0], ends[1] = origin[-1], q
+        segment = interpolate_path(ends, self.bounds)[1:]
+        done = finish(inst, r.solver, np.concatenate((origin, segment)), target2base, tolerance, r.steps,
                       (r.start_position_error_mm, r.start_orientation_error_deg),
                       compiled_pose_errors(q, target, self.chain),
                       r.goal)

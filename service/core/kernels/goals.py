@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from service.core.kernels.kinematics import jacobian, pose_errors_into
+from service.core.kernels.kinematics import fk_frames, jacobian, pose_errors_into
 from service.core.kernels.layout import C_LOWER, C_UPPER
 from service.core.kinematics import Array
 
@@ -38,12 +38,15 @@ def _pushed_out(q: Array, chain: Array, direction: Array, j: int) -> bool:
 
 
 @njit(cache=True, fastmath=False)
-def _held(q: Array, chain: Array, direction: Array, columns: Array) -> None:
-    """Zero the columns of joints at a limit that ``direction`` would push further out."""
+def _held(q: Array, chain: Array, direction: Array, columns: Array) -> bool:
+    """Zero the columns of joints at a limit that ``direction`` would push further out; whether there was one."""
+    any_held = False
     for j in range(q.shape[0]):
         if _pushed_out(q, chain, direction, j):
+            any_held = True
             for r in range(columns.shape[0]):
                 columns[r, j] = 0.0
+    return any_held
 
 
 @njit(cache=True, fastmath=False)
@@ -260,7 +263,7 @@ def _newton_step(q: Array, target: Array, chain: Array, rows: int, scale: Array,
     cost's (:func:`_cost_rows`); the joints ``fixed`` do not move. Near a singularity the multipliers are large and
     that curvature is what sets the least cost: without it each step of the cost's Gauss-Newton reaches little, and
     a finish that stops at its cap answers wherever it got to (on a 1 kHz stream, a joint moved 7.4 times the
-    path's own step). Overwrites ``e``, ``tip``, ``frames``; zeros where the step cannot be made."""
+    path's own step). Overwrites ``tip`` and ``frames``; zeros where the step cannot be made."""
     dof = q.shape[0]
     Af = A.copy()
     for j in range(dof):
@@ -286,7 +289,7 @@ def _newton_step(q: Array, target: Array, chain: Array, rows: int, scale: Array,
         if fixed[j]:
             continue
         qp[j] = q[j] + eps * scale[j]
-        pose_errors_into(qp, target, chain, e, tip, frames)
+        fk_frames(qp, chain, tip, frames)  # the frames the Jacobian needs (the residual ``rp`` is not used)
         _goal_rows(jacobian(qp, tip, frames, chain), e, rows, scale, stop_mm, stop_rad, Ap, rp)
         qp[j] = q[j]
         for k in range(dof):
@@ -300,8 +303,10 @@ def _newton_step(q: Array, target: Array, chain: Array, rows: int, scale: Array,
     for j in range(dof):
         if fixed[j]:
             H[j, j] = 1.0
-    _, _, vt = np.linalg.svd(Af)
-    Z = np.ascontiguousarray(vt[rows:, :].T)
+    M = np.zeros((dof, dof))  # Afᵀ beside zero columns: the last dof − rows columns of its Householder Q span
+    M[:, :rows] = Af.T        # what Af's rows do not, the goal's null space (a QR: a quarter of an SVD's time)
+    Qm, _ = np.linalg.qr(M)
+    Z = np.ascontiguousarray(Qm[:, rows:])
     restore = _damped_pinv(Af, 1e-4) @ r
     Hr = Z.T @ H @ Z
     ev = np.linalg.eigvalsh(Hr)
@@ -425,8 +430,8 @@ def _least_motion_steps(q: Array, target: Array, chain: Array, rows: int, dampin
         J = jacobian(q, tip, frames, chain)
         _goal_rows(J, e, rows, scale, stop_mm, stop_rad, A, r)
         dq = _damped_pinv(A, damping) @ r
-        _held(q, chain, dq, A)
-        dq = _damped_pinv(A, damping) @ r
+        if _held(q, chain, dq, A):  # a joint at a limit the step pushed out: the step again without it
+            dq = _damped_pinv(A, damping) @ r
         step = 1.0
         kept = False
         new = ratio
