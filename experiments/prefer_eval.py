@@ -13,7 +13,9 @@ the largest range-scaled joint jump between two answers against the path's own l
 chains of each ``--stream-also`` seed (the stream alone). A redundant chain's answers drift along the self-motion:
 least motion alone slid one into its limits until it had to jump (0.9 of a range); the limit margin
 (:func:`service.core.goals.limit_margin`) was chosen on the streams of seed 2000's chains and is checked on those of
-seeds 2001-2003, where it does not remove every jump (the results say which).
+seeds 2001-2003, where it does not remove every jump (the results say which). Each sample over 5× is checked for
+whether it was forced (:func:`forced_moves`: every configuration that meets its target lies farther from the
+previous answer than 5× the path's step), or the answer moved more than it had to.
 
 The results were made with the defaults (about 7 minutes on two cores).
 """
@@ -22,19 +24,23 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.optimize import minimize
 from shared_eval import SHARED, _key, chain_code  # this folder's (the script's own on sys.path)
 
-from service.core.kinematics import Instrument
+from service.core.kernels import kinematics as kin
+from service.core.kernels.layout import chain_array
+from service.core.kinematics import Instrument, orientation_error_deg
 from service.core.types import Prefer
 from service.solvers.gauss_newton import GaussNewtonSolver
 from service.solvers.onnx_policy import model_info
 from service.solvers.policy import PolicySolver
 from service.solvers.result import Tolerance
-from service.tools.prefer_eval import evaluate_prefer, prefer_table
+from service.tools.prefer_eval import FEASIBLE_DEG, FEASIBLE_MM, evaluate_prefer, optimum, prefer_table
 from service.tools.stream import smooth_path
 from training.config import written_config
 from training.shared import structure_pool
@@ -88,7 +94,62 @@ def stream(solver: PolicySolver, seconds: float, seed: int) -> dict[str, Any]:
                        "jump_over_step_p99": float(np.percentile(ratio, 99)),
                        "largest_jump_scaled": float(jump.max()), "path_step_max_scaled": float(step.max()),
                        "over_5x": int(np.sum(ratio > 5.0))}
+        if prefer == "nearest":
+            out[prefer] |= forced_moves(inst, targets, path, np.array(answers), ratio, step, seed)
     return out
+
+
+def least_largest_move(inst: Instrument, target: np.ndarray, before: np.ndarray, starts: list[np.ndarray]
+                       ) -> float | None:
+    """The least largest range-scaled joint move from ``before`` to a configuration inside the limits that meets
+    ``target`` (the jump's own measure), SLSQP on ``(q, t)``: ``t`` least with ``|qⱼ − beforeⱼ| / rangeⱼ ≤ t``, from
+    each of ``starts``; ``None``: none met it."""
+    scale = inst.upper - inst.lower
+    error = kin.pose_error_at(chain_array(inst), target)
+    dof = inst.dof
+    constraints = [{"type": "eq", "fun": lambda x: error(x[:dof]) * np.r_[1.0, 1.0, 1.0, 100.0, 100.0, 100.0]},
+                   {"type": "ineq", "fun": lambda x: np.r_[x[dof] - (x[:dof] - before) / scale,
+                                                           x[dof] + (x[:dof] - before) / scale]}]
+    bounds = [*zip(inst.lower, inst.upper, strict=True), (0.0, 1.0)]
+    best = None
+    for x0 in starts:
+        t0 = float(np.max(np.abs(x0 - before) / scale))
+        res = minimize(lambda x: x[dof], np.r_[x0, t0], jac=lambda x: np.r_[np.zeros(dof), 1.0], method="SLSQP",
+                       bounds=bounds, constraints=constraints, options={"maxiter": 300, "ftol": 1e-14})
+        q = inst.clamp(res.x[:dof])
+        T = inst.fk(q)
+        if np.linalg.norm(T[:3, 3] - target[:3, 3]) <= FEASIBLE_MM and orientation_error_deg(T, target) <= FEASIBLE_DEG:
+            move = float(np.max(np.abs(q - before) / scale))
+            best = move if best is None else min(best, move)
+    return best
+
+
+def forced_moves(inst: Instrument, targets: np.ndarray, path: np.ndarray, answers: np.ndarray, ratio: np.ndarray,
+                 step: np.ndarray, seed: int) -> dict[str, Any]:
+    """Of a stream's samples over 5× the path's step, those every solution forces: the least largest joint move from
+    the previous answer to any configuration that meets the target (:func:`least_largest_move`, from the previous
+    answer, the answer, the path's own configuration and four starts near the previous answer) is itself over 5×
+    the path's step there, so no IK that answers from the previous answer could have moved less. Beside it, the
+    largest of the answer's move against that least one, and against ``nearest``'s own optimum (the least
+    range-scaled 2-norm of the motion, :func:`~service.tools.prefer_eval.optimum`: its largest joint move)."""
+    scale = inst.upper - inst.lower
+    rng = np.random.default_rng(seed)
+    forced, over_least, over_nearest = 0, 0.0, 0.0
+    over = np.flatnonzero(ratio > 5.0)
+    for i in over:  # answers[i] → answers[i + 1], the target of sample i + 1
+        before, target, answer = answers[i], targets[i + 1], answers[i + 1]
+        starts = [before, answer, path[i + 1],
+                  *(inst.clamp(before + rng.normal(0.0, 0.02, before.shape) * scale) for _ in range(4))]
+        least = least_largest_move(inst, target, before, starts)
+        moved = float(np.max(np.abs(answer - before) / scale))
+        if least is not None:
+            forced += least > 5.0 * step[i]
+            over_least = max(over_least, moved / max(least, 1e-12))
+        nearest = optimum(inst, target, before, 1.0 / scale, starts)
+        if nearest is not None:  # the 2-norm optimum's own largest move, bounded below by √cost / √J
+            over_nearest = max(over_nearest, moved / max(math.sqrt(nearest), 1e-12))
+    return {"over_5x_forced": int(forced), "answer_over_least_max": over_least if over.size else None,
+            "answer_over_nearest_optimum_max": over_nearest if over.size else None}
 
 
 def main() -> None:
@@ -148,14 +209,24 @@ def main() -> None:
               "answer; the largest range-scaled joint jump between two answers against the path's own largest "
               f"step there (the chains above, then those of seed(s) {', '.join(map(str, args.stream_also))}, the "
               "stream alone):", "",
-              "| chain | prefer | reached | jump / path step, max | p99 | samples over 5× |",
-              "|---|---|---|---|---|---|"]
+              "| chain | prefer | reached | jump / path step, max | p99 | samples over 5× | of them forced "
+              "(every solution farther) | their move / the least, max | their move / nearest's optimum's, max |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for row in [{**r, "seed": args.seed} for r in results] + also:
         for prefer in ("nearest", "any"):
             s = row["stream"][prefer]
+            forced = f"{s['over_5x_forced']}" if "over_5x_forced" in s else "–"
+            ratios = " | ".join("–" if s.get(k) is None else f"{s[k]:.3f}"
+                                for k in ("answer_over_least_max", "answer_over_nearest_optimum_max"))
             lines.append(f"| seed {row['seed']}: {row['kind']} `{row['chain']}` | {prefer} | "
                          f"{100 * s['reached']:.2f} % | {s['jump_over_step_max']:.2f} | "
-                         f"{s['jump_over_step_p99']:.2f} | {s['over_5x']} of {row['stream']['samples'] - 1} |")
+                         f"{s['jump_over_step_p99']:.2f} | {s['over_5x']} of {row['stream']['samples'] - 1} | "
+                         f"{forced} | {ratios} |")
+    lines += ["", "A sample over 5× is forced where the least largest joint move from the previous answer to any "
+              "configuration that meets its target (SLSQP from seven starts, among them the path's own "
+              "configuration) is itself over 5× the path's step: from that answer no IK could have moved less "
+              "(`forced_moves`). Their move against the least, and against the largest joint move of `nearest`'s "
+              "own optimum (the least range-scaled motion), says how far the answers were from either."]
     lines += ["", "Each chain and preference in full (policy and Gauss-Newton, each with and without it):", "",
               *tables]
     (args.out / "prefer_eval.md").write_text("\n".join(lines) + "\n")
