@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.core.goals import limit_margin, margin_cost, preference_cost, preference_terms
+from service.core.goals import limit_margin, margin_bounds, margin_cost, preference_cost, preference_terms
 from service.core.kinematics import Instrument
 from service.core.structure import bending_joints
 from service.edge.wire import pack, pose_fields
@@ -77,6 +77,23 @@ def test_each_solver_lowers_the_cost_within_the_tolerance_and_a_chain_without_fr
                                                                                   prefer="smooth")
         np.testing.assert_array_equal(a.path, b.path)
         assert "prefer_iterations" not in b.info
+
+
+def test_the_margin_and_terms_made_once_per_instrument_are_the_same_as_made_per_request(seven):
+    """The finish makes the limit margin's bounds and the inverse ranges once per instrument; each request's
+    terms are then bit for bit those made from nothing, and no request changes what the next one starts from."""
+    lower, upper = seven.lower, seven.upper
+    bounds, inverse = margin_bounds(lower, upper), 1.0 / (upper - lower)
+    kept = bounds.copy()
+    rng = np.random.default_rng(3)
+    # starts inside, deep in a margin (the ratchet), at a limit
+    for q in [*seven.random_q(rng, 20), seven.clamp(lower + 0.01 * (upper - lower)), upper.copy()]:
+        assert np.array_equal(limit_margin(q, lower, upper, bounds), limit_margin(q, lower, upper))
+        for prefer in ("nearest", "smooth"):
+            made_once = preference_terms(prefer, q, lower, upper, bending_joints(seven), inverse)
+            for a, b in zip(made_once, preference_terms(prefer, q, lower, upper, bending_joints(seven)), strict=True):
+                assert np.array_equal(a, b)
+    assert np.array_equal(bounds, kept) and np.array_equal(inverse, 1.0 / (upper - lower))
 
 
 def test_a_stream_with_nearest_follows_the_path_and_a_held_target_does_not_move_it():
