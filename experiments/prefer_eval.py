@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +39,7 @@ from service.solvers.gauss_newton import GaussNewtonSolver
 from service.solvers.onnx_policy import model_info
 from service.solvers.policy import PolicySolver
 from service.solvers.result import Tolerance
-from service.tools.prefer_eval import FEASIBLE_DEG, FEASIBLE_MM, evaluate_prefer, optimum, prefer_table
+from service.tools.prefer_eval import FEASIBLE_DEG, FEASIBLE_MM, evaluate_prefer, optimum_at, prefer_table
 from service.tools.stream import smooth_path
 from training.config import written_config
 from training.shared import structure_pool
@@ -129,12 +128,13 @@ def forced_moves(inst: Instrument, targets: np.ndarray, path: np.ndarray, answer
     """Of a stream's samples over 5× the path's step, those every solution forces: the least largest joint move from
     the previous answer to any configuration that meets the target (:func:`least_largest_move`, from the previous
     answer, the answer, the path's own configuration and four starts near the previous answer) is itself over 5×
-    the path's step there, so no IK that answers from the previous answer could have moved less. Beside it, the
-    largest of the answer's move against that least one, and against ``nearest``'s own optimum (the least
-    range-scaled 2-norm of the motion, :func:`~service.tools.prefer_eval.optimum`: its largest joint move)."""
+    the path's step there, so no IK that answers from the previous answer could have moved less. Also counted:
+    the samples where ``nearest``'s own optimum (the least range-scaled motion,
+    :func:`~service.tools.prefer_eval.optimum_at`) moves a joint more than 5× the path's step; beside them the
+    largest of the answer's move against the least one, and against that optimum's."""
     scale = inst.upper - inst.lower
     rng = np.random.default_rng(seed)
-    forced, over_least, over_nearest = 0, 0.0, 0.0
+    forced, nearest_over, over_least, over_nearest = 0, 0, 0.0, 0.0
     over = np.flatnonzero(ratio > 5.0)
     for i in over:  # answers[i] → answers[i + 1], the target of sample i + 1
         before, target, answer = answers[i], targets[i + 1], answers[i + 1]
@@ -145,10 +145,13 @@ def forced_moves(inst: Instrument, targets: np.ndarray, path: np.ndarray, answer
         if least is not None:
             forced += least > 5.0 * step[i]
             over_least = max(over_least, moved / max(least, 1e-12))
-        nearest = optimum(inst, target, before, 1.0 / scale, starts)
-        if nearest is not None:  # the 2-norm optimum's own largest move, bounded below by √cost / √J
-            over_nearest = max(over_nearest, moved / max(math.sqrt(nearest), 1e-12))
-    return {"over_5x_forced": int(forced), "answer_over_least_max": over_least if over.size else None,
+        nearest = optimum_at(inst, target, before, 1.0 / scale, starts)
+        if nearest is not None:
+            its_move = float(np.max(np.abs(nearest[1] - before) / scale))
+            nearest_over += its_move > 5.0 * step[i]
+            over_nearest = max(over_nearest, moved / max(its_move, 1e-12))
+    return {"over_5x_forced": int(forced), "over_5x_for_nearest_optimum": int(nearest_over),
+            "answer_over_least_max": over_least if over.size else None,
             "answer_over_nearest_optimum_max": over_nearest if over.size else None}
 
 
@@ -209,13 +212,13 @@ def main() -> None:
               "answer; the largest range-scaled joint jump between two answers against the path's own largest "
               f"step there (the chains above, then those of seed(s) {', '.join(map(str, args.stream_also))}, the "
               "stream alone):", "",
-              "| chain | prefer | reached | jump / path step, max | p99 | samples over 5× | of them forced "
-              "(every solution farther) | their move / the least, max | their move / nearest's optimum's, max |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              "| chain | prefer | reached | jump / path step, max | p99 | samples over 5× | of them over 5× for "
+              "nearest's own optimum | forced (for every solution) | their move / the least, max | their move / "
+              "nearest's optimum's, max |", "|---|---|---|---|---|---|---|---|---|---|"]
     for row in [{**r, "seed": args.seed} for r in results] + also:
         for prefer in ("nearest", "any"):
             s = row["stream"][prefer]
-            forced = f"{s['over_5x_forced']}" if "over_5x_forced" in s else "–"
+            forced = " | ".join(f"{s[k]}" if k in s else "–" for k in ("over_5x_for_nearest_optimum", "over_5x_forced"))
             ratios = " | ".join("–" if s.get(k) is None else f"{s[k]:.3f}"
                                 for k in ("answer_over_least_max", "answer_over_nearest_optimum_max"))
             lines.append(f"| seed {row['seed']}: {row['kind']} `{row['chain']}` | {prefer} | "

@@ -47,6 +47,13 @@ def make_targets(instrument: Instrument, n: int, seed: int) -> tuple[Array, Arra
 def optimum(instrument: Instrument, target: Array, ref: Array, w: Array, starts: list[Array]) -> float | None:
     """The least ``Σ (wⱼ·(qⱼ − refⱼ))²`` over the configurations inside the limits whose tip meets ``target``
     (within :data:`FEASIBLE_MM` and :data:`FEASIBLE_DEG`), SLSQP from each of ``starts``; ``None``: none met it."""
+    best = optimum_at(instrument, target, ref, w, starts)
+    return None if best is None else best[0]
+
+
+def optimum_at(instrument: Instrument, target: Array, ref: Array, w: Array, starts: list[Array]
+               ) -> tuple[float, Array] | None:
+    """:func:`optimum` and the configuration that has it."""
     error = kin.pose_error_at(chain_array(instrument), target)
 
     def residual(q: Array) -> Array:
@@ -56,7 +63,7 @@ def optimum(instrument: Instrument, target: Array, ref: Array, w: Array, starts:
 
     constraint = {"type": "eq", "fun": residual}
     bounds = list(zip(instrument.lower, instrument.upper, strict=True))
-    best = None
+    best: tuple[float, Array] | None = None
     for x0 in starts:
         res = minimize(lambda q: preference_cost(q, ref, w), x0, jac=lambda q: 2.0 * w * w * (q - ref),
                        constraints=[constraint], bounds=bounds, method="SLSQP",
@@ -66,7 +73,8 @@ def optimum(instrument: Instrument, target: Array, ref: Array, w: Array, starts:
         if np.linalg.norm(T[:3, 3] - target[:3, 3]) <= FEASIBLE_MM and \
                 orientation_error_deg(T, target) <= FEASIBLE_DEG:
             value = preference_cost(q, ref, w)
-            best = value if best is None else min(best, value)
+            if best is None or value < best[0]:
+                best = (value, q)
     return best
 
 
