@@ -29,20 +29,16 @@ from typing import Any
 
 import numpy as np
 from scipy.optimize import minimize
-from shared_eval import SHARED, _key, chain_code  # this folder's (the script's own on sys.path)
+from shared_eval import SHARED, _key, chain_code, training_pool_keys  # this folder's (the script's own on sys.path)
 
-from service.core.kernels import kinematics as kin
-from service.core.kernels.layout import chain_array
-from service.core.kinematics import Instrument, orientation_error_deg
+from service.core.kinematics import Instrument
 from service.core.types import Prefer
 from service.solvers.gauss_newton import GaussNewtonSolver
 from service.solvers.onnx_policy import model_info
 from service.solvers.policy import PolicySolver
 from service.solvers.result import Tolerance
-from service.tools.prefer_eval import FEASIBLE_DEG, FEASIBLE_MM, evaluate_prefer, optimum_at, prefer_table
+from service.tools.prefer_eval import evaluate_prefer, feasible, goal_residual, optimum_at, prefer_table
 from service.tools.stream import smooth_path
-from training.config import written_config
-from training.shared import structure_pool
 from training.structures import random_structure
 
 TOL = Tolerance(0.01, 0.01)
@@ -104,9 +100,9 @@ def least_largest_move(inst: Instrument, target: np.ndarray, before: np.ndarray,
     ``target`` (the jump's own measure), SLSQP on ``(q, t)``: ``t`` least with ``|qⱼ − beforeⱼ| / rangeⱼ ≤ t``, from
     each of ``starts``; ``None``: none met it."""
     scale = inst.upper - inst.lower
-    error = kin.pose_error_at(chain_array(inst), target)
+    residual = goal_residual(inst, target)
     dof = inst.dof
-    constraints = [{"type": "eq", "fun": lambda x: error(x[:dof]) * np.r_[1.0, 1.0, 1.0, 100.0, 100.0, 100.0]},
+    constraints = [{"type": "eq", "fun": lambda x: residual(x[:dof])},
                    {"type": "ineq", "fun": lambda x: np.r_[x[dof] - (x[:dof] - before) / scale,
                                                            x[dof] + (x[:dof] - before) / scale]}]
     bounds = [*zip(inst.lower, inst.upper, strict=True), (0.0, 1.0)]
@@ -116,8 +112,7 @@ def least_largest_move(inst: Instrument, target: np.ndarray, before: np.ndarray,
         res = minimize(lambda x: x[dof], np.r_[x0, t0], jac=lambda x: np.r_[np.zeros(dof), 1.0], method="SLSQP",
                        bounds=bounds, constraints=constraints, options={"maxiter": 300, "ftol": 1e-14})
         q = inst.clamp(res.x[:dof])
-        T = inst.fk(q)
-        if np.linalg.norm(T[:3, 3] - target[:3, 3]) <= FEASIBLE_MM and orientation_error_deg(T, target) <= FEASIBLE_DEG:
+        if feasible(inst, q, target):
             move = float(np.max(np.abs(q - before) / scale))
             best = move if best is None else min(best, move)
     return best
@@ -167,8 +162,7 @@ def main() -> None:
                              "figures on chains the margin was not chosen on)")
     parser.add_argument("--out", type=Path, default=Path("experiments/results/prefer"))
     args = parser.parse_args()
-    config = written_config(json.loads(model_info(args.model).metadata["endo_ik.train_config"]))
-    pool_keys = {_key(d) for d in structure_pool(config)}
+    pool_keys = training_pool_keys(args.model)
     results: list[dict[str, Any]] = []
     tables = []
     for kind, inst in chains(args.seed, pool_keys):

@@ -108,6 +108,13 @@ def _key(desc: object) -> tuple:
     return tuple(sorted(parameters(desc).items())) + tuple(j.type for j in desc.joints)  # type: ignore[attr-defined]
 
 
+def training_pool_keys(model: Path) -> set[tuple]:
+    """The :func:`_key` of every chain in ``model``'s training pool (from the configuration it was trained with):
+    what a held-out chain is not."""
+    config = written_config(json.loads(model_info(model).metadata["endo_ik.train_config"]))
+    return {_key(d) for d in structure_pool(config)}
+
+
 def family(model: Path, members: int, n: int, seed: int) -> dict:
     table = Instrument.default()
     fam = OnnxPolicy.load(None, table).info.family
@@ -174,11 +181,10 @@ def main() -> None:
     parser.add_argument("--timing-only", action="store_true", help="the solve times alone")
     parser.add_argument("--out", type=Path, default=Path("experiments/results/shared_model"))
     args = parser.parse_args()
-    config = written_config(json.loads(model_info(args.model).metadata["endo_ik.train_config"]))
     if args.timing_only:
         print(json.dumps(timing(args.model, 1000, args.seed + 2, others=tuple(args.time_also)), indent=1))
         return
-    pool_keys = {_key(d) for d in structure_pool(config)}
+    pool_keys = training_pool_keys(args.model)
     restarts = args.restarts if args.restarts is not None else model_formulation(args.model).restarts
     rows = held_out(args.model, JOINT_COUNTS, args.structures, args.targets, args.seed, pool_keys, restarts)
     fam = family(args.model, args.family_members, 300, args.seed + 1)

@@ -16,21 +16,18 @@ largest jump, how far the pull moved in all, and the answers' distance to the pa
 from __future__ import annotations
 
 import argparse
-import json
 import math
 
 import numpy as np
-from prefer_eval import SHARED, TOL, _key, chains  # this folder's (the script's own on sys.path)
+from prefer_eval import SHARED, TOL, chains  # this folder's (the script's own on sys.path)
+from shared_eval import training_pool_keys
 
 from service.core.kernels import goals as kernel
 from service.core.kernels.kinematics import fk_frames, jacobian
 from service.core.kernels.layout import chain_array
 from service.core.kinematics import Instrument
-from service.solvers.onnx_policy import model_info
 from service.solvers.policy import PolicySolver
 from service.tools.stream import smooth_path
-from training.config import written_config
-from training.shared import structure_pool
 
 STOP_MM, STOP_RAD = TOL.position_mm, math.radians(TOL.orientation_deg)
 
@@ -79,8 +76,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="*", default=[2002, 2003])
     parser.add_argument("--samples", type=int, default=10000)
     args = parser.parse_args()
-    config = written_config(json.loads(model_info(SHARED).metadata["endo_ik.train_config"]))
-    pool_keys = {_key(d) for d in structure_pool(config)}
+    pool_keys = training_pool_keys(SHARED)
     print("| seed | c | most | jump / path step, max | samples over 5× | at sample | pulled in all (ranges) | "
           "distance to the path's configuration at 1,000 / 5,000 / 9,000 |\n|---|---|---|---|---|---|---|---|")
     for seed in args.seeds:

@@ -244,8 +244,7 @@ def stream_table(r: dict[str, Any]) -> str:
     lines = [f"Target stream at {r['rate_hz']:g} Hz for {r['seconds']:g} s along smooth paths of the instrument, one "
              "client, in one run: the bare Python Zenoh echo, the echo that conflates as the service does (Zenoh's "
              "FIFO channel, one worker that republishes only the newest waiting payload: what conflation alone drops), "
-             "then "
-             "`endo-ik serve` (recording).", "",
+             "then `endo-ik serve` (recording).", "",
              "| | sent | answered | not answered | p50 µs | p99 µs | p99.9 µs | max µs | CPU µs/target: all | "
              "Zenoh threads | the rest | of it: the target worker | the recorder |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -51,17 +52,30 @@ def optimum(instrument: Instrument, target: Array, ref: Array, w: Array, starts:
     return None if best is None else best[0]
 
 
-def optimum_at(instrument: Instrument, target: Array, ref: Array, w: Array, starts: list[Array]
-               ) -> tuple[float, Array] | None:
-    """:func:`optimum` and the configuration that has it."""
+def goal_residual(instrument: Instrument, target: Array) -> Callable[[Array], Array]:
+    """``q`` → its pose error against ``target`` for SLSQP's equality constraint, a hundredth of a radian weighed as
+    a millimetre."""
     error = kin.pose_error_at(chain_array(instrument), target)
 
     def residual(q: Array) -> Array:
         e = error(q)
-        e[3:] *= 100.0  # a hundredth of a radian weighs as a millimetre
+        e[3:] *= 100.0
         return e
 
-    constraint = {"type": "eq", "fun": residual}
+    return residual
+
+
+def feasible(instrument: Instrument, q: Array, target: Array) -> bool:
+    """Whether ``q``'s tip meets ``target`` within :data:`FEASIBLE_MM` and :data:`FEASIBLE_DEG` (an optimum's)."""
+    T = instrument.fk(q)
+    return bool(np.linalg.norm(T[:3, 3] - target[:3, 3]) <= FEASIBLE_MM
+                and orientation_error_deg(T, target) <= FEASIBLE_DEG)
+
+
+def optimum_at(instrument: Instrument, target: Array, ref: Array, w: Array, starts: list[Array]
+               ) -> tuple[float, Array] | None:
+    """:func:`optimum` and the configuration that has it."""
+    constraint = {"type": "eq", "fun": goal_residual(instrument, target)}
     bounds = list(zip(instrument.lower, instrument.upper, strict=True))
     best: tuple[float, Array] | None = None
     for x0 in starts:
@@ -69,9 +83,7 @@ def optimum_at(instrument: Instrument, target: Array, ref: Array, w: Array, star
                        constraints=[constraint], bounds=bounds, method="SLSQP",
                        options={"maxiter": 300, "ftol": 1e-14})
         q = instrument.clamp(res.x)
-        T = instrument.fk(q)
-        if np.linalg.norm(T[:3, 3] - target[:3, 3]) <= FEASIBLE_MM and \
-                orientation_error_deg(T, target) <= FEASIBLE_DEG:
+        if feasible(instrument, q, target):
             value = preference_cost(q, ref, w)
             if best is None or value < best[0]:
                 best = (value, q)
